@@ -1,0 +1,105 @@
+# diwa parameters: the default scale (a 2-core CPU runs the whole DAG in minutes).
+# Every section is validated by a pydantic model in src/diwa/config.py.
+seed: 0
+device: cpu            # cpu | cuda | cuda:N | auto
+
+env:
+  name: playtable      # a registered name, or "package.module:register" to load another env
+  obs_keys: [proprio, scene]   # any of: proprio, scene, rgb_static, rgb_gripper
+  image_size: 64
+  frame_skip: 20       # physics steps (2 ms each) per env step: 25 Hz control
+  render_backend: auto # auto | osmesa | egl | glfw  (used only when an rgb_* key is asked for)
+
+play:
+  episodes: 24
+  steps_per_episode: 500
+  image_keys: []       # rgb keys to also record in play data (empty: vector observations only)
+
+demos:
+  skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
+           turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]
+  episodes: 50
+  max_steps: 72
+  expert_noise: 0.1    # std of Gaussian noise added to expert actions
+  keep_failures: false # also store failed expert episodes (labelled by per-frame success)
+
+tracking:
+  experiment: diwa
+  tracking_uri: null   # null: sqlite:///<repo>/mlflow.db, MLFLOW_TRACKING_URI overrides
+  log_every: 50
+
+# world model: RSSM (GRU + categorical latents), trained on play data (paper: deter 1024, 32x32, batch 50x50)
+world_model:
+  deter: 256           # GRU deterministic state size
+  stoch: 16            # number of categorical latents
+  classes: 16          # classes per latent
+  hidden: 256          # MLP width
+  kl_balance: 0.8      # loss = (1-b)*KL(post||sg prior) + b*KL(sg post||prior)
+  kl_scale: 1.0
+  free_nats: 1.0
+  lr: 3.0e-4
+  eps: 1.0e-5
+  weight_decay: 0.05
+  grad_clip: 100.0
+  batch: 16            # sequences per batch
+  seq_len: 32          # steps per sequence
+  reset_prob: 0.01     # probability of resetting the recurrent state
+  steps: 2000
+
+# reward classifier on world-model latents: NT-Xent + cross-entropy (paper: [512, 512] + [512, 512])
+classifier:
+  embed: [256, 256]
+  head: [256, 256]
+  temperature: 0.5
+  lr: 3.0e-4
+  steps: 1000
+  batch: 256
+
+# diffusion policy pretraining on demonstrations (paper: MLP [512, 512, 512])
+policy:
+  backbone: mlp        # mlp | unet1d | transformer | gaussian
+  denoising_steps: 20  # DDPM steps K
+  schedule: cosine     # cosine | linear
+  hidden: [256, 256, 256]
+  obs_horizon: 1
+  chunk: 4             # actions per chunk
+  execute: 4           # actions executed per chunk (<= chunk)
+  ema_decay: 0.995
+  ema_start_epoch: 20
+  lr: 1.0e-4
+  lr_final: 1.0e-5     # cosine decay target
+  weight_decay: 1.0e-6
+  batch: 256
+  epochs: 200
+
+# PPO fine-tuning over the denoising chain, inside the world model (no simulator steps)
+finetune:
+  envs: 50             # imagined environments in parallel
+  steps_per_iter: 36   # chunk steps per env per iteration
+  max_episode_steps: 72
+  iterations: 20
+  actor_lr: 1.0e-5
+  critic_lr: 1.0e-3
+  critic_hidden: [256, 256, 256]
+  gamma: 0.999
+  gae_lambda: 0.95
+  denoise_gamma: 0.99
+  ft_denoising_steps: 10   # fine-tune the last K' denoising steps (<= policy.denoising_steps)
+  min_std: 0.1
+  noise_clip: 3.0
+  clip: 0.01           # PPO clip at the final denoising step
+  clip_base: 0.001     # PPO clip at the first fine-tuned step, growing exponentially to clip
+  clip_rate: 3.0
+  bc_alpha: 0.05
+  target_kl: 0.1       # null: no early stopping on KL
+  update_epochs: 5
+  minibatch: 500
+  reward_scaling: true
+  critic_warmup_iters: 2
+
+# evaluation in the real simulator from fixed start states
+evaluate:
+  episodes: 50
+  start_seed: 1000     # episode i starts from seed start_seed + i
+  max_steps: 72
+  num_envs: 10

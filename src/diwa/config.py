@@ -1,0 +1,455 @@
+"""Pydantic models of params.yaml (one per section), loading, overrides, hashing and devices."""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import types
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Sequence, Union, get_args, get_origin
+
+import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from diwa.errors import ConfigError
+
+if TYPE_CHECKING:
+    import torch
+
+
+_ENV_NAME = re.compile(r"^(?:[A-Za-z_][\w\-]*|[A-Za-z_][\w]*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*)$")
+_DEVICE = re.compile(r"^(?:cpu|auto|cuda|cuda:\d+|mps)$")
+
+
+def _unique(values: list[Any]) -> list[Any]:
+    dupes = sorted({str(v) for v in values if values.count(v) > 1})
+    if dupes:
+        raise ValueError(f"must not repeat values, repeated: {', '.join(dupes)}")
+    return values
+
+
+ObsKey = Literal["proprio", "scene", "rgb_static", "rgb_gripper"]
+ImageKey = Literal["rgb_static", "rgb_gripper"]
+Unique = AfterValidator(_unique)
+Layers = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class EnvConfig(_Section):
+    """The simulated environment and its observations."""
+
+    name: str = Field("playtable", description="Registered env name, or 'package.module:function' to import one.")
+    obs_keys: Annotated[list[ObsKey], Unique] = Field(
+        ["proprio", "scene"], min_length=1, description="Observation keys the policy sees.")
+    image_size: int = Field(64, ge=16, le=256, description="Side of the square RGB images in pixels.")
+    frame_skip: int = Field(20, ge=1, description="Physics steps (2 ms each) per env step.")
+    render_backend: Literal["auto", "osmesa", "egl", "glfw"] = Field(
+        "auto", description="MuJoCo offscreen rendering backend (used only for rgb_* keys).")
+
+    @field_validator("name")
+    @classmethod
+    def _check_name(cls, v: str) -> str:
+        if not _ENV_NAME.match(v):
+            raise ValueError(f"expected a registered env name or 'package.module:function', got {v!r}")
+        return v
+
+
+
+class PlayConfig(_Section):
+    """Task-agnostic play data collection."""
+
+    episodes: int = Field(24, ge=1, description="Number of play episodes.")
+    steps_per_episode: int = Field(500, ge=10, description="Env steps per play episode.")
+    image_keys: Annotated[list[ImageKey], Unique] = Field([], description="RGB keys also recorded in the play data.")
+
+
+
+class DemosConfig(_Section):
+    """Scripted expert demonstrations per skill."""
+
+    skills: Annotated[list[Annotated[str, Field(min_length=1)]], Unique] = Field(
+        ["open_drawer"], min_length=1, description="Skills to demonstrate (checked against the env registry later).")
+    episodes: int = Field(50, ge=1, description="Demonstrations per skill.")
+    max_steps: int = Field(72, ge=1, description="Env step limit of one demonstration.")
+    expert_noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to expert actions.")
+    keep_failures: bool = Field(False, description="Also store failed expert episodes.")
+
+
+
+class TrackingConfig(_Section):
+    """MLflow tracking."""
+
+    experiment: str = Field("diwa", min_length=1, description="MLflow experiment name.")
+    tracking_uri: str | None = Field(None, description="Tracking URI; null: sqlite:///<repo>/mlflow.db.")
+    log_every: int = Field(50, ge=1, description="Log metrics every N steps of long loops.")
+
+
+class WorldModelConfig(_Section):
+    """RSSM world model and its training."""
+
+    deter: int = Field(256, ge=1, description="GRU deterministic state size.")
+    stoch: int = Field(16, ge=1, description="Number of categorical latents.")
+    classes: int = Field(16, ge=2, description="Classes per categorical latent.")
+    hidden: int = Field(256, ge=1, description="Hidden width of the MLPs.")
+    kl_balance: float = Field(0.8, ge=0.0, le=1.0, description="Weight of the prior side of the KL loss.")
+    kl_scale: float = Field(1.0, gt=0.0, description="Scale of the KL loss.")
+    free_nats: float = Field(1.0, ge=0.0, description="KL below this many nats is not penalised.")
+    lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
+    eps: float = Field(1e-5, gt=0.0, description="AdamW epsilon.")
+    weight_decay: float = Field(0.05, ge=0.0, description="AdamW weight decay.")
+    grad_clip: float = Field(100.0, gt=0.0, description="Gradient norm clip.")
+    batch: int = Field(16, ge=1, description="Sequences per batch.")
+    seq_len: int = Field(32, ge=2, description="Steps per training sequence.")
+    reset_prob: float = Field(0.01, ge=0.0, le=1.0, description="Probability of resetting the recurrent state.")
+    steps: int = Field(2000, ge=1, description="Training steps.")
+
+
+class ClassifierConfig(_Section):
+    """Latent success classifier (the reward)."""
+
+    embed: Layers = Field([256, 256], description="Hidden widths of the embedding MLP.")
+    head: Layers = Field([256, 256], description="Hidden widths of the classifier MLP.")
+    temperature: float = Field(0.5, gt=0.0, description="NT-Xent temperature.")
+    lr: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
+    steps: int = Field(1000, ge=1, description="Training steps.")
+    batch: int = Field(256, ge=2, description="Latents per batch.")
+
+
+class PolicyConfig(_Section):
+    """Diffusion policy pretraining."""
+
+    backbone: Literal["mlp", "unet1d", "transformer", "gaussian"] = Field("mlp", description="Denoiser network.")
+    denoising_steps: int = Field(20, ge=1, description="DDPM denoising steps K.")
+    schedule: Literal["cosine", "linear"] = Field("cosine", description="Beta schedule.")
+    hidden: Layers = Field([256, 256, 256], description="Hidden widths of the denoiser.")
+    obs_horizon: int = Field(1, ge=1, description="Observations the policy conditions on.")
+    chunk: int = Field(4, ge=1, description="Actions predicted per chunk (Ta).")
+    execute: int = Field(4, ge=1, description="Actions of a chunk executed before replanning.")
+    ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
+    ema_start_epoch: int = Field(20, ge=0, description="Epoch from which the EMA is updated.")
+    lr: float = Field(1e-4, gt=0.0, description="AdamW initial learning rate.")
+    lr_final: float = Field(1e-5, ge=0.0, description="Learning rate at the end of the cosine schedule.")
+    weight_decay: float = Field(1e-6, ge=0.0, description="AdamW weight decay.")
+    batch: int = Field(256, ge=1, description="Samples per batch.")
+    epochs: int = Field(200, ge=1, description="Training epochs.")
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicyConfig:
+        if self.execute > self.chunk:
+            raise ValueError(f"execute ({self.execute}) must be <= chunk ({self.chunk})")
+        if self.lr_final > self.lr:
+            raise ValueError(f"lr_final ({self.lr_final}) must be <= lr ({self.lr})")
+        return self
+
+
+class FinetuneConfig(_Section):
+    """PPO fine-tuning of the diffusion policy inside the world model."""
+
+    envs: int = Field(50, ge=1, description="Parallel imagined environments.")
+    steps_per_iter: int = Field(36, ge=1, description="Chunk steps per env per iteration.")
+    max_episode_steps: int = Field(72, ge=1, description="Env step limit of an imagined episode.")
+    iterations: int = Field(20, ge=1, description="PPO iterations.")
+    actor_lr: float = Field(1e-5, gt=0.0, description="Actor learning rate.")
+    critic_lr: float = Field(1e-3, gt=0.0, description="Critic learning rate.")
+    critic_hidden: Layers = Field([256, 256, 256], description="Hidden widths of the critic.")
+    gamma: float = Field(0.999, ge=0.0, le=1.0, description="Environment discount.")
+    gae_lambda: float = Field(0.95, ge=0.0, le=1.0, description="GAE lambda.")
+    denoise_gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount over denoising steps.")
+    ft_denoising_steps: int = Field(10, ge=1, description="Last K' denoising steps that are fine-tuned.")
+    min_std: float = Field(0.1, gt=0.0, description="Minimum sampling std of a denoising step.")
+    noise_clip: float = Field(3.0, gt=0.0, description="Clip of the sampled noise, in stds.")
+    clip: float = Field(0.01, gt=0.0, description="PPO ratio clip at the final denoising step.")
+    clip_base: float = Field(0.001, gt=0.0, description="PPO ratio clip at the first fine-tuned step.")
+    clip_rate: float = Field(3.0, ge=0.0, description="Exponential growth rate of the clip over steps.")
+    bc_alpha: float = Field(0.05, ge=0.0, description="Weight of the BC regulariser.")
+    target_kl: float | None = Field(0.1, gt=0.0, description="Stop an update early above this KL (null: never).")
+    update_epochs: int = Field(5, ge=1, description="PPO epochs per iteration.")
+    minibatch: int = Field(500, ge=1, description="Samples per PPO minibatch.")
+    reward_scaling: bool = Field(True, description="Scale rewards by a running return std.")
+    critic_warmup_iters: int = Field(2, ge=0, description="Iterations training only the critic.")
+
+    @model_validator(mode="after")
+    def _check(self) -> FinetuneConfig:
+        if self.clip_base > self.clip:
+            raise ValueError(f"clip_base ({self.clip_base}) must be <= clip ({self.clip})")
+        return self
+
+
+class EvaluateConfig(_Section):
+    """Evaluation in the real simulator from fixed start states."""
+
+    episodes: int = Field(50, ge=1, description="Evaluation episodes per policy.")
+    start_seed: int = Field(1000, ge=0, description="Seed of the first episode (episode i uses start_seed + i).")
+    max_steps: int = Field(72, ge=1, description="Env step limit of an episode.")
+    num_envs: int = Field(10, ge=1, description="Environments run in parallel.")
+
+
+class Params(_Section):
+    """The whole params.yaml."""
+
+    seed: int = Field(ge=0, description="The one seed of the pipeline.")
+    device: str = Field(description="Torch device: cpu, auto, cuda, cuda:N or mps.")
+    env: EnvConfig = Field(description="Environment.")
+    play: PlayConfig = Field(description="Play data collection.")
+    demos: DemosConfig = Field(description="Expert demonstrations.")
+    world_model: WorldModelConfig = Field(description="World model.")
+    classifier: ClassifierConfig = Field(description="Reward classifier.")
+    policy: PolicyConfig = Field(description="Diffusion policy.")
+    finetune: FinetuneConfig = Field(description="Fine-tuning in imagination.")
+    evaluate: EvaluateConfig = Field(description="Evaluation.")
+    tracking: TrackingConfig = Field(description="MLflow tracking.")
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        if not _DEVICE.match(v):
+            raise ValueError(f"must be one of 'cpu', 'auto', 'cuda', 'cuda:N', 'mps', got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> Params:
+        if self.finetune.ft_denoising_steps > self.policy.denoising_steps:
+            raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "
+                             f"policy.denoising_steps ({self.policy.denoising_steps})")
+        return self
+
+
+SECTIONS: dict[str, type[BaseModel]] = {
+    name: f.annotation for name, f in Params.model_fields.items()
+    if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel)
+}
+
+
+# ---------------------------------------------------------------- loading
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"{path}: invalid YAML{where}: {problem}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {_show(data)}")
+    return data
+
+
+def _unwrap(tp: Any) -> Any:
+    while True:
+        origin = get_origin(tp)
+        if origin is Annotated:
+            tp = get_args(tp)[0]
+        elif origin in (Union, types.UnionType):
+            args = [a for a in get_args(tp) if a is not type(None)]
+            if len(args) != 1:
+                return tp
+            tp = args[0]
+        else:
+            return tp
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _type_at(root: Any, loc: Sequence[Any]) -> Any:
+    """The annotation at `loc` inside `root`, or None where it cannot be followed."""
+    tp: Any = root
+    for part in loc:
+        tp = _unwrap(tp)
+        if _is_model(tp) and isinstance(part, str) and part in tp.model_fields:
+            tp = tp.model_fields[part].annotation
+        elif get_origin(tp) in (list, tuple, set) and isinstance(part, int):
+            args = get_args(tp)
+            tp = args[0] if args else Any
+        else:
+            return None
+    return _unwrap(tp)
+
+
+def _show(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (dict, list)) and not v:
+        return "{}" if isinstance(v, dict) else "[]"
+    if isinstance(v, dict):
+        return "a mapping"
+    s = repr(v)
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+_EXPECTED = {
+    "int_type": "an integer", "int_parsing": "an integer", "int_from_float": "an integer",
+    "float_type": "a number", "float_parsing": "a number", "bool_type": "true or false",
+    "bool_parsing": "true or false", "string_type": "a string", "list_type": "a list",
+    "model_type": "a mapping", "model_attributes_type": "a mapping", "dict_type": "a mapping",
+}
+_BOUNDS = {"greater_than_equal": (">=", "ge"), "greater_than": (">", "gt"),
+           "less_than_equal": ("<=", "le"), "less_than": ("<", "lt")}
+
+
+def _describe(err: Any, root: Any) -> str:
+    kind, loc, ctx = err["type"], err["loc"], err.get("ctx") or {}
+    got = f", got {_show(err.get('input'))}"
+    if kind == "extra_forbidden":
+        parent = _type_at(root, loc[:-1])
+        allowed = ", ".join(sorted(parent.model_fields)) if _is_model(parent) else "?"
+        return f"unknown key (allowed: {allowed})"
+    if kind == "missing":
+        return "missing required key"
+    if kind in _EXPECTED:
+        return f"expected {_EXPECTED[kind]}{got}"
+    if kind == "literal_error":
+        tp = _type_at(root, loc)
+        if get_origin(tp) is Literal:
+            return "must be one of " + ", ".join(repr(a) for a in get_args(tp)) + got
+        return f"must be one of {ctx.get('expected', '?')}{got}"
+    if kind in _BOUNDS:
+        op, key = _BOUNDS[kind]
+        return f"must be {op} {ctx.get(key)}{got}"
+    if kind == "too_short":
+        n = ctx.get("min_length", 1)
+        return "must not be empty" if n == 1 else f"must have at least {n} items{got}"
+    if kind == "string_too_short":
+        return "must not be empty"
+    if kind == "value_error":
+        return str(err["msg"]).removeprefix("Value error, ")
+    return f"{err['msg']}{got}"
+
+
+def format_validation_error(exc: ValidationError, source: str, root: Any, prefix: Sequence[str] = ()) -> str:
+    """One line per problem: '<source>: <dotted.key>: <what is wrong and what is allowed>'."""
+    lines = []
+    for err in exc.errors():
+        path = ".".join(str(p) for p in (*prefix, *err["loc"]))
+        lines.append(f"{source}: {path + ': ' if path else ''}{_describe(err, root)}")
+    return "\n".join(lines)
+
+
+def _apply_override(data: dict[str, Any], root: Any, override: str, prefix: Sequence[str] = ()) -> None:
+    key, sep, raw = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"override {override!r}: expected key.path=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    parts: list[str] = key.split(".")
+    if list(prefix) and parts[: len(prefix)] != list(prefix):
+        raise ConfigError(f"override {override!r}: not in section {'.'.join(prefix)!r}")
+    parts = parts[len(prefix):]
+    if not parts:
+        raise ConfigError(f"override {override!r}: name a key inside section {'.'.join(prefix)!r}")
+    node: Any = data
+    tp: Any = root
+    for i, part in enumerate(parts):
+        here = ".".join([*prefix, *parts[: i + 1]])
+        tp = _unwrap(tp)
+        last = i == len(parts) - 1
+        if _is_model(tp):
+            if part not in tp.model_fields:
+                allowed = ", ".join(sorted(tp.model_fields))
+                raise ConfigError(f"override {override!r}: unknown key {here!r} (allowed: {allowed})")
+            tp = tp.model_fields[part].annotation
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {override!r}: {'.'.join([*prefix, *parts[:i]])!r} is not a mapping")
+            if last:
+                node[part] = value
+            else:
+                node = node.setdefault(part, {})
+        elif get_origin(tp) is list and part.isdigit() and isinstance(node, list) and int(part) < len(node):
+            tp = get_args(tp)[0] if get_args(tp) else Any
+            if last:
+                node[int(part)] = value
+            else:
+                node = node[int(part)]
+        else:
+            raise ConfigError(f"override {override!r}: {here!r} does not exist")
+
+
+def load_params(path: str | Path = "params.yaml", overrides: Sequence[str] = ()) -> Params:
+    """Read params.yaml, apply `key.path=value` overrides and validate everything."""
+    path = Path(path)
+    data = _read_yaml(path)
+    for ov in overrides:
+        _apply_override(data, Params, ov)
+    try:
+        return Params.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, str(path), Params)) from None
+
+
+def load_section(path: str | Path, section: str, overrides: Sequence[str] = ()) -> BaseModel:
+    """Validate one section of params.yaml (overrides are full paths inside that section)."""
+    path = Path(path)
+    if section not in SECTIONS:
+        raise ConfigError(f"unknown section {section!r} (allowed: {', '.join(sorted(SECTIONS))})")
+    model = SECTIONS[section]
+    data = _read_yaml(path)
+    if section not in data:
+        raise ConfigError(f"{path}: {section}: missing section")
+    body = data[section]
+    for ov in overrides:
+        _apply_override(body, model, ov, prefix=(section,))
+    try:
+        return model.model_validate(body)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, str(path), model, prefix=(section,))) from None
+
+
+# ---------------------------------------------------------------- hashing and devices
+
+
+def _hash(obj: Any) -> str:
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def section_hash(model: BaseModel) -> str:
+    """First 12 hex digits of the sha256 of the model's canonical JSON."""
+    return _hash(model.model_dump(mode="json"))
+
+
+def params_hash(params: Params, sections: Sequence[str]) -> str:
+    """Hash of the chosen sections (any top-level key) together with the seed."""
+    unknown = [s for s in sections if s not in Params.model_fields]
+    if unknown:
+        allowed = ", ".join(sorted(Params.model_fields))
+        raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {allowed})")
+    dump = params.model_dump(mode="json")
+    return _hash({"seed": params.seed, **{s: dump[s] for s in sections}})
+
+
+def resolve_device(spec: str) -> torch.device:
+    """Turn a device spec (cpu, auto, cuda, cuda:N, mps) into a torch.device that exists here."""
+    import torch
+
+    if not _DEVICE.match(spec):
+        raise ConfigError(f"device: must be one of 'cpu', 'auto', 'cuda', 'cuda:N', 'mps', got {spec!r}")
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if spec.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device: {spec!r} asked for, but CUDA is not available here (use 'cpu' or 'auto')")
+        index = int(spec.split(":")[1]) if ":" in spec else 0
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"device: {spec!r} asked for, but only {torch.cuda.device_count()} CUDA device(s) exist")
+    if spec == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ConfigError("device: 'mps' asked for, but MPS is not available here (use 'cpu' or 'auto')")
+    return torch.device(spec)

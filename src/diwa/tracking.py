@@ -1,0 +1,197 @@
+"""MLflow: the one place that knows run names, tags, params and artifacts of the stages."""
+from __future__ import annotations
+
+import logging
+import numbers
+import os
+import subprocess
+import time
+import uuid
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from diwa.config import TrackingConfig
+
+if TYPE_CHECKING:
+    from mlflow import MlflowClient
+
+PARAM_MAX_CHARS = 500
+_BATCH = 100  # MLflow accepts at most 100 params / 1000 metrics per log_batch
+
+
+def _quiet() -> None:
+    for name in ("alembic", "mlflow"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def tracking_uri(repo_root: Path, configured: str | None) -> str:
+    """MLFLOW_TRACKING_URI, else the configured URI, else sqlite:///<repo_root>/mlflow.db (absolute)."""
+    env = os.environ.get("MLFLOW_TRACKING_URI", "").strip()
+    if env:
+        return env
+    root = Path(repo_root).resolve()
+    if configured:
+        rest = configured.removeprefix("sqlite:///")
+        if configured.startswith("sqlite:///") and not rest.startswith("/"):
+            return f"sqlite:///{root / rest}"  # anchor a relative SQLite path on the repo root
+        return configured
+    return f"sqlite:///{root / 'mlflow.db'}"
+
+
+def _client(repo_root: Path, configured: str | None) -> MlflowClient:
+    import mlflow
+
+    _quiet()
+    uri = tracking_uri(repo_root, configured)
+    mlflow.set_tracking_uri(uri)
+    return mlflow.MlflowClient(tracking_uri=uri)
+
+
+def ensure_experiment(name: str, repo_root: Path, configured: str | None = None) -> str:
+    """Set the tracking URI and create the experiment (artifacts in <repo_root>/mlartifacts/<name>); return its id."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(repo_root, configured)
+    exp = client.get_experiment_by_name(name)
+    if exp is None:
+        location = (Path(repo_root).resolve() / "mlartifacts" / name).as_uri()
+        try:
+            return client.create_experiment(name, artifact_location=location)
+        except MlflowException:  # created by a concurrent process in the meantime
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+    if exp.lifecycle_stage == "deleted":
+        client.restore_experiment(exp.experiment_id)
+    return exp.experiment_id
+
+
+def init_store(repo_root: Path, cfg: TrackingConfig) -> str:
+    """Create (migrate) the tracking store and the experiment once, before stages run in parallel."""
+    return ensure_experiment(cfg.experiment, repo_root, cfg.tracking_uri)
+
+
+def git_commit(repo_root: Path) -> str:
+    """HEAD of the repository at repo_root, with '-dirty' if tracked files changed; 'unknown' outside git."""
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", *args], cwd=repo_root, capture_output=True, text=True, timeout=20)
+
+    try:
+        head = git("rev-parse", "HEAD")
+        if head.returncode != 0:
+            return "unknown"
+        dirty = git("diff", "--quiet", "HEAD").returncode == 1
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.stdout.strip() + ("-dirty" if dirty else "")
+
+
+def flatten(d: Mapping[str, Any], sep: str = ".", prefix: str = "") -> dict[str, Any]:
+    """Flatten nested mappings into one level with `sep`-joined keys."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{sep}{k}" if prefix else str(k)
+        if isinstance(v, Mapping):
+            out.update(flatten(v, sep, key))
+        else:
+            out[key] = v
+    return out
+
+
+def _number(v: Any) -> float | None:
+    if isinstance(v, numbers.Real):
+        return float(v)
+    item = getattr(v, "item", None)  # numpy / torch scalars and one-element arrays
+    if callable(item):
+        try:
+            x = item()
+        except (TypeError, ValueError, RuntimeError):
+            return None
+        return float(x) if isinstance(x, numbers.Real) else None
+    return None
+
+
+class StageRun:
+    """Handle of an MLflow run of one stage; every call logs to that run explicitly (thread-safe)."""
+
+    def __init__(self, client: MlflowClient, run_id: str) -> None:
+        self.client = client
+        self.run_id = run_id
+
+    def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> None:
+        """Log numeric values (nested mappings flatten to 'a/b' keys; non-numeric values are skipped)."""
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [(k, _number(v)) for k, v in flatten(metrics, sep="/").items()]
+        batch = [Metric(k, x, now, step or 0) for k, x in items if x is not None]
+        for i in range(0, len(batch), _BATCH * 10):
+            self.client.log_batch(self.run_id, metrics=batch[i:i + _BATCH * 10])
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        """Log params flattened to dotted keys, values as strings of at most 500 characters."""
+        from mlflow.entities import Param
+
+        batch = [Param(k, str(v)[:PARAM_MAX_CHARS]) for k, v in flatten(params).items()]
+        for i in range(0, len(batch), _BATCH):
+            self.client.log_batch(self.run_id, params=batch[i:i + _BATCH])
+
+    def log_figure(self, fig: Any, name: str) -> None:
+        """Log a matplotlib (or plotly) figure as artifact file `name` (e.g. 'plots/loss.png')."""
+        self.client.log_figure(self.run_id, fig, name)
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        """Copy a local file or folder into the run's artifacts."""
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def log_dict(self, d: Mapping[str, Any], name: str) -> None:
+        """Log a mapping as a JSON (or YAML, by extension) artifact file `name`."""
+        self.client.log_dict(self.run_id, dict(d), name)
+
+
+@contextmanager
+def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mapping[str, Any],
+              skill: str | None = None, params_hash: str = "") -> Iterator[StageRun]:
+    """Run a stage inside an MLflow run named 'stage' or 'stage@skill'; FAILED if the body raises."""
+    import mlflow
+
+    experiment_id = ensure_experiment(cfg.experiment, repo_root, cfg.tracking_uri)
+    client = _client(repo_root, cfg.tracking_uri)
+    tags = {
+        "diwa.stage": stage,
+        "diwa.git_commit": git_commit(repo_root),
+        "diwa.params_hash": params_hash,
+        "diwa.pipeline_run_id": os.environ.get("DIWA_PIPELINE_RUN_ID") or uuid.uuid4().hex,
+    }
+    if skill:
+        tags["diwa.skill"] = skill
+    parent = os.environ.get("DIWA_PARENT_RUN_ID")
+    if parent:
+        tags["mlflow.parentRunId"] = parent
+    run = client.create_run(experiment_id, tags=tags, run_name=f"{stage}@{skill}" if skill else stage)
+    handle = StageRun(client, run.info.run_id)
+    # Also make it this thread's active run, so mlflow.log_* / mlflow.pytorch work inside the stage.
+    activated = mlflow.active_run() is None
+    if activated:
+        mlflow.start_run(run_id=handle.run_id)
+    start, status = time.perf_counter(), "FINISHED"
+    try:
+        handle.log_params(params)
+        yield handle
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    except BaseException:
+        status = "FAILED"
+        raise
+    finally:
+        try:
+            handle.log_metrics({"wall_time_s": time.perf_counter() - start})
+        finally:
+            active = mlflow.active_run()
+            if activated and active is not None and active.info.run_id == handle.run_id:
+                mlflow.end_run(status=status)
+            else:
+                client.set_terminated(handle.run_id, status=status)

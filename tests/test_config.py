@@ -1,0 +1,183 @@
+"""params.yaml models: loading, overrides, one-line error messages, hashing."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from diwa.config import (DemosConfig, Params, PolicyConfig, load_params, load_section, params_hash,
+                         resolve_device, section_hash)
+from diwa.errors import ConfigError
+
+REPO_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
+
+
+def _write(tmp_path: Path, mutate: dict[str, dict[str, object]] | None = None, text: str | None = None) -> Path:
+    path = tmp_path / "params.yaml"
+    if text is None:
+        data = yaml.safe_load(REPO_PARAMS.read_text())
+        for section, values in (mutate or {}).items():
+            data[section].update(values)
+        text = yaml.safe_dump(data)
+    path.write_text(text)
+    return path
+
+
+def test_repo_params_load() -> None:
+    params = load_params(REPO_PARAMS)
+    assert isinstance(params, Params)
+    assert params.env.name == "playtable"
+    assert params.finetune.ft_denoising_steps <= params.policy.denoising_steps
+
+
+def test_unknown_key_names_path_and_allowed(tmp_path: Path) -> None:
+    path = _write(tmp_path, {"demos": {"episodez": 3}})
+    with pytest.raises(ConfigError) as e:
+        load_params(path)
+    msg = str(e.value)
+    assert f"{path}: demos.episodez: unknown key" in msg
+    assert "(allowed: episodes, expert_noise, keep_failures, max_steps, skills)" in msg
+    assert len(msg.splitlines()) == 1
+
+
+def test_wrong_type_names_path_and_expected(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_params(_write(tmp_path, {"play": {"episodes": "many"}}))
+    assert "play.episodes: expected an integer, got 'many'" in str(e.value)
+
+
+def test_bad_literal_lists_allowed_values(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_params(_write(tmp_path, {"env": {"obs_keys": ["depth"]}}))
+    assert ("env.obs_keys.0: must be one of 'proprio', 'scene', 'rgb_static', 'rgb_gripper', got 'depth'"
+            in str(e.value))
+
+
+def test_one_line_per_problem(tmp_path: Path) -> None:
+    path = _write(tmp_path, {"play": {"episodes": 0}, "policy": {"backbone": "cnn"}})
+    with pytest.raises(ConfigError) as e:
+        load_params(path)
+    lines = str(e.value).splitlines()
+    assert len(lines) == 2
+    assert any("play.episodes: must be >= 1, got 0" in line for line in lines)
+    assert any("policy.backbone: must be one of 'mlp', 'unet1d', 'transformer', 'gaussian'" in line for line in lines)
+
+
+def test_cross_field_constraints() -> None:
+    with pytest.raises(ConfigError, match=r"policy: execute \(8\) must be <= chunk \(4\)"):
+        load_params(REPO_PARAMS, ["policy.execute=8"])
+    with pytest.raises(ConfigError, match="ft_denoising_steps .* must be <= policy.denoising_steps"):
+        load_params(REPO_PARAMS, ["policy.denoising_steps=5"])
+
+
+@pytest.mark.parametrize("device", ["cpu", "auto", "cuda", "cuda:1", "mps"])
+def test_device_specs_accepted(device: str) -> None:
+    assert load_params(REPO_PARAMS, [f"device={device}"]).device == device
+
+
+def test_bad_device_rejected() -> None:
+    with pytest.raises(ConfigError, match="device: must be one of 'cpu', 'auto', 'cuda', 'cuda:N', 'mps', got 'gpu'"):
+        load_params(REPO_PARAMS, ["device=gpu"])
+
+
+def test_overrides() -> None:
+    params = load_params(REPO_PARAMS, ["demos.episodes=3", "env.obs_keys=[proprio]", "finetune.target_kl=null",
+                                       "world_model.lr=1e-3", "policy.hidden.0=64"])
+    assert params.demos.episodes == 3
+    assert params.env.obs_keys == ["proprio"]
+    assert params.finetune.target_kl is None
+    assert params.world_model.lr == pytest.approx(1e-3)
+    assert params.policy.hidden[0] == 64
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("demos.episodez=3", "unknown key 'demos.episodez' (allowed: episodes, expert_noise"),
+    ("bogus.x=1", "unknown key 'bogus'"),
+    ("env.name.x=1", "'env.name.x' does not exist"),
+    ("demos.episodes", "expected key.path=value"),
+])
+def test_bad_override_path(override: str, needle: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_params(REPO_PARAMS, [override])
+    assert needle in str(e.value)
+    assert override in str(e.value)
+
+
+def test_override_value_is_validated() -> None:
+    with pytest.raises(ConfigError, match="demos.episodes: expected an integer, got 'lots'"):
+        load_params(REPO_PARAMS, ["demos.episodes=lots"])
+
+
+def test_load_section_validates_only_that_section(tmp_path: Path) -> None:
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["play"]["episodes"] = "broken"
+    data["future_stage"] = {"anything": 1}
+    path = _write(tmp_path, text=yaml.safe_dump(data))
+    demos = load_section(path, "demos", ["demos.episodes=2"])
+    assert isinstance(demos, DemosConfig) and demos.episodes == 2
+    with pytest.raises(ConfigError, match=r"play\.episodes: expected an integer, got 'broken'"):
+        load_section(path, "play")
+    with pytest.raises(ConfigError, match="not in section 'demos'"):
+        load_section(path, "demos", ["play.episodes=2"])
+    with pytest.raises(ConfigError, match="unknown section 'nope'"):
+        load_section(path, "nope")
+
+
+def test_section_hash_stable_and_sensitive() -> None:
+    a = load_params(REPO_PARAMS)
+    b = load_params(REPO_PARAMS)
+    assert section_hash(a.policy) == section_hash(b.policy)
+    assert len(section_hash(a.policy)) == 12
+    c = load_params(REPO_PARAMS, ["policy.lr=2e-4"])
+    assert section_hash(c.policy) != section_hash(a.policy)
+    assert section_hash(c.demos) == section_hash(a.demos)
+    assert section_hash(PolicyConfig()) == section_hash(PolicyConfig())
+
+
+def test_params_hash() -> None:
+    a = load_params(REPO_PARAMS)
+    assert params_hash(a, ["demos", "env"]) == params_hash(load_params(REPO_PARAMS), ["env", "demos"])
+    assert params_hash(a, ["demos"]) != params_hash(load_params(REPO_PARAMS, ["seed=1"]), ["demos"])
+    assert params_hash(a, ["demos"]) == params_hash(load_params(REPO_PARAMS, ["policy.lr=2e-4"]), ["demos"])
+    with pytest.raises(ConfigError, match="unknown section"):
+        params_hash(a, ["nope"])
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    missing = tmp_path / "nope.yaml"
+    with pytest.raises(ConfigError, match=f"{missing}: file not found"):
+        load_params(missing)
+    with pytest.raises(ConfigError, match="file not found"):
+        load_section(missing, "demos")
+
+
+def test_bad_yaml(tmp_path: Path) -> None:
+    path = _write(tmp_path, text="seed: 0\nenv: [unclosed\n")
+    with pytest.raises(ConfigError) as e:
+        load_params(path)
+    assert str(e.value).startswith(f"{path}: invalid YAML at line")
+
+
+def test_top_level_must_be_mapping(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="expected a mapping of sections"):
+        load_params(_write(tmp_path, text="- 1\n- 2\n"))
+
+
+def test_missing_section(tmp_path: Path) -> None:
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    del data["evaluate"]
+    with pytest.raises(ConfigError, match="evaluate: missing required key"):
+        load_params(_write(tmp_path, text=yaml.safe_dump(data)))
+
+
+def test_resolve_device() -> None:
+    import torch
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type in ("cpu", "cuda")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="CUDA is not available"):
+            resolve_device("cuda")
+    with pytest.raises(ConfigError, match="must be one of"):
+        resolve_device("tpu")

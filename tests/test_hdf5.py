@@ -1,0 +1,223 @@
+"""Behaviour of the HDF5 episode store: round trip, determinism, atomicity, validation errors."""
+from __future__ import annotations
+
+import os
+import re
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from diwa.data import SCHEMA_VERSION, Episode, EpisodeReader, EpisodeWriter, file_digest
+from diwa.errors import DataError
+
+
+def make_episode(rng: np.random.Generator, T: int, success: bool = True) -> Episode:
+    """A small random episode with one vector key and one image key."""
+    succ = np.zeros(T, dtype=bool)
+    succ[T // 2 :] = True
+    return Episode(
+        obs={
+            "scene": rng.standard_normal((T, 5)).astype(np.float32),  # (T, 5)
+            "rgb_static": rng.integers(0, 256, (T, 8, 8, 3), dtype=np.uint8),  # (T, 8, 8, 3)
+        },
+        actions=rng.standard_normal((T, 4)).astype(np.float32),  # (T, 4)
+        states=rng.standard_normal((T, 7)),  # (T, 7) float64
+        success=succ if success else None,
+    )
+
+
+def write(path: Path, episodes: list[Episode], kind: str = "demos", **kw: object) -> Path:
+    with EpisodeWriter(path, kind=kind, env_name="kitchen", skill="open_drawer" if kind == "demos" else "",
+                       params_hash="abc123", **kw) as w:
+        for ep in episodes:
+            w.add(ep)
+    return path
+
+
+@pytest.fixture
+def episodes() -> list[Episode]:
+    rng = np.random.default_rng(0)
+    return [make_episode(rng, T) for T in (6, 3, 9)]
+
+
+def raises_data_error(path: Path, pattern: str):
+    """pytest.raises(DataError) whose message names the file and matches `pattern`."""
+    return pytest.raises(DataError, match=re.escape(str(path)) + ".*" + pattern)
+
+
+def test_round_trip(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "sub" / "demos.hdf5", episodes, attrs={"seed": 7})
+    with EpisodeReader(path, kind="demos", required_obs=["scene", "rgb_static"]) as r:
+        assert r.attrs == {"schema_version": SCHEMA_VERSION, "env_name": "kitchen", "skill": "open_drawer",
+                           "params_hash": "abc123", "kind": "demos", "seed": 7}
+        assert len(r) == r.num_episodes == 3
+        assert r.total_frames == 18
+        assert r.obs_keys == ["rgb_static", "scene"]
+        for i, (got, want) in enumerate(zip(r, episodes)):
+            assert got.length == want.length
+            for k in want.obs:
+                np.testing.assert_array_equal(got.obs[k], want.obs[k])
+            assert got.obs["rgb_static"].dtype == np.uint8
+            assert got.obs["scene"].dtype == np.float32
+            np.testing.assert_array_equal(got.actions, want.actions)
+            assert got.actions.dtype == np.float32
+            np.testing.assert_array_equal(got.states, want.states)
+            assert got.states.dtype == np.float64
+            np.testing.assert_array_equal(got.success, want.success)
+            dones = r.dones(i)
+            assert dones.dtype == bool and dones.shape == (want.length,)
+            assert dones[-1] and not dones[:-1].any()
+    with h5py.File(path, "r") as f:
+        assert f["data"].attrs["total"] == 18 and f["data"].attrs["episodes"] == 3
+        assert f["data/demo_1"].attrs["num_samples"] == 3
+
+
+def test_play_without_success(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    path = write(tmp_path / "play.hdf5", [make_episode(rng, 4, success=False)], kind="play")
+    with EpisodeReader(path, kind="play") as r:
+        assert r.attrs["skill"] == ""
+        assert r.episode(0).success is None
+
+
+def test_identical_data_gives_identical_bytes(tmp_path: Path, episodes: list[Episode]) -> None:
+    a = write(tmp_path / "a.hdf5", episodes)
+    time.sleep(1.1)  # timestamps, if any were stored, would differ
+    b = write(tmp_path / "b.hdf5", episodes)
+    assert file_digest(a) == file_digest(b)
+    a2 = write(tmp_path / "a.hdf5", episodes)  # overwriting in place too
+    assert file_digest(a2) == file_digest(b)
+
+
+def test_image_dataset_chunked_gzip(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "demos.hdf5", episodes)
+    with h5py.File(path, "r") as f:
+        ds = f["data/demo_0/obs/rgb_static"]
+        assert ds.dtype == np.uint8 and ds.shape == (6, 8, 8, 3)
+        assert ds.chunks == (1, 8, 8, 3)
+        assert ds.compression == "gzip" and ds.compression_opts == 4 and ds.shuffle
+
+
+def test_exception_leaves_no_file(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = tmp_path / "demos.hdf5"
+    with pytest.raises(RuntimeError):
+        with EpisodeWriter(path, kind="demos", env_name="kitchen") as w:
+            w.add(episodes[0])
+            assert w.tmp_path.exists() and not path.exists()
+            raise RuntimeError("boom")
+    assert os.listdir(tmp_path) == []
+
+
+def test_exception_preserves_existing_file(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "demos.hdf5", episodes)
+    before = file_digest(path)
+    with pytest.raises(DataError):
+        with EpisodeWriter(path, kind="demos", env_name="kitchen") as w:
+            w.add(episodes[0])
+            w.add(Episode(obs=episodes[1].obs, actions=np.zeros((3, 4)), states=np.zeros((3, 7))))  # no success
+    assert file_digest(path) == before
+    assert os.listdir(tmp_path) == ["demos.hdf5"]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "pattern"),
+    [
+        (lambda ep: setattr(ep, "actions", ep.actions[:, 0]), "actions must be 2-D"),
+        (lambda ep: setattr(ep, "states", ep.states[:-1]), "states has shape"),
+        (lambda ep: ep.obs.__setitem__("scene", ep.obs["scene"][:-1]), "obs/scene has shape"),
+        (lambda ep: ep.obs.__setitem__("rgb_static", ep.obs["rgb_static"].astype(np.float32)), "must be uint8"),
+        (lambda ep: setattr(ep, "success", None), "requires per-frame success"),
+    ],
+)
+def test_writer_rejects_bad_episode(tmp_path: Path, mutate, pattern: str) -> None:
+    ep = make_episode(np.random.default_rng(2), 5)
+    mutate(ep)
+    path = tmp_path / "demos.hdf5"
+    with raises_data_error(path, "/data/demo_0: .*" + pattern):
+        write(path, [ep])
+    assert os.listdir(tmp_path) == []
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.hdf5"
+    with raises_data_error(path, "no such file"):
+        EpisodeReader(path)
+
+
+def test_truncated_file(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "demos.hdf5", episodes)
+    size = path.stat().st_size
+    with open(path, "r+b") as f:
+        f.truncate(size // 2)
+    with raises_data_error(path, "truncated"):
+        EpisodeReader(path)
+
+
+def test_not_hdf5(tmp_path: Path) -> None:
+    path = tmp_path / "junk.hdf5"
+    path.write_text("hello")
+    with raises_data_error(path, "not HDF5"):
+        EpisodeReader(path)
+
+
+def edit(path: Path, fn) -> Path:
+    with h5py.File(path, "r+") as f:
+        fn(f)
+    return path
+
+
+def test_missing_actions(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.__delitem__("data/demo_2/actions"))
+    with pytest.raises(DataError) as e:
+        EpisodeReader(path)
+    assert str(e.value) == f"{path}: /data/demo_2 is missing 'actions'"
+
+
+def test_mismatched_lengths(tmp_path: Path, episodes: list[Episode]) -> None:
+    def shorten(f: h5py.File) -> None:
+        del f["data/demo_0/obs/scene"]
+        f["data/demo_0/obs/scene"] = np.zeros((5, 5), np.float32)
+
+    path = edit(write(tmp_path / "demos.hdf5", episodes), shorten)
+    with pytest.raises(DataError) as e:
+        EpisodeReader(path)
+    assert str(e.value) == f"{path}: /data/demo_0/obs/scene has 5 frames but actions has 6"
+
+
+def test_wrong_schema_version(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.attrs.__setitem__("schema_version", 99))
+    with raises_data_error(path, "schema_version 99 is not supported"):
+        EpisodeReader(path)
+
+
+def test_missing_schema_version(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.attrs.__delitem__("schema_version"))
+    with raises_data_error(path, "missing file attribute 'schema_version'"):
+        EpisodeReader(path)
+
+
+def test_wrong_kind(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "demos.hdf5", episodes)
+    with raises_data_error(path, "kind is 'demos' but 'play' was expected"):
+        EpisodeReader(path, kind="play")
+
+
+def test_missing_required_obs(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "demos.hdf5", episodes)
+    with raises_data_error(path, "/data/demo_0/obs is missing required key 'depth'"):
+        EpisodeReader(path, required_obs=["scene", "depth"])
+
+
+def test_demos_without_success(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.__delitem__("data/demo_1/success"))
+    with raises_data_error(path, "/data/demo_1 is missing 'success'"):
+        EpisodeReader(path, kind="demos")
+
+
+def test_missing_data_group(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.__delitem__("data"))
+    with raises_data_error(path, "missing group /data"):
+        EpisodeReader(path)
