@@ -13,7 +13,7 @@ env:
 play:
   episodes: 24
   steps_per_episode: 500
-  image_keys: []       # rgb keys to also record in play data (empty: vector observations only)
+  noise: 0.1           # std of Gaussian noise on the play agent's actions
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
@@ -22,6 +22,7 @@ demos:
   max_steps: 72
   expert_noise: 0.1    # std of Gaussian noise added to expert actions
   keep_failures: false # also store failed expert episodes (labelled by per-frame success)
+  post_success_steps: 5  # frames recorded after the first success (positives for the classifier)
 
 tracking:
   experiment: diwa

@@ -37,7 +37,7 @@ def test_unknown_key_names_path_and_allowed(tmp_path: Path) -> None:
         load_params(path)
     msg = str(e.value)
     assert f"{path}: demos.episodez: unknown key" in msg
-    assert "(allowed: episodes, expert_noise, keep_failures, max_steps, skills)" in msg
+    assert "(allowed: episodes, expert_noise, keep_failures, max_steps, post_success_steps, skills)" in msg
     assert len(msg.splitlines()) == 1
 
 

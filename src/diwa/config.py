@@ -29,7 +29,6 @@ def _unique(values: list[Any]) -> list[Any]:
 
 
 ObsKey = Literal["proprio", "scene", "rgb_static", "rgb_gripper"]
-ImageKey = Literal["rgb_static", "rgb_gripper"]
 Unique = AfterValidator(_unique)
 Layers = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
 
@@ -63,7 +62,7 @@ class PlayConfig(_Section):
 
     episodes: int = Field(24, ge=1, description="Number of play episodes.")
     steps_per_episode: int = Field(500, ge=10, description="Env steps per play episode.")
-    image_keys: Annotated[list[ImageKey], Unique] = Field([], description="RGB keys also recorded in the play data.")
+    noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to the play agent's actions.")
 
 
 
@@ -76,6 +75,7 @@ class DemosConfig(_Section):
     max_steps: int = Field(72, ge=1, description="Env step limit of one demonstration.")
     expert_noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to expert actions.")
     keep_failures: bool = Field(False, description="Also store failed expert episodes.")
+    post_success_steps: int = Field(5, ge=0, description="Frames recorded after the first success.")
 
 
 

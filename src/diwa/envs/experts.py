@@ -25,13 +25,16 @@ class Phase:
     tol: float = 0.012
     max_steps: int = 40
     min_steps: int = 0
+    contact: bool = False  # moves an object: executed at the expert's (slower) contact speed
 
 
 class WaypointExpert:
     """Follows a list of phases with a proportional controller, speed cap and action noise."""
 
-    def __init__(self, phases: list[Phase], yaw: float, speed: float, noise: float, rng: np.random.Generator):
+    def __init__(self, phases: list[Phase], yaw: float, speed: float, noise: float, rng: np.random.Generator,
+                 contact_speed: float | None = None):
         self.phases, self.yaw, self.speed, self.noise, self.rng = phases, yaw, speed, noise, rng
+        self.contact_speed = speed if contact_speed is None else contact_speed
         self.index, self.steps_in_phase = 0, 0
 
     @property
@@ -55,9 +58,10 @@ class WaypointExpert:
         phase = self.phases[self.index]
         self.steps_in_phase += 1
         move = (phase.target - ee) / MAX_TRANSLATION
+        speed = self.contact_speed if phase.contact else self.speed
         largest = np.abs(move).max()
-        if largest > self.speed:
-            move *= self.speed / largest
+        if largest > speed:
+            move *= speed / largest
         rpy = quat_to_euler(env.data.xquat[env._ids["gripper_body"]])
         turn = np.array([-rpy[0], -rpy[1], self.yaw - rpy[2]]) / MAX_ROTATION
         action[:3] = move + self.noise * self.rng.standard_normal(3)
@@ -88,7 +92,7 @@ def _open_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phas
         g, y, z = CLOSED, h[1] + 0.029, rng.uniform(0.04, 0.05)
         phases = [_lift(ee, CLOSED, 0.18), Phase(_xyz(h[0] + ox, y, 0.15), g, 0.015),
                   Phase(_xyz(h[0] + ox, y, z), g, 0.008)]
-    phases += [Phase(_xyz(h[0] + ox, pull_to, z), g, 0.015, 40),
+    phases += [Phase(_xyz(h[0] + ox, pull_to, z), g, 0.015, 40, contact=True),
                Phase(_xyz(h[0] + ox, pull_to, z), OPEN, 1.0, 3, 3),
                Phase(_xyz(h[0] + ox, pull_to - 0.03, 0.16), OPEN, 0.02)]
     return phases, 0.0
@@ -105,7 +109,7 @@ def _close_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Pha
         y, z = front[1] - 0.025, rng.uniform(0.03, 0.06)
     push_to = y + (0.08 - front[1]) + rng.uniform(0.0, 0.02)  # where the push point is when closed
     phases = [_lift(ee, CLOSED, 0.16), Phase(_xyz(x, y - 0.02, 0.14), CLOSED, 0.02),
-              Phase(_xyz(x, y, z), CLOSED, 0.01), Phase(_xyz(x, push_to, z), CLOSED, 0.015, 40),
+              Phase(_xyz(x, y, z), CLOSED, 0.01), Phase(_xyz(x, push_to, z), CLOSED, 0.015, 40, contact=True),
               Phase(_xyz(x, y - 0.03, 0.16), CLOSED, 0.02)]
     return phases, 0.0
 
@@ -116,18 +120,18 @@ def _move_slider(direction: float) -> Callable[[PlayTableEnv, np.random.Generato
         ee = env.ee_position()
         travel = direction * rng.uniform(0.13, 0.16)
         if rng.random() < 0.5:  # push the end of the bar from the side
-            x = h[0] - direction * 0.075
+            x = h[0] - direction * 0.08
             z = h[2] + rng.uniform(-0.025, -0.005)
-            phases = [_lift(ee, CLOSED, 0.2), Phase(_xyz(x, h[1], z + 0.06), CLOSED, 0.02),
+            phases = [_lift(ee, CLOSED, 0.2), Phase(_xyz(x, h[1], z + 0.06), CLOSED, 0.01),
                       Phase(_xyz(x, h[1], z), CLOSED, 0.01),
-                      Phase(_xyz(x + travel, h[1], z), CLOSED, 0.015, 40),
+                      Phase(_xyz(x + travel, h[1], z), CLOSED, 0.015, 40, contact=True),
                       Phase(_xyz(x + travel - direction * 0.02, h[1] - 0.05, z + 0.05), CLOSED, 0.02)]
-        else:  # grasp the bar from above and drag it
-            x = h[0] + rng.uniform(-0.025, 0.025)
+        else:  # grasp the bar from above next to the leading post and drag it
+            x = h[0] + direction * rng.uniform(0.016, 0.024)
             z = h[2] - 0.013
             phases = [_lift(ee, OPEN, 0.2), Phase(_xyz(x, h[1], z + 0.08), OPEN, 0.02),
                       Phase(_xyz(x, h[1], z), OPEN, 0.008), Phase(_xyz(x, h[1], z), CLOSED, 1.0, 4, 4),
-                      Phase(_xyz(x + travel, h[1], z), CLOSED, 0.015, 40),
+                      Phase(_xyz(x + travel, h[1], z), CLOSED, 0.015, 40, contact=True),
                       Phase(_xyz(x + travel, h[1], z), OPEN, 1.0, 3, 3),
                       Phase(_xyz(x + travel, h[1] - 0.04, z + 0.07), OPEN, 0.02)]
         return phases, 0.0
@@ -148,7 +152,7 @@ def _switch(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], t
             y, z, yaw, g = k[1], 0.165, np.pi / 2, CLOSED
             phases = [_lift(ee, OPEN), Phase(_xyz(x, y, 0.25), OPEN, 0.02, 40, 10),
                       Phase(_xyz(x, y, z), OPEN, 0.008), Phase(_xyz(x, y, z), g, 1.0, 4, 4)]
-        phases += [Phase(_xyz(x, y + travel, z), g, 0.012, 30),
+        phases += [Phase(_xyz(x, y + travel, z), g, 0.012, 30, contact=True),
                    Phase(_xyz(x, y + travel, z), OPEN, 1.0, 2, 2),
                    Phase(_xyz(x, y + travel - direction * 0.02, 0.25), OPEN, 0.02)]
         return phases, yaw
@@ -166,8 +170,10 @@ def _press_button(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Pha
         side = rng.uniform(-np.pi, np.pi)
         approach = [Phase(_xyz(x + 0.08 * np.cos(side), y + 0.08 * np.sin(side), 0.07), CLOSED, 0.02),
                     Phase(_xyz(x, y, 0.06), CLOSED, 0.01)]
-    phases = [_lift(ee, CLOSED, 0.12)] + approach + [Phase(_xyz(x, y, 0.022), CLOSED, 0.009, 12),
-                                                     Phase(_xyz(x, y, 0.12), CLOSED, 0.02)]
+    press = [Phase(_xyz(x, y, 0.016), CLOSED, 0.009, 12, contact=True),  # down to the stop
+             Phase(_xyz(x, y, 0.055), CLOSED, 0.01, contact=True),  # let the button follow the finger up
+             Phase(_xyz(x, y, 0.12), CLOSED, 0.02)]
+    phases = [_lift(ee, CLOSED, 0.12)] + approach + press
     return phases, rng.uniform(-0.4, 0.4)
 
 
@@ -183,7 +189,11 @@ STRATEGY_BUILDERS: dict[str, Callable[[PlayTableEnv, np.random.Generator], tuple
 }
 
 
-def make_expert(skill: str, env: PlayTableEnv, rng: np.random.Generator, noise: float = 0.1) -> WaypointExpert:
+def make_expert(skill: str, env: PlayTableEnv, rng: np.random.Generator, noise: float = 0.1,
+                contact_speed: tuple[float, float] = (0.5, 1.0),
+                speed_range: tuple[float, float] = (0.6, 1.0)) -> WaypointExpert:
     """A scripted expert for `skill` from the env's current state, with a freshly sampled strategy."""
     phases, yaw = STRATEGY_BUILDERS[skill](env, rng)
-    return WaypointExpert(phases, yaw=yaw, speed=rng.uniform(0.6, 1.0), noise=noise, rng=rng)
+    speed = rng.uniform(*speed_range)
+    return WaypointExpert(phases, yaw=yaw, speed=speed, noise=noise, rng=rng,
+                          contact_speed=min(speed, rng.uniform(*contact_speed)))

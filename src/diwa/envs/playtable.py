@@ -28,7 +28,7 @@ FINGER_OPEN = 0.03
 
 # Logic state kept in mjData.userdata, so it is part of the MuJoCo state (exact replay).
 LED, BULB, BUTTON_LATCHED = 0, 1, 2
-BUTTON_PRESSED_BELOW, BUTTON_RELEASED_ABOVE = -0.009, -0.004
+BUTTON_PRESSED_BELOW, BUTTON_RELEASED_ABOVE = -0.013, -0.006
 SWITCH_ON_ABOVE, SWITCH_OFF_BELOW = 0.05, 0.03
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -116,6 +116,7 @@ class PlayTableEnv(gym.Env):
         self._gripper_cmd = 1.0
         self._start_scene = np.zeros(SCENE_DIM)
         self._steps = 0
+        self._episode_skill = skill
 
         spaces: dict[str, gym.Space] = {}
         for key in self.obs_keys:
@@ -229,6 +230,7 @@ class PlayTableEnv(gym.Env):
             self._randomize(skill)
         self._start_scene = self.scene_state()
         self._steps = 0
+        self._episode_skill = skill
         return self._observation(), self._info(skill)
 
     def _randomize(self, skill: str | None) -> None:
@@ -268,7 +270,7 @@ class PlayTableEnv(gym.Env):
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
         self._update_lights()
         self._steps += 1
-        info = self._info(self.skill)
+        info = self._info(self._episode_skill)
         success = bool(info.get("success", False))
         reward = float(success)
         terminated = success and self.terminate_on_success

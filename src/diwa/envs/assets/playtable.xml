@@ -78,7 +78,7 @@
     <!-- Push button on the left front of the table: each press toggles the LED. -->
     <geom name="button_housing" class="static" type="cylinder" pos="-0.25 -0.05 0.01" size="0.034 0.01" rgba="0.3 0.3 0.3 1"/>
     <body name="button" pos="-0.25 -0.05 0.03">
-      <joint name="button" type="slide" axis="0 0 1" range="-0.014 0" stiffness="60" springref="0.01" damping="1" armature="0.01"/>
+      <joint name="button" type="slide" axis="0 0 1" range="-0.02 0" stiffness="60" springref="0.01" damping="8" armature="0.01"/>
       <geom name="button_cap" class="articulated" type="cylinder" size="0.022 0.008" mass="0.02" rgba="0.85 0.15 0.15 1"/>
     </body>
     <geom name="led" class="visual" type="sphere" pos="-0.16 -0.05 0.008" size="0.012" rgba="0.2 0.3 0.2 1"/>

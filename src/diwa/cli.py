@@ -1,0 +1,107 @@
+"""The `diwa` command (also `python -m diwa`): small tools around the pipeline.
+
+  diwa experts --episodes N [--json]   success table of each skill's scripted expert
+  diwa inspect FILE                    validate an HDF5 dataset and summarise it
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from diwa.errors import DiwaError
+
+
+def _env_and_demos(params_path: str, overrides: Sequence[str]):
+    from diwa.config import DemosConfig, EnvConfig, load_params
+
+    if Path(params_path).exists():
+        params = load_params(params_path, overrides)
+        return params.env, params.demos, params.seed
+    return EnvConfig(), None, 0
+
+
+def cmd_experts(args: argparse.Namespace) -> None:
+    """Run each skill's scripted expert from random precondition starts and print success rates."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from diwa.data.collect import expert_success_rates
+    from diwa.envs import check_skills, get_env_spec
+
+    env_cfg, demos_cfg, seed = _env_and_demos(args.params, args.overrides)
+    spec = get_env_spec(env_cfg.name)
+    skills = args.skills or list(spec.skills)
+    check_skills(spec, skills)
+    noise = args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.1)
+    max_steps = demos_cfg.max_steps if demos_cfg else 72
+    env = spec.make_env(obs_keys=[k for k in env_cfg.obs_keys if not k.startswith("rgb_")] or ["proprio"],
+                        image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip)
+    console = Console(stderr=True)
+    with console.status("running experts") as status:
+        done = {"n": 0}
+
+        def tick(skill: str, ok: bool) -> None:
+            done["n"] += 1
+            status.update(f"running experts: {skill} ({done['n']}/{len(skills) * args.episodes})")
+
+        rates = expert_success_rates(spec, env, skills, episodes=args.episodes, max_steps=max_steps,
+                                     seed=args.seed if args.seed is not None else seed, noise=noise, on_episode=tick)
+    table = Table(title=f"scripted experts: {args.episodes} episodes each, noise {noise}, <= {max_steps} steps")
+    table.add_column("skill")
+    table.add_column("success", justify="right")
+    for skill, rate in rates.items():
+        table.add_row(skill, f"{rate:.2f}")
+    Console().print(table)
+    if args.json:
+        print(json.dumps(rates))
+
+
+def cmd_inspect(args: argparse.Namespace) -> None:
+    """Validate an HDF5 dataset against the schema and print its summary."""
+    from diwa.data.hdf5 import EpisodeReader
+
+    with EpisodeReader(args.file, kind=args.kind) as reader:
+        ep = reader.episode(0)
+        print(f"{args.file}: {reader.attrs.get('kind')} data of env {reader.attrs.get('env_name')!r}"
+              f"{' skill ' + repr(reader.attrs['skill']) if reader.attrs.get('skill') else ''}, "
+              f"schema v{reader.attrs.get('schema_version')}")
+        print(f"  episodes {reader.num_episodes}, frames {reader.total_frames}, actions {ep.actions.shape[1:]}, "
+              f"states {ep.states.shape[1:]}")
+        for key, value in ep.obs.items():
+            print(f"  obs/{key}: {value.shape[1:]} {value.dtype}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `diwa` and its subcommands."""
+    parser = argparse.ArgumentParser(prog="diwa", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("experts", help=cmd_experts.__doc__)
+    p.add_argument("--episodes", type=int, default=20, help="episodes per skill (default 20)")
+    p.add_argument("--skills", nargs="*", help="skills to run (default: all of the env's skills)")
+    p.add_argument("--noise", type=float, help="action noise std (default: demos.expert_noise)")
+    p.add_argument("--seed", type=int, help="seed (default: params seed)")
+    p.add_argument("--json", action="store_true", help="end with one JSON line {skill: success_rate}")
+    p.add_argument("--params", default="params.yaml", help="params file for env settings (default params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_experts)
+    p = sub.add_parser("inspect", help=cmd_inspect.__doc__)
+    p.add_argument("file", help="an HDF5 file written by collect_play or collect_demos")
+    p.add_argument("--kind", choices=["play", "demos"], help="fail unless the file is of this kind")
+    p.set_defaults(func=cmd_inspect)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point: parse, dispatch, and turn user errors into one line and exit code 2."""
+    args = build_parser().parse_args(argv)
+    if getattr(args, "episodes", 1) < 1:
+        print("error: --episodes: must be at least 1", file=sys.stderr)
+        sys.exit(2)
+    try:
+        args.func(args)
+    except DiwaError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)

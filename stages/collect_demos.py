@@ -1,0 +1,56 @@
+"""Stage collect_demos: scripted expert demonstrations of one skill → data/demos/<skill>.hdf5."""
+from __future__ import annotations
+
+import argparse
+from typing import Sequence
+
+import numpy as np
+
+from diwa.config import load_params, params_hash
+from diwa.data.collect import DemoStats, demo_episodes
+from diwa.data.hdf5 import EpisodeWriter
+from diwa.envs import check_skills, get_env_spec
+from diwa.envs.rendering import select_backend
+from diwa.tracking import stage_run
+from stages.common import parse_args, progress, repo_root, run_main, write_json
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill to demonstrate (one of demos.skills)")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__, argv, _add_arguments)
+    params = load_params(args.params, args.overrides)
+    root = repo_root()
+    spec = get_env_spec(params.env.name)
+    check_skills(spec, [args.skill])
+    if any(k.startswith("rgb_") for k in params.env.obs_keys):
+        select_backend(params.env.render_backend)
+    cfg = params.demos
+    env = spec.make_env(obs_keys=params.env.obs_keys, image_size=params.env.image_size,
+                        frame_skip=params.env.frame_skip, skill=args.skill)
+    phash = params_hash(params, ["env", "demos"])
+    section = {"seed": params.seed, "env": params.env.model_dump(), "demos": cfg.model_dump(exclude={"skills"})}
+    with stage_run("collect_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
+                   params_hash=phash) as run:
+        stats, lengths = DemoStats(), []
+        attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
+        with EpisodeWriter(root / f"data/demos/{args.skill}.hdf5", kind="demos", env_name=spec.name,
+                           skill=args.skill, params_hash=phash, attrs=attrs) as writer, progress() as bar:
+            task = bar.add_task(f"demos {args.skill}", total=cfg.episodes)
+            for episode in demo_episodes(spec, env, args.skill, episodes=cfg.episodes, max_steps=cfg.max_steps,
+                                         seed=params.seed, noise=cfg.expert_noise,
+                                         post_success_steps=cfg.post_success_steps,
+                                         keep_failures=cfg.keep_failures, stats=stats):
+                writer.add(episode)
+                lengths.append(episode.length)
+                bar.advance(task)
+        metrics = {"episodes": cfg.episodes, "expert_success_rate": stats.success_rate, "attempts": stats.attempts,
+                   "mean_length": float(np.mean(lengths)), "max_length": int(np.max(lengths))}
+        write_json(root / f"data/metrics/demos/{args.skill}.json", metrics)
+        run.log_metrics(metrics)
+
+
+if __name__ == "__main__":
+    run_main(main)
