@@ -28,12 +28,16 @@ class Phase:
     contact: bool = False  # moves an object: executed at the expert's (slower) contact speed
 
 
+Plan = tuple[str, list[Phase], float]  # (strategy name, phases, gripper yaw)
+
+
 class WaypointExpert:
     """Follows a list of phases with a proportional controller, speed cap and action noise."""
 
     def __init__(self, phases: list[Phase], yaw: float, speed: float, noise: float, rng: np.random.Generator,
-                 contact_speed: float | None = None):
+                 contact_speed: float | None = None, strategy: str = "waypoints"):
         self.phases, self.yaw, self.speed, self.noise, self.rng = phases, yaw, speed, noise, rng
+        self.strategy = strategy
         self.contact_speed = speed if contact_speed is None else contact_speed
         self.index, self.steps_in_phase = 0, 0
 
@@ -79,12 +83,13 @@ def _lift(ee: np.ndarray, gripper: float, z: float = SAFE_Z) -> Phase:
     return Phase(_xyz(ee[0], ee[1], max(ee[2], z)), gripper, tol=0.03)
 
 
-def _open_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+def _open_drawer(env: PlayTableEnv, rng: np.random.Generator) -> Plan:
     h = env.object_positions()["drawer_handle"]  # bar along x, centre h
     ee = env.ee_position()
     ox = rng.uniform(-0.045, 0.045)
     pull_to = h[1] - rng.uniform(0.12, 0.15)
-    if rng.random() < 0.5:  # grasp the bar from above and pull
+    strategy = "grasp" if rng.random() < 0.5 else "hook"
+    if strategy == "grasp":  # grasp the bar from above and pull
         g, y, z = CLOSED, h[1], 0.042
         phases = [_lift(ee, OPEN, 0.18), Phase(_xyz(h[0] + ox, y, 0.13), OPEN, 0.02),
                   Phase(_xyz(h[0] + ox, y, z), OPEN, 0.008), Phase(_xyz(h[0] + ox, y, z), g, 1.0, 4, 4)]
@@ -95,14 +100,15 @@ def _open_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phas
     phases += [Phase(_xyz(h[0] + ox, pull_to, z), g, 0.015, 40, contact=True),
                Phase(_xyz(h[0] + ox, pull_to, z), OPEN, 1.0, 3, 3),
                Phase(_xyz(h[0] + ox, pull_to - 0.03, 0.16), OPEN, 0.02)]
-    return phases, 0.0
+    return strategy, phases, 0.0
 
 
-def _close_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+def _close_drawer(env: PlayTableEnv, rng: np.random.Generator) -> Plan:
     pos = env.object_positions()
     h, front = pos["drawer_handle"], pos["drawer_front"]
     ee = env.ee_position()
-    if rng.random() < 0.5:  # push the handle bar
+    strategy = "push_handle" if rng.random() < 0.5 else "push_panel"
+    if strategy == "push_handle":  # push the handle bar
         x, y, z = h[0] + rng.uniform(-0.04, 0.04), h[1] - 0.028, rng.uniform(0.045, 0.06)
     else:  # push the front panel beside the handle
         x = front[0] + rng.choice([-1, 1]) * rng.uniform(0.075, 0.09)
@@ -111,15 +117,16 @@ def _close_drawer(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Pha
     phases = [_lift(ee, CLOSED, 0.16), Phase(_xyz(x, y - 0.02, 0.14), CLOSED, 0.02),
               Phase(_xyz(x, y, z), CLOSED, 0.01), Phase(_xyz(x, push_to, z), CLOSED, 0.015, 40, contact=True),
               Phase(_xyz(x, y - 0.03, 0.16), CLOSED, 0.02)]
-    return phases, 0.0
+    return strategy, phases, 0.0
 
 
-def _move_slider(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], tuple[list[Phase], float]]:
-    def build(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+def _move_slider(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], Plan]:
+    def build(env: PlayTableEnv, rng: np.random.Generator) -> Plan:
         h = env.object_positions()["slider_handle"]  # bar along x at h, 0.08 long
         ee = env.ee_position()
         travel = direction * rng.uniform(0.13, 0.16)
-        if rng.random() < 0.5:  # push the end of the bar from the side
+        strategy = "push_end" if rng.random() < 0.5 else "grasp_drag"
+        if strategy == "push_end":  # push the end of the bar from the side
             x = h[0] - direction * 0.08
             z = h[2] + rng.uniform(-0.025, -0.005)
             phases = [_lift(ee, CLOSED, 0.2), Phase(_xyz(x, h[1], z + 0.06), CLOSED, 0.01),
@@ -134,18 +141,19 @@ def _move_slider(direction: float) -> Callable[[PlayTableEnv, np.random.Generato
                       Phase(_xyz(x + travel, h[1], z), CLOSED, 0.015, 40, contact=True),
                       Phase(_xyz(x + travel, h[1], z), OPEN, 1.0, 3, 3),
                       Phase(_xyz(x + travel, h[1] - 0.04, z + 0.07), OPEN, 0.02)]
-        return phases, 0.0
+        return strategy, phases, 0.0
 
     return build
 
 
-def _switch(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], tuple[list[Phase], float]]:
-    def build(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+def _switch(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], Plan]:
+    def build(env: PlayTableEnv, rng: np.random.Generator) -> Plan:
         k = env.object_positions()["switch_knob"]  # box, half y 0.01, sliding along y
         ee = env.ee_position()
         travel = direction * rng.uniform(0.06, 0.075)
         x = k[0] + rng.uniform(-0.008, 0.008)
-        if rng.random() < 0.5:  # push the knob's face with closed fingertips
+        strategy = "push_face" if rng.random() < 0.5 else "grasp_across"
+        if strategy == "push_face":  # push the knob's face with closed fingertips
             y, z, yaw, g = k[1] - direction * 0.036, rng.uniform(0.155, 0.17), 0.0, CLOSED
             phases = [_lift(ee, g), Phase(_xyz(x, y, 0.24), g, 0.02), Phase(_xyz(x, y, z), g, 0.01)]
         else:  # grasp the knob from above with the fingers turned across it
@@ -155,16 +163,17 @@ def _switch(direction: float) -> Callable[[PlayTableEnv, np.random.Generator], t
         phases += [Phase(_xyz(x, y + travel, z), g, 0.012, 30, contact=True),
                    Phase(_xyz(x, y + travel, z), OPEN, 1.0, 2, 2),
                    Phase(_xyz(x, y + travel - direction * 0.02, 0.25), OPEN, 0.02)]
-        return phases, yaw
+        return strategy, phases, yaw
 
     return build
 
 
-def _press_button(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+def _press_button(env: PlayTableEnv, rng: np.random.Generator) -> Plan:
     b = env.object_positions()["button_cap"]
     ee = env.ee_position()
     x, y = b[0] + rng.uniform(-0.006, 0.006), b[1] + rng.uniform(-0.005, 0.005)
-    if rng.random() < 0.5:  # straight down from above
+    strategy = "from_above" if rng.random() < 0.5 else "from_side"
+    if strategy == "from_above":  # straight down from above
         approach = [Phase(_xyz(x, y, 0.12), CLOSED, 0.015)]
     else:  # come in low from one side, then press
         side = rng.uniform(-np.pi, np.pi)
@@ -174,10 +183,10 @@ def _press_button(env: PlayTableEnv, rng: np.random.Generator) -> tuple[list[Pha
              Phase(_xyz(x, y, 0.055), CLOSED, 0.01, contact=True),  # let the button follow the finger up
              Phase(_xyz(x, y, 0.12), CLOSED, 0.02)]
     phases = [_lift(ee, CLOSED, 0.12)] + approach + press
-    return phases, rng.uniform(-0.4, 0.4)
+    return strategy, phases, rng.uniform(-0.4, 0.4)
 
 
-STRATEGY_BUILDERS: dict[str, Callable[[PlayTableEnv, np.random.Generator], tuple[list[Phase], float]]] = {
+STRATEGY_BUILDERS: dict[str, Callable[[PlayTableEnv, np.random.Generator], Plan]] = {
     "open_drawer": _open_drawer,
     "close_drawer": _close_drawer,
     "move_slider_left": _move_slider(-1.0),
@@ -193,7 +202,7 @@ def make_expert(skill: str, env: PlayTableEnv, rng: np.random.Generator, noise: 
                 contact_speed: tuple[float, float] = (0.5, 1.0),
                 speed_range: tuple[float, float] = (0.6, 1.0)) -> WaypointExpert:
     """A scripted expert for `skill` from the env's current state, with a freshly sampled strategy."""
-    phases, yaw = STRATEGY_BUILDERS[skill](env, rng)
+    strategy, phases, yaw = STRATEGY_BUILDERS[skill](env, rng)
     speed = rng.uniform(*speed_range)
     return WaypointExpert(phases, yaw=yaw, speed=speed, noise=noise, rng=rng,
-                          contact_speed=min(speed, rng.uniform(*contact_speed)))
+                          contact_speed=min(speed, rng.uniform(*contact_speed)), strategy=strategy)

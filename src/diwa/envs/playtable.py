@@ -2,6 +2,7 @@
 and three blocks, driven by a floating parallel gripper with 7-D relative end-effector actions."""
 from __future__ import annotations
 
+import atexit
 from importlib import resources
 from typing import Any
 
@@ -208,6 +209,7 @@ class PlayTableEnv(gym.Env):
         """RGB image (H, W, 3) uint8 from a named camera, lights coloured by their state."""
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            atexit.register(self.close)  # free the GL context before interpreter teardown
         self.model.geom_rgba[self._ids["led_geom"]] = LED_RGBA[int(self.data.userdata[LED] > 0.5)]
         self.model.geom_rgba[self._ids["bulb_geom"]] = BULB_RGBA[int(self.data.userdata[BULB] > 0.5)]
         self._renderer.update_scene(self.data, camera=camera)
@@ -268,6 +270,7 @@ class PlayTableEnv(gym.Env):
         self._gripper_cmd = 1.0 if a[6] >= 0 else -1.0
         d.ctrl[:] = FINGER_OPEN if a[6] >= 0 else 0.0
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
+        mujoco.mj_kinematics(self.model, d)  # poses of the final state (mj_step leaves them one substep behind)
         self._update_lights()
         self._steps += 1
         info = self._info(self._episode_skill)
@@ -292,7 +295,7 @@ class PlayTableEnv(gym.Env):
             d.userdata[BULB] = 0.0
 
     def _info(self, skill: str | None) -> dict[str, Any]:
-        info: dict[str, Any] = {"start_scene": self._start_scene}
+        info: dict[str, Any] = {"start_scene": self._start_scene.copy()}
         if skill is not None:
             from diwa.envs.skills import SKILLS
 

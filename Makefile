@@ -1,0 +1,36 @@
+# diwa: the two commands of the quickstart are `make` (set up + run the pipeline) and `make test`.
+SHELL := /bin/bash
+VENV := .venv
+export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
+export DVC_NO_ANALYTICS := 1
+export PREFECT_SERVER_ANALYTICS_ENABLED := false
+export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS := 120
+
+.PHONY: all setup repro test test-fast bench experts mlflow-ui clean
+
+all: setup repro  ## set everything up and run the whole pipeline at the default scale
+
+setup:  ## install system libraries, the venv, torch (CPU) and diwa
+	@scripts/setup.sh
+
+repro: setup  ## dvc repro of the whole DAG, grouped as one pipeline run in MLflow
+	DIWA_PIPELINE_RUN_ID=$$(python -c 'import uuid; print(uuid.uuid4().hex)') dvc repro
+	dvc metrics show
+
+test: setup  ## the whole test suite (what CI runs)
+	python -m pytest -q
+
+test-fast: setup  ## unit tests only (skips the end-to-end pipeline tests)
+	python -m pytest -q -m "not slow"
+
+bench: setup  ## benchmarks (print measured rates and ratios)
+	python bench/collect.py
+
+experts: setup  ## success table of the scripted experts, 100 episodes per skill
+	diwa experts --episodes 100
+
+mlflow-ui: setup  ## browse runs: http://127.0.0.1:5000
+	mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+
+clean:  ## remove pipeline outputs and the MLflow store (keeps the venv)
+	rm -rf data mlflow.db mlartifacts

@@ -1,0 +1,94 @@
+"""Bad input gives one clear error line and a non-zero exit code, never a traceback."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO
+from diwa.data.hdf5 import Episode, EpisodeWriter
+
+
+def _run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+
+
+def _one_error_line(proc: subprocess.CompletedProcess[str], *fragments: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def _params_with(tmp_path: Path, section: str, key: str, value: object) -> Path:
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params[section][key] = value
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    return path
+
+
+def test_unknown_params_key(tmp_path: Path, run_env: dict[str, str]) -> None:
+    bad = _params_with(tmp_path, "play", "episodez", 3)
+    proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
+    _one_error_line(proc, "play.episodez: unknown key", "allowed:", "episodes")
+
+
+def test_wrong_type(tmp_path: Path, run_env: dict[str, str]) -> None:
+    bad = _params_with(tmp_path, "play", "episodes", "many")
+    proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
+    _one_error_line(proc, "play.episodes", "integer", "'many'")
+
+
+def test_bad_override_and_unknown_skill(run_env: dict[str, str]) -> None:
+    proc = _run(["-m", "stages.collect_demos", "--skill", "open_drawer", "--set", "demos.nope=1"], run_env)
+    _one_error_line(proc, "demos.nope")
+    proc = _run(["-m", "stages.collect_demos", "--skill", "fly"], run_env)
+    _one_error_line(proc, "fly not in env 'playtable'")
+
+
+@pytest.fixture
+def demo_file(tmp_path: Path) -> Path:
+    path = tmp_path / "demo.hdf5"
+    with EpisodeWriter(path, kind="demos", env_name="playtable", skill="open_drawer") as writer:
+        for _ in range(2):
+            writer.add(Episode(obs={"scene": np.zeros((6, 3), np.float32)}, actions=np.zeros((6, 7), np.float32),
+                               states=np.zeros((6, 4)), success=np.arange(6) > 3))
+    return path
+
+
+def test_inspect_valid_file(demo_file: Path, run_env: dict[str, str]) -> None:
+    proc = _run(["-m", "diwa", "inspect", str(demo_file)], run_env)
+    assert proc.returncode == 0, proc.stderr
+    assert "episodes 2, frames 12" in proc.stdout
+
+
+def test_truncated_hdf5(demo_file: Path, run_env: dict[str, str]) -> None:
+    data = demo_file.read_bytes()
+    demo_file.write_bytes(data[: len(data) // 2])
+    proc = _run(["-m", "diwa", "inspect", str(demo_file)], run_env)
+    _one_error_line(proc, str(demo_file), "truncated")
+
+
+def test_missing_dataset_key(demo_file: Path, run_env: dict[str, str]) -> None:
+    with h5py.File(demo_file, "a") as f:
+        del f["data/demo_1/actions"]
+    proc = _run(["-m", "diwa", "inspect", str(demo_file)], run_env)
+    _one_error_line(proc, str(demo_file), "/data/demo_1 is missing 'actions'")
+
+
+def test_experts_json_last_line(run_env: dict[str, str]) -> None:
+    proc = _run(["-m", "diwa", "experts", "--episodes", "2", "--skills", "turn_on_led", "open_drawer", "--json"],
+                run_env)
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    rates = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(rates) == {"turn_on_led", "open_drawer"} and all(0 <= v <= 1 for v in rates.values())

@@ -1,0 +1,65 @@
+"""Scripted experts succeed from random starts and are multimodal; the play agent covers every object."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diwa.data.collect import episode_rng, expert_success_rates, motion_fraction, play_episodes
+from diwa.envs import get_env_spec
+from diwa.envs.experts import make_expert
+from diwa.envs.playtable import PlayTableEnv
+from diwa.envs.skills import SKILLS
+
+EPISODES = 10  # the 100-episode figure is in the issue note (`diwa experts --episodes 100`)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return get_env_spec("playtable")
+
+
+def test_every_expert_succeeds_from_random_starts(spec) -> None:
+    env = spec.make_env(obs_keys=["proprio", "scene"])
+    rates = expert_success_rates(spec, env, list(SKILLS), episodes=EPISODES, max_steps=72, seed=123, noise=0.1)
+    assert min(rates.values()) >= 0.9, rates
+
+
+@pytest.mark.parametrize("skill", list(SKILLS))
+def test_experts_use_several_strategies_with_different_motions(skill: str) -> None:
+    env = PlayTableEnv()
+    paths: dict[str, list[np.ndarray]] = {}
+    for i in range(12):
+        reset_seed, rng = episode_rng(5, skill, i)
+        env.reset(seed=reset_seed, options={"skill": skill})
+        expert = make_expert(skill, env, rng, noise=0.1)
+        path = []
+        for _ in range(30):
+            env.step(expert.act(env))
+            path.append(env.ee_position() - env.object_positions()[_anchor(skill)])
+        paths.setdefault(expert.strategy, []).append(np.array(path))
+    assert len(paths) >= 2, f"{skill}: only {list(paths)}"
+    # Strategies differ in how the gripper approaches the object, not just in their names.
+    (a, pa), (b, pb) = list(paths.items())[:2]
+    gap = np.abs(np.mean(pa, axis=0) - np.mean(pb, axis=0)).max()
+    assert gap > 0.01, f"{skill}: {a} and {b} follow the same path"
+
+
+def _anchor(skill: str) -> str:
+    anchors = {"drawer": "drawer_handle", "slider": "slider_handle", "lightbulb": "switch_knob", "led": "button_cap"}
+    return next(part for key, part in anchors.items() if key in skill)
+
+
+def test_play_moves_every_articulated_object(spec) -> None:
+    env = spec.make_env(obs_keys=["scene"])
+    scenes = [ep.obs["scene"] for ep in play_episodes(spec, env, episodes=2, steps=400, seed=0)]
+    motion = motion_fraction(scenes, spec.tracked_objects)
+    for name in ("drawer", "slider", "button", "switch"):
+        assert motion[name] > 0.01, motion
+    assert motion["led"] > 0 and motion["bulb"] > 0
+
+
+def test_motion_fraction_counts_moving_frames() -> None:
+    scene = np.zeros((5, 2))
+    scene[2:, 0] = [0.01, 0.02, 0.02]  # moves on transitions 1->2 and 2->3 of 4
+    motion = motion_fraction([scene], {"a": slice(0, 1), "b": slice(1, 2)})
+    assert motion == {"a": 0.5, "b": 0.0}

@@ -1,0 +1,72 @@
+"""End to end: `dvc repro` of the tiny pipeline in a fresh copy of the repo, then a no-op second run."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import REPO
+from diwa.data.hdf5 import EpisodeReader
+
+TINY = {"play": {"episodes": 2, "steps_per_episode": 60},
+        "demos": {"skills": ["open_drawer", "turn_on_led"], "episodes": 3}}
+
+
+def _copy_repo(dest: Path) -> None:
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
+                           capture_output=True, text=True, check=True).stdout.split()
+    for name in files:
+        if (REPO / name).is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, dest / name)
+
+
+def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+@pytest.mark.slow
+def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[str, str]) -> None:
+    work = tmp_path / "repo"
+    work.mkdir()
+    _copy_repo(work)
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    for section, values in TINY.items():
+        params[section].update(values)
+    (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (work / "dvc.lock").unlink(missing_ok=True)
+    env = dict(run_env, DIWA_PIPELINE_RUN_ID="tiny-e2e", GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
+               GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    _sh(["git", "init", "-q"], work, env)
+    _sh(["git", "add", "-A"], work, env)
+    _sh(["git", "commit", "-qm", "tiny"], work, env)
+
+    _sh(["dvc", "repro"], work, env)
+    play = json.loads((work / "data/metrics/play.json").read_text())
+    assert play["frames"] == 120 and play["episodes"] == 2 and "drawer" in play["object_motion_fraction"]
+    for skill in TINY["demos"]["skills"]:
+        metrics = json.loads((work / f"data/metrics/demos/{skill}.json").read_text())
+        assert metrics["episodes"] == 3 and 0 < metrics["expert_success_rate"] <= 1
+        with EpisodeReader(work / f"data/demos/{skill}.hdf5", kind="demos") as reader:
+            assert reader.num_episodes == 3 and reader.attrs["skill"] == skill
+    assert (work / "data/plots/play_motion.png").stat().st_size > 1000
+
+    second = _sh(["dvc", "repro"], work, env)
+    assert "Data and pipelines are up to date" in second.stdout
+    assert "Running stage" not in second.stdout
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
+    experiment = client.get_experiment_by_name("diwa")
+    runs = client.search_runs([experiment.experiment_id], "tags.`diwa.pipeline_run_id` = 'tiny-e2e'")
+    assert sorted(r.info.run_name for r in runs) == ["collect_demos@open_drawer", "collect_demos@turn_on_led",
+                                                     "collect_play"]
+    play_run = next(r for r in runs if r.info.run_name == "collect_play")
+    assert play_run.data.metrics["frames"] == 120 and play_run.data.params["play.episodes"] == "2"
