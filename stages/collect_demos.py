@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from diwa.config import load_params, params_hash
+from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import DemoStats, demo_episodes
 from diwa.data.hdf5 import EpisodeWriter
 from diwa.envs import check_skills, get_env_spec
@@ -21,7 +21,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__, argv, _add_arguments)
-    params = load_params(args.params, args.overrides)
+    params = load_stage_params(args.params, ["env", "demos", "tracking"], args.overrides)
     root = repo_root()
     spec = get_env_spec(params.env.name)
     check_skills(spec, [args.skill])

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import numpy as np
 
-from diwa.config import load_params, params_hash
+from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import motion_fraction, play_episodes
 from diwa.data.hdf5 import EpisodeWriter
 from diwa.envs import get_env_spec
@@ -20,7 +20,7 @@ PLOT = "data/plots/play_motion.png"
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__, argv)
-    params = load_params(args.params, args.overrides)
+    params = load_stage_params(args.params, ["env", "play", "tracking"], args.overrides)
     root = repo_root()
     spec = get_env_spec(params.env.name)
     if any(k.startswith("rgb_") for k in params.env.obs_keys):

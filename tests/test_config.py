@@ -181,3 +181,20 @@ def test_resolve_device() -> None:
             resolve_device("cuda")
     with pytest.raises(ConfigError, match="must be one of"):
         resolve_device("tpu")
+
+
+def test_stage_params_validate_only_their_sections(tmp_path: Path) -> None:
+    from diwa.config import load_stage_params
+
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["world_model"]["deter"] = "not a number"  # broken, but not this stage's business
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    params = load_stage_params(path, ["env", "play"], ["play.episodes=3"])
+    assert params.play.episodes == 3 and params.seed == data["seed"]
+    with pytest.raises(ConfigError, match="unknown key 'world_model'"):
+        load_stage_params(path, ["env", "play"], ["world_model.deter=8"])
+    data["play"]["episodes"] = 0
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"play\.episodes: must be >= 1, got 0"):
+        load_stage_params(path, ["env", "play"])

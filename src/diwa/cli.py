@@ -15,10 +15,10 @@ from diwa.errors import DiwaError
 
 
 def _env_and_demos(params_path: str, overrides: Sequence[str]):
-    from diwa.config import DemosConfig, EnvConfig, load_params
+    from diwa.config import EnvConfig, load_stage_params
 
     if Path(params_path).exists():
-        params = load_params(params_path, overrides)
+        params = load_stage_params(params_path, ["env", "demos"], overrides)
         return params.env, params.demos, params.seed
     return EnvConfig(), None, 0
 

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Sequence, Union, get_args, get_origin
 
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator,
+                      model_validator)
 
 from diwa.errors import ConfigError
 
@@ -395,6 +396,31 @@ def load_params(path: str | Path = "params.yaml", overrides: Sequence[str] = ())
         raise ConfigError(format_validation_error(e, str(path), Params)) from None
 
 
+def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequence[str] = ()) -> BaseModel:
+    """Validate `seed`, `device` and the named sections only (a stage's view of params.yaml).
+
+    Other sections are not read, so a broken section elsewhere does not stop this stage, and an
+    override outside these sections is an error.
+    """
+    path = Path(path)
+    unknown = [s for s in sections if s not in SECTIONS]
+    if unknown:
+        raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {', '.join(sorted(SECTIONS))})")
+    model = create_model(
+        "StageParams", __config__=ConfigDict(extra="ignore"),
+        seed=(int, Params.model_fields["seed"]), device=(str, Params.model_fields["device"]),
+        **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
+        __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
+    )
+    data = _read_yaml(path)
+    for ov in overrides:
+        _apply_override(data, model, ov)
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, str(path), model)) from None
+
+
 def load_section(path: str | Path, section: str, overrides: Sequence[str] = ()) -> BaseModel:
     """Validate one section of params.yaml (overrides are full paths inside that section)."""
     path = Path(path)
@@ -426,11 +452,12 @@ def section_hash(model: BaseModel) -> str:
     return _hash(model.model_dump(mode="json"))
 
 
-def params_hash(params: Params, sections: Sequence[str]) -> str:
+def params_hash(params: BaseModel, sections: Sequence[str]) -> str:
     """Hash of the chosen sections (any top-level key) together with the seed."""
-    unknown = [s for s in sections if s not in Params.model_fields]
+    fields = type(params).model_fields
+    unknown = [s for s in sections if s not in fields]
     if unknown:
-        allowed = ", ".join(sorted(Params.model_fields))
+        allowed = ", ".join(sorted(fields))
         raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {allowed})")
     dump = params.model_dump(mode="json")
     return _hash({"seed": params.seed, **{s: dump[s] for s in sections}})
