@@ -44,3 +44,41 @@ stages:
       metrics:
         - data/metrics/demos/${item}.json:
             cache: false
+
+  train_world_model:
+    cmd: python -m stages.train_world_model
+    deps:
+      - data/play.hdf5
+      - src/diwa/world_model
+      - src/diwa/data/sequences.py
+      - stages/train_world_model.py
+    params:
+      - seed
+      - device
+      - env.obs_keys
+      - world_model
+    outs:
+      - data/world_model.pt
+    metrics:
+      - data/metrics/world_model.json:
+          cache: false
+    plots:
+      - data/plots/world_model_open_loop.png:
+          cache: false
+
+  encode_demos:
+    foreach: ${demos.skills}
+    do:
+      cmd: python -m stages.encode_demos --skill ${item}
+      deps:
+        - data/world_model.pt
+        - data/demos/${item}.hdf5
+        - src/diwa/world_model
+        - stages/encode_demos.py
+      params:
+        - device
+      outs:
+        - data/latents/${item}.hdf5
+      metrics:
+        - data/metrics/latents/${item}.json:
+            cache: false

@@ -42,10 +42,19 @@ world_model:
   eps: 1.0e-5
   weight_decay: 0.05
   grad_clip: 100.0
-  batch: 16            # sequences per batch
+  batch: 16           # sequences per batch
   seq_len: 32          # steps per sequence
   reset_prob: 0.01     # probability of resetting the recurrent state
   steps: 2000
+  unimix: 0.01         # uniform mix into the latent categoricals
+  cnn_depth: 16        # first conv channels (only with rgb_* obs keys)
+  val_fraction: 0.1    # play episodes held out
+  val_every: 250
+  val_batches: 4
+  checkpoint_every: 200  # resume checkpoints in data/checkpoints/ (not a DVC out)
+  eval_context: 8      # real frames filtered before open-loop imagination
+  eval_horizons: [1, 2, 4, 8, 16, 32]
+  eval_windows: 128
 
 # reward classifier on world-model latents: NT-Xent + cross-entropy (paper: [512, 512] + [512, 512])
 classifier:

@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -61,7 +62,49 @@ def save_figure(fig: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def progress() -> Progress:
-    """A rich progress bar (plain lines when stderr is not a terminal)."""
+class _LineProgress:
+    """Progress for logs (stderr not a terminal): one line per 10% of each task, with elapsed and ETA."""
+
+    def __init__(self) -> None:
+        self.tasks: dict[int, dict[str, Any]] = {}
+
+    def __enter__(self) -> _LineProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def add_task(self, description: str, total: int, completed: int = 0) -> int:
+        self.tasks[len(self.tasks)] = {"name": description, "total": max(total, 1), "done": completed,
+                                       "start": time.monotonic(), "first": completed, "shown": -1}
+        return len(self.tasks) - 1
+
+    def advance(self, task_id: int, amount: int = 1) -> None:
+        task = self.tasks[task_id]
+        task["done"] += amount
+        tenth = 10 * task["done"] // task["total"]
+        if tenth > task["shown"]:
+            task["shown"] = tenth
+            elapsed = time.monotonic() - task["start"]
+            rate = (task["done"] - task["first"]) / max(elapsed, 1e-9)
+            eta = (task["total"] - task["done"]) / rate if rate > 0 else float("nan")
+            print(f"{task['name']}: {task['done']}/{task['total']} ({10 * tenth}%), "
+                  f"{elapsed:.0f}s elapsed, ~{eta:.0f}s left", file=sys.stderr, flush=True)
+
+
+def progress() -> Progress | _LineProgress:
+    """A rich progress bar on a terminal; periodic plain lines in logs (dvc repro, CI, Prefect)."""
+    if not sys.stderr.isatty():
+        return _LineProgress()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TimeRemainingColumn(), transient=False)
+
+
+def save_torch(obj: Any, path: Path) -> None:
+    """torch.save atomically (temporary file, then rename)."""
+    import torch
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)

@@ -2,9 +2,14 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
+import time
 from pathlib import Path
+
+import numpy as np
 
 import pytest
 import yaml
@@ -12,8 +17,11 @@ import yaml
 from conftest import REPO
 from diwa.data.hdf5 import EpisodeReader
 
-TINY = {"play": {"episodes": 2, "steps_per_episode": 60},
-        "demos": {"skills": ["open_drawer", "turn_on_led"], "episodes": 3}}
+TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
+        "demos": {"skills": ["open_drawer", "turn_on_led"], "episodes": 3},
+        "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
+                        "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
+                        "eval_horizons": [1, 2, 4, 8], "eval_windows": 8}}
 
 
 def _copy_repo(dest: Path) -> None:
@@ -47,9 +55,32 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     _sh(["git", "add", "-A"], work, env)
     _sh(["git", "commit", "-qm", "tiny"], work, env)
 
-    _sh(["dvc", "repro"], work, env)
+    # Kill the whole `dvc repro` (SIGKILL) while the world model trains: no partial artifact is left,
+    # and the next `dvc repro` resumes from the last checkpoint.
+    killed = subprocess.Popen(["dvc", "repro"], cwd=work, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    checkpoint = work / "data/checkpoints/world_model.pt"
+    deadline = time.monotonic() + 300
+    while not checkpoint.exists() and killed.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert checkpoint.exists(), "no checkpoint appeared before the stage ended"
+    time.sleep(0.5)
+    os.killpg(killed.pid, signal.SIGKILL)
+    killed.wait()
+    assert not (work / "data/world_model.pt").exists()
+    assert not list((work / "data").rglob("*.tmp-*")), "a partial file was left behind"
+
+    resumed = _sh(["dvc", "repro"], work, env)
+    assert "resuming from data/checkpoints/world_model.pt at step" in resumed.stdout + resumed.stderr
+    assert not checkpoint.exists()  # removed once the model is written
     play = json.loads((work / "data/metrics/play.json").read_text())
-    assert play["frames"] == 120 and play["episodes"] == 2 and "drawer" in play["object_motion_fraction"]
+    assert play["frames"] == 180 and play["episodes"] == 3 and "drawer" in play["object_motion_fraction"]
+    wm = json.loads((work / "data/metrics/world_model.json").read_text())
+    assert wm["open_loop"]["horizons"] == [1, 2, 4, 8] and len(wm["open_loop"]["model_error"]) == 4
+    assert np.isfinite(wm["val_loss"])
+    with EpisodeReader(work / "data/latents/open_drawer.hdf5", kind="latents") as reader:
+        assert reader.num_episodes == 3 and reader.array("start_features").shape == (3, 32 + 16)
+        assert reader.episode(0).obs["features"].shape[1] == 48
     for skill in TINY["demos"]["skills"]:
         metrics = json.loads((work / f"data/metrics/demos/{skill}.json").read_text())
         assert metrics["episodes"] == 3 and 0 < metrics["expert_success_rate"] <= 1
@@ -66,7 +97,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
     experiment = client.get_experiment_by_name("diwa")
     runs = client.search_runs([experiment.experiment_id], "tags.`diwa.pipeline_run_id` = 'tiny-e2e'")
-    assert sorted(r.info.run_name for r in runs) == ["collect_demos@open_drawer", "collect_demos@turn_on_led",
-                                                     "collect_play"]
+    names = {r.info.run_name for r in runs}
+    assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
+            "encode_demos@open_drawer", "encode_demos@turn_on_led"} <= names
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
-    assert play_run.data.metrics["frames"] == 120 and play_run.data.params["play.episodes"] == "2"
+    assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"

@@ -106,6 +106,16 @@ class WorldModelConfig(_Section):
     seq_len: int = Field(32, ge=2, description="Steps per training sequence.")
     reset_prob: float = Field(0.01, ge=0.0, le=1.0, description="Probability of resetting the recurrent state.")
     steps: int = Field(2000, ge=1, description="Training steps.")
+    unimix: float = Field(0.01, ge=0.0, lt=1.0, description="Uniform mix into the latent categoricals.")
+    cnn_depth: int = Field(16, ge=1, description="Channels of the first image-encoder conv (images only).")
+    val_fraction: float = Field(0.1, gt=0.0, lt=1.0, description="Share of play episodes held out.")
+    val_every: int = Field(250, ge=1, description="Validate every N steps.")
+    val_batches: int = Field(4, ge=1, description="Held-out batches per validation.")
+    checkpoint_every: int = Field(200, ge=1, description="Write a resume checkpoint every N steps.")
+    eval_context: int = Field(8, ge=1, description="Real frames filtered before open-loop imagination.")
+    eval_horizons: list[Annotated[int, Field(ge=1)]] = Field(
+        [1, 2, 4, 8, 16, 32], min_length=1, description="Open-loop horizons reported.")
+    eval_windows: int = Field(128, ge=1, description="Held-out windows for open-loop errors.")
 
 
 class ClassifierConfig(_Section):

@@ -16,7 +16,7 @@ from diwa.errors import DataError
 
 SCHEMA_VERSION = 1
 IMAGE_PREFIX = "rgb_"
-KINDS = ("play", "demos")
+KINDS = ("play", "demos", "latents")  # latents: world-model features of demos, obs/features
 _RESERVED_ATTRS = ("schema_version", "env_name", "skill", "params_hash", "kind")
 _EPISODE_KEYS = ("obs", "actions", "states", "dones")
 
@@ -65,8 +65,8 @@ def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, where: st
         arrays["success"] = np.asarray(ep.success)
         if arrays["success"].ndim != 1:
             raise DataError(f"{where}: success must be 1-D (T,), got shape {arrays['success'].shape}")
-    elif kind == "demos":
-        raise DataError(f"{where}: kind 'demos' requires per-frame success")
+    elif kind in ("demos", "latents"):
+        raise DataError(f"{where}: kind {kind!r} requires per-frame success")
     for name, arr in arrays.items():
         if arr.ndim == 0 or arr.shape[0] != T:
             raise DataError(f"{where}: {name} has shape {arr.shape} but actions has {T} frames")
@@ -141,6 +141,12 @@ class EpisodeWriter:
         self.num_episodes += 1
         self.total_frames += T
 
+    def add_array(self, name: str, array: np.ndarray) -> None:
+        """Store a file-level array `/<name>` beside /data (e.g. start_features)."""
+        if self._file is None or name == "data" or "/" in name:
+            raise DataError(f"{self.path}: cannot add array {name!r} here")
+        self._file.create_dataset(name, data=np.asarray(array), track_times=False)
+
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         assert self._file is not None and self._data is not None
@@ -204,7 +210,7 @@ class EpisodeReader:
         n = len(data)
         if sorted(data) != sorted(f"demo_{i}" for i in range(n)):
             raise DataError(f"{p}: /data must hold demo_0..demo_{n - 1}, found {sorted(data)}")
-        required = [*_EPISODE_KEYS, "success"] if file_kind == "demos" else list(_EPISODE_KEYS)
+        required = [*_EPISODE_KEYS, "success"] if file_kind in ("demos", "latents") else list(_EPISODE_KEYS)
         self.obs_keys: list[str] = []
         self._lengths: list[int] = []
         for i in range(n):
@@ -237,6 +243,12 @@ class EpisodeReader:
         for attr, expected in (("episodes", n), ("total", sum(self._lengths))):
             if data.attrs.get(attr, expected) != expected:
                 raise DataError(f"{p}: /data attr {attr}={data.attrs[attr]} but the file holds {expected}")
+
+    def array(self, name: str) -> np.ndarray:
+        """A file-level array written with `EpisodeWriter.add_array`."""
+        if not isinstance(self._file.get(name), h5py.Dataset):
+            raise DataError(f"{self.path}: missing dataset /{name}")
+        return self._file[name][()]
 
     @property
     def num_episodes(self) -> int:

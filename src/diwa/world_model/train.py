@@ -1,0 +1,93 @@
+"""Building, training (with resumable state) and validating the world model."""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from diwa.config import WorldModelConfig
+from diwa.data.hdf5 import Episode
+from diwa.data.sequences import SequenceBatch, SequenceSampler
+from diwa.world_model.rssm import WorldModel
+
+
+def build_world_model(obs_shapes: Mapping[str, tuple[int, ...]], action_dim: int, cfg: WorldModelConfig) -> WorldModel:
+    """A WorldModel sized by `cfg`."""
+    return WorldModel(obs_shapes, action_dim, deter=cfg.deter, stoch=cfg.stoch, classes=cfg.classes,
+                      hidden=cfg.hidden, cnn_depth=cfg.cnn_depth, unimix=cfg.unimix)
+
+
+def fit_normalizers(model: WorldModel, episodes: list[Episode]) -> None:
+    """Set each vector observation's mean/std from the training episodes."""
+    for key in model.vector_keys:
+        data = torch.from_numpy(np.concatenate([e.obs[key] for e in episodes])).float()
+        model.normalizers[key].fit(data)
+
+
+def batch_to_torch(batch: SequenceBatch, device: torch.device) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Observations (vectors float32, images uint8), actions and reset flags on `device`."""
+    obs = {k: torch.from_numpy(v).to(device) for k, v in batch.obs.items()}
+    obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
+    return obs, torch.from_numpy(batch.actions).float().to(device), torch.from_numpy(batch.is_first).to(device)
+
+
+class WorldModelTrainer:
+    """AdamW training of a WorldModel; `state_dict` holds everything needed to resume."""
+
+    def __init__(self, model: WorldModel, cfg: WorldModelConfig, device: torch.device) -> None:
+        self.model, self.cfg, self.device = model.to(device), cfg, device
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, eps=cfg.eps, weight_decay=cfg.weight_decay)
+        self.step = 0
+
+    def _loss(self, batch: SequenceBatch):
+        obs, actions, is_first = batch_to_torch(batch, self.device)
+        return self.model.loss(obs, actions, is_first, kl_balance=self.cfg.kl_balance, kl_scale=self.cfg.kl_scale,
+                               free_nats=self.cfg.free_nats)
+
+    def train_step(self, batch: SequenceBatch) -> dict[str, float]:
+        """One gradient step; returns the loss terms and the gradient norm."""
+        self.model.train()
+        loss, terms, _ = self._loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        return {**{k: float(v.detach()) for k, v in terms.items()}, "grad_norm": float(grad_norm)}
+
+    @torch.no_grad()
+    def validate(self, sampler: SequenceSampler, batches: int, batch_size: int) -> dict[str, float]:
+        """Mean loss terms over `batches` held-out batches."""
+        self.model.eval()
+        sums: dict[str, float] = {}
+        for _ in range(batches):
+            _, terms, _ = self._loss(sampler.sample(batch_size))
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) / batches
+        return sums
+
+    def state_dict(self) -> dict[str, Any]:
+        """Model, optimizer and step (torch.load(weights_only=True) can read it)."""
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Resume from `state_dict()`."""
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+
+
+def model_checkpoint(model: WorldModel, cfg: WorldModelConfig, action_dim: int, extra: Mapping[str, Any] = ()) -> dict[str, Any]:
+    """What a world-model file holds: weights plus what is needed to rebuild the network."""
+    return {"state_dict": model.state_dict(), "config": cfg.model_dump(mode="json"),
+            "obs_shapes": {k: list(v) for k, v in model.obs_shapes.items()}, "action_dim": action_dim, **dict(extra)}
+
+
+def load_world_model(path: str, device: torch.device | str = "cpu") -> tuple[WorldModel, dict[str, Any]]:
+    """Rebuild a WorldModel from a file written with `model_checkpoint` (weights_only load)."""
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    cfg = WorldModelConfig.model_validate(ckpt["config"])
+    model = build_world_model({k: tuple(v) for k, v in ckpt["obs_shapes"].items()}, ckpt["action_dim"], cfg)
+    model.load_state_dict(ckpt["state_dict"])
+    return model.to(device).eval(), ckpt

@@ -1,0 +1,128 @@
+"""Stage train_world_model: an RSSM on play data → data/world_model.pt, data/metrics/world_model.json.
+
+Resume: every `world_model.checkpoint_every` steps the trainer state goes to
+data/checkpoints/world_model.pt (not a DVC output, so DVC does not delete it before a re-run);
+a re-run with the same params and play data continues from it, and the file is removed once
+the model is written.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from diwa.config import load_stage_params, params_hash, resolve_device, section_hash
+from diwa.data.hdf5 import EpisodeReader, file_digest
+from diwa.data.sequences import SequenceSampler, split_episodes
+from diwa.tracking import stage_run
+from diwa.world_model.evaluate import open_loop_errors
+from diwa.world_model.train import WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
+from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+
+PLAY = "data/play.hdf5"
+OUT = "data/world_model.pt"
+CHECKPOINT = "data/checkpoints/world_model.pt"
+METRICS = "data/metrics/world_model.json"
+PLOT = "data/plots/world_model_open_loop.png"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    params = load_stage_params(args.params, ["env", "world_model", "tracking"], args.overrides)
+    cfg, root = params.world_model, repo_root()
+    device = resolve_device(params.device)
+    with EpisodeReader(root / PLAY, kind="play", required_obs=params.env.obs_keys) as reader:
+        episodes = list(reader)
+    for ep in episodes:  # keep only the modalities the pipeline uses
+        ep.obs = {k: ep.obs[k] for k in params.env.obs_keys}
+    rng = np.random.default_rng(params.seed)
+    torch.manual_seed(params.seed)
+    train_ids, val_ids = split_episodes(len(episodes), cfg.val_fraction, rng)
+    train_eps, val_eps = [episodes[i] for i in train_ids], [episodes[i] for i in val_ids]
+    action_dim = episodes[0].actions.shape[1]
+    model = build_world_model({k: v.shape[1:] for k, v in episodes[0].obs.items()}, action_dim, cfg)
+    fit_normalizers(model, train_eps)
+    trainer = WorldModelTrainer(model, cfg, device)
+    train_sampler = SequenceSampler(train_eps, cfg.seq_len, rng, cfg.reset_prob)
+    val_sampler = SequenceSampler(val_eps, cfg.seq_len, np.random.default_rng(params.seed + 1))
+    phash = params_hash(params, ["env", "world_model"])
+    # A checkpoint is reusable when everything but the step budget and logging cadence is the same.
+    cadence = {"steps", "val_every", "val_batches", "checkpoint_every"}
+    resume_key = (f"{params.seed}:{','.join(params.env.obs_keys)}:"
+                  f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
+    checkpoint = root / CHECKPOINT
+    if checkpoint.exists():
+        state = torch.load(checkpoint, map_location=device, weights_only=True)
+        if state.get("resume_key") == resume_key:
+            trainer.load_state_dict(state)
+            rng.bit_generator.state = state["sampler_rng"]
+            torch.set_rng_state(state["torch_rng"])
+            print(f"resuming from {CHECKPOINT} at step {trainer.step}")
+        else:
+            print(f"ignoring {CHECKPOINT}: written for other params or data")
+    section = {"seed": params.seed, "device": params.device, "world_model": cfg.model_dump(),
+               "obs_keys": list(params.env.obs_keys)}
+    with stage_run("train_world_model", repo_root=root, cfg=params.tracking, params=section,
+                   params_hash=phash) as run:
+        start, start_step = time.perf_counter(), trainer.step
+        with progress() as bar:
+            task = bar.add_task("world model", total=cfg.steps, completed=trainer.step)
+            while trainer.step < cfg.steps:
+                terms = trainer.train_step(train_sampler.sample(cfg.batch))
+                bar.advance(task)
+                if trainer.step % params.tracking.log_every == 0:
+                    run.log_metrics({f"train/{k}": v for k, v in terms.items()}, step=trainer.step)
+                if trainer.step % cfg.val_every == 0:
+                    val = trainer.validate(val_sampler, cfg.val_batches, cfg.batch)
+                    run.log_metrics({f"val/{k}": v for k, v in val.items()}, step=trainer.step)
+                if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
+                    save_torch({**trainer.state_dict(), "resume_key": resume_key,
+                                "sampler_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
+                               checkpoint)
+        train_seconds = time.perf_counter() - start
+        val = trainer.validate(val_sampler, cfg.val_batches, cfg.batch)
+        open_loop = open_loop_errors(model, val_eps, context=cfg.eval_context, horizons=cfg.eval_horizons,
+                                     windows=cfg.eval_windows, rng=np.random.default_rng(params.seed + 2),
+                                     device=device)
+        save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / OUT)
+        key = "scene" if "scene" in open_loop else next(iter(open_loop))
+        metrics = {
+            "val_loss": val["loss"], "val": val, "steps": cfg.steps, "train_episodes": len(train_eps),
+            "val_episodes": len(val_eps),
+            "sequence_steps_per_s": (trainer.step - start_step) * cfg.batch * cfg.seq_len / max(train_seconds, 1e-9),
+            "open_loop": {"key": key, "horizons": list(cfg.eval_horizons), **open_loop[key],
+                          "by_key": open_loop},
+        }
+        write_json(root / METRICS, metrics)
+        run.log_metrics({k: v for k, v in metrics.items() if k != "open_loop"})
+        for h, m, c in zip(cfg.eval_horizons, open_loop[key]["model_error"], open_loop[key]["copy_last_error"]):
+            run.log_metrics({"open_loop/model_error": m, "open_loop/copy_last_error": c}, step=h)
+        save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), root / PLOT)
+        run.log_artifact(root / PLOT)
+        checkpoint.unlink(missing_ok=True)
+
+
+def _open_loop_plot(open_loop: dict[str, dict[str, list[float]]], horizons: Sequence[int]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(open_loop), figsize=(4.5 * len(open_loop), 3.4), squeeze=False)
+    for ax, (key, errs) in zip(axes[0], open_loop.items()):
+        ax.plot(horizons, errs["model_error"], "o-", label="world model (open loop)")
+        ax.plot(horizons, errs["copy_last_error"], "s--", label="copy last observation")
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("horizon (env steps)")
+        ax.set_ylabel("MSE (per-dim std units)" if not key.startswith("rgb_") else "pixel MSE")
+        ax.set_title(f"held-out play: {key}")
+        ax.legend()
+    return fig
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,129 @@
+"""World model: RSSM shapes, sequence sampling, training signal, featurizer consistency, checkpoints, vision."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from diwa.config import WorldModelConfig
+from diwa.data.hdf5 import Episode
+from diwa.data.sequences import SequenceSampler, split_episodes
+from diwa.world_model.evaluate import open_loop_errors
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
+                                    model_checkpoint)
+
+TINY = WorldModelConfig(deter=32, stoch=4, classes=4, hidden=32, cnn_depth=4, batch=4, seq_len=8, steps=10)
+
+
+def _episodes(n: int = 4, length: int = 30, images: bool = False, seed: int = 0) -> list[Episode]:
+    """Episodes of a point that moves by its actions; 'scene' holds the episode id (constant)."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for i in range(n):
+        actions = rng.uniform(-1, 1, (length, 2)).astype(np.float32)
+        pos = np.cumsum(np.vstack([np.zeros((1, 2)), 0.1 * actions[:-1]]), 0).astype(np.float32)
+        obs = {"proprio": pos, "scene": np.full((length, 3), i, np.float32)}
+        if images:
+            obs["rgb_static"] = rng.integers(0, 255, (length, 32, 32, 3), dtype=np.uint8)
+        episodes.append(Episode(obs=obs, actions=actions, states=np.zeros((length, 1))))
+    return episodes
+
+
+def test_sequences_never_cross_episode_boundaries() -> None:
+    sampler = SequenceSampler(_episodes(n=5, length=12), seq_len=10, rng=np.random.default_rng(0), reset_prob=0.1)
+    batch = sampler.sample(64)
+    assert batch.obs["scene"].shape == (64, 10, 3) and batch.actions.shape == (64, 10, 2)
+    ids = batch.obs["scene"][..., 0]
+    assert (ids == ids[:, :1]).all()  # one episode per window
+    assert batch.is_first[:, 0].all() and batch.is_first[:, 1:].any()
+    with pytest.raises(ValueError, match="no episode has 40 frames"):
+        SequenceSampler(_episodes(length=12), seq_len=40, rng=np.random.default_rng(0))
+
+
+def test_split_holds_out_episodes() -> None:
+    train, val = split_episodes(10, 0.2, np.random.default_rng(0))
+    assert len(val) == 2 and not set(train) & set(val) and sorted(train + val) == list(range(10))
+
+
+def test_rssm_shapes_and_imagination() -> None:
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    obs = {"proprio": torch.zeros(3, 5, 2), "scene": torch.zeros(3, 5, 3)}
+    is_first = torch.zeros(3, 5, dtype=torch.bool)
+    is_first[:, 0] = True
+    post, prior = model.rssm.observe(model.embed(obs), torch.zeros(3, 5, 2), is_first)
+    assert post.features().shape == (3, 5, 32 + 16) and prior.logits.shape == (3, 5, 4, 4)
+    z = post.z.reshape(3, 5, 4, 4)
+    assert torch.allclose(z.sum(-1), torch.ones(3, 5, 4))  # one-hot per latent
+    imagined = model.rssm.imagine(model.rssm.split_features(post.features()[:, -1]), torch.zeros(3, 7, 2))
+    assert imagined.features().shape == (3, 7, 48)
+    assert model.decode(imagined.features())["scene"].shape == (3, 7, 3)
+
+
+def test_training_reduces_loss_and_resumes_from_state_dict() -> None:
+    torch.manual_seed(0)
+    episodes = _episodes()
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY.model_copy(update={"lr": 3e-3}))
+    fit_normalizers(model, episodes)
+    trainer = WorldModelTrainer(model, TINY.model_copy(update={"lr": 3e-3}), torch.device("cpu"))
+    sampler = SequenceSampler(episodes, 8, np.random.default_rng(0))
+    first = np.mean([trainer.train_step(sampler.sample(8))["loss"] for _ in range(5)])
+    for _ in range(150):
+        trainer.train_step(sampler.sample(8))
+    last = np.mean([trainer.train_step(sampler.sample(8))["loss"] for _ in range(5)])
+    assert last < 0.5 * first
+    state = trainer.state_dict()
+    resumed = WorldModelTrainer(build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY), TINY,
+                                torch.device("cpu"))
+    resumed.load_state_dict(state)
+    assert resumed.step == trainer.step == 160
+
+
+def test_featurizer_stepwise_filtering_equals_batch_encoding(tmp_path) -> None:
+    episodes = _episodes(n=2)
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, episodes)
+    torch.save(model_checkpoint(model, TINY, 2), tmp_path / "wm.pt")
+    loaded, _ = load_world_model(str(tmp_path / "wm.pt"))
+    featurizer = Featurizer(loaded)
+    demo = episodes[1]
+    batch_feats = featurizer.filter(demo.obs, demo.actions)  # (T, D)
+    state, prev = featurizer.initial(1), np.zeros((1, 2), np.float32)
+    for t in range(demo.length):
+        state, feat = featurizer.step(state, {k: v[t: t + 1] for k, v in demo.obs.items()}, prev,
+                                      np.array([t == 0]))
+        np.testing.assert_allclose(feat[0], batch_feats[t], atol=1e-5)
+        prev = demo.actions[t: t + 1]
+    both = featurizer.filter_batch({k: np.stack([e.obs[k] for e in episodes]) for k in demo.obs},
+                                   np.stack([e.actions for e in episodes]))
+    np.testing.assert_allclose(both[1], batch_feats, atol=1e-5)
+    future = featurizer.imagine(batch_feats[:3], np.zeros((3, 4, 2), np.float32))
+    assert future.shape == (3, 4, featurizer.feat_dim)
+
+
+def test_open_loop_reports_model_and_copy_last_errors() -> None:
+    episodes = _episodes(n=2, length=40)
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, episodes)
+    errors = open_loop_errors(model, episodes, context=4, horizons=[1, 2, 8], windows=6,
+                              rng=np.random.default_rng(0), device=torch.device("cpu"))
+    assert set(errors) == {"proprio", "scene"}
+    assert errors["scene"]["copy_last_error"] == [0.0, 0.0, 0.0]  # the scene never changes
+    assert all(e > 0 for e in errors["proprio"]["copy_last_error"])  # the point moves
+    assert len(errors["proprio"]["model_error"]) == 3
+
+
+def test_vision_variant_trains_and_featurizes() -> None:
+    episodes = _episodes(n=2, images=True)
+    shapes = {"proprio": (2,), "rgb_static": (32, 32, 3)}
+    for e in episodes:
+        e.obs.pop("scene")
+    model = build_world_model(shapes, 2, TINY)
+    fit_normalizers(model, episodes)
+    trainer = WorldModelTrainer(model, TINY, torch.device("cpu"))
+    terms = trainer.train_step(SequenceSampler(episodes, 8, np.random.default_rng(0)).sample(2))
+    assert np.isfinite(terms["recon_rgb_static"])
+    feats = Featurizer(model).filter(episodes[0].obs, episodes[0].actions)
+    assert feats.shape == (30, 48)
+    decoded = Featurizer(model).decode(feats[:2])
+    assert decoded["rgb_static"].shape == (2, 32, 32, 3)
