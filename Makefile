@@ -6,7 +6,7 @@ export DVC_NO_ANALYTICS := 1
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS := 120
 
-.PHONY: all setup repro test test-fast bench experts mlflow-ui clean
+.PHONY: all setup repro flow schedule compare test test-fast bench experts mlflow-ui clean
 
 all: setup repro  ## set everything up and run the whole pipeline at the default scale
 
@@ -17,6 +17,15 @@ repro: setup  ## dvc repro of the whole DAG, grouped as one pipeline run in MLfl
 	DIWA_PIPELINE_RUN_ID=$$(python -c 'import uuid; print(uuid.uuid4().hex)') dvc repro
 	dvc metrics show
 
+flow: setup  ## the same DAG as a Prefect flow (parallel per-skill stages, retries, one MLflow parent run)
+	python -m pipelines.flow
+
+schedule: setup  ## serve the flow on its cron schedule and on new data (starts a local Prefect server)
+	diwa schedule
+
+compare: setup  ## table of pipeline runs from MLflow
+	diwa compare
+
 test: setup  ## the whole test suite (what CI runs)
 	python -m pytest -q
 
@@ -25,6 +34,7 @@ test-fast: setup  ## unit tests only (skips the end-to-end pipeline tests)
 
 bench: setup  ## benchmarks (print measured rates and ratios)
 	python bench/collect.py
+	python bench/world_model.py
 
 experts: setup  ## success table of the scripted experts, 100 episodes per skill
 	diwa experts --episodes 100

@@ -11,8 +11,8 @@ env:
   render_backend: auto # auto | osmesa | egl | glfw  (used only when an rgb_* key is asked for)
 
 play:
-  episodes: 24
-  steps_per_episode: 500
+  episodes: 80
+  steps_per_episode: 150
   noise: 0.1           # std of Gaussian noise on the play agent's actions
 
 demos:

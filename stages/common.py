@@ -28,6 +28,10 @@ def parse_args(description: str, argv: Sequence[str] | None = None,
                         help="override a param, e.g. --set demos.episodes=5 (repeatable)")
     if add_arguments is not None:
         add_arguments(parser)
+    if os.environ.get("DIWA_TORCH_THREADS"):  # e.g. 1 per stage when a flow runs stages in parallel
+        import torch
+
+        torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
     return parser.parse_args(argv)
 
 

@@ -2,6 +2,8 @@
 
   diwa experts --episodes N [--json]   success table of each skill's scripted expert
   diwa inspect FILE                    validate an HDF5 dataset and summarise it
+  diwa schedule [--cron ...]           serve the pipeline flow on a schedule and on new data (Prefect)
+  diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
 """
 from __future__ import annotations
 
@@ -91,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="an HDF5 file written by collect_play or collect_demos")
     p.add_argument("--kind", choices=["play", "demos"], help="fail unless the file is of this kind")
     p.set_defaults(func=cmd_inspect)
+    from diwa.cli_orchestration import add_subcommands
+
+    add_subcommands(sub)
     return parser
 
 

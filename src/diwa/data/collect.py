@@ -64,10 +64,19 @@ def record_episode(
 
 def play_episodes(spec: EnvSpec, env: gym.Env, *, episodes: int, steps: int, seed: int,
                   noise: float = 0.1) -> Iterator[Episode]:
-    """Long task-agnostic episodes from the env's play agent (no success labels)."""
+    """Long task-agnostic episodes from the env's play agent (no success labels).
+
+    An agent with `begin_episode(rng)` is kept across episodes (so it can balance what it plays
+    with over the whole session); otherwise a new agent is made per episode.
+    """
+    agent: Agent | None = None
     for i in range(episodes):
         reset_seed, rng = episode_rng(seed, "play", i)
-        episode, _ = record_episode(env, lambda e: spec.make_play_agent(rng, noise), seed=reset_seed, max_steps=steps)
+        if agent is not None and hasattr(agent, "begin_episode"):
+            agent.begin_episode(rng)
+        else:
+            agent = spec.make_play_agent(rng, noise)
+        episode, _ = record_episode(env, lambda e: agent, seed=reset_seed, max_steps=steps)
         episode.success = None
         yield episode
 

@@ -66,8 +66,13 @@ class PlayAgent:
         self._last_scene: np.ndarray | None = None
         self._finished_object: str | None = None  # object of the last skill segment that was not abandoned
 
+    def begin_episode(self, rng: np.random.Generator) -> None:
+        """Start a new episode with its own RNG; coverage counts carry over (one operator, one session)."""
+        self.rng, self.current, self.budget = rng, None, 0
+        self._last_scene, self._finished_object = None, None
+
     def _pick_object(self) -> str:
-        """The object that has moved least so far in this episode (coverage, as instructed operators give)."""
+        """The object that has moved least so far (coverage, as instructed operators give)."""
         return min(OBJECT_JOINT, key=lambda o: (self.moved_frames[o], self.rng.random()))
 
     def _next_segment(self, env: PlayTableEnv) -> None:

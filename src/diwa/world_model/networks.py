@@ -26,6 +26,9 @@ def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 2) -> nn.Sequentia
     return nn.Sequential(*blocks)
 
 
+STD_FLOOR = 0.01  # 1 cm, 0.01 rad: smaller spreads are physics jitter, not signal worth amplifying
+
+
 class VectorNormalizer(nn.Module):
     """Standardises a vector observation with dataset statistics kept in the checkpoint, then symlog."""
 
@@ -37,7 +40,7 @@ class VectorNormalizer(nn.Module):
     def fit(self, data: torch.Tensor) -> None:
         """Set mean and std from data (N, D)."""
         self.mean.copy_(data.mean(0))
-        self.std.copy_(data.std(0).clamp_min(1e-3))
+        self.std.copy_(data.std(0).clamp_min(STD_FLOOR))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return symlog((x - self.mean) / self.std)

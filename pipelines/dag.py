@@ -1,0 +1,170 @@
+"""The DAG as DVC itself sees it: stages (foreach items expanded), their upstream stages, their files."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from diwa.errors import DiwaError
+
+# Stages whose outputs are the pipeline's raw data: the new-data trigger fingerprints them.
+DATA_STAGE_PREFIXES = ("collect_",)
+
+
+class DagError(DiwaError):
+    """The DVC project cannot be read, or a stage name does not exist."""
+
+
+@dataclass(frozen=True)
+class DagStage:
+    """One runnable DVC stage: `name` is DVC's address (`collect_demos@open_drawer`)."""
+
+    name: str
+    cmd: str
+    upstream: tuple[str, ...] = ()
+    outs: tuple[str, ...] = ()
+    metrics: tuple[str, ...] = field(default=(), compare=False)
+
+    @property
+    def group(self) -> str:
+        """The dvc.yaml entry the stage comes from (`collect_demos` for `collect_demos@open_drawer`)."""
+        return self.name.split("@", 1)[0]
+
+
+@dataclass(frozen=True)
+class Fingerprint:
+    """A digest of the data stages' recorded outputs (path -> md5 from dvc.lock and .dvc files)."""
+
+    digest: str
+    parts: dict[str, str]
+
+
+def find_root(start: str | Path | None = None) -> Path:
+    """The DVC repository root containing `start` (default: the current directory)."""
+    from dvc.exceptions import NotDvcRepoError
+    from dvc.repo import Repo
+
+    try:
+        return Path(Repo.find_root(str(Path(start or os.getcwd()).resolve())))
+    except NotDvcRepoError:
+        raise DagError(f"{start or os.getcwd()}: not inside a DVC repository (no .dvc/ found)") from None
+
+
+def _rel(root: str, path: str) -> str:
+    return os.path.relpath(path, root)
+
+
+def _address(stage, root: str) -> str:  # noqa: ANN001 - a dvc Stage
+    """DVC's stage address relative to the repo root (DVC's own `addressing` is relative to the cwd)."""
+    dvcfile = _rel(root, stage.dvcfile.path)
+    return stage.name if dvcfile == "dvc.yaml" else f"{dvcfile}:{stage.name}"
+
+
+def _index_stages(root: Path):  # noqa: ANN202 - dvc types
+    from dvc.exceptions import DvcException
+    from dvc.repo import Repo
+
+    try:
+        repo = Repo(str(root))
+    except DvcException as err:
+        raise DagError(f"{root}: {err}") from None
+    try:
+        return repo, list(repo.index.stages), repo.index.graph
+    except DvcException as err:
+        repo.close()
+        raise DagError(f"{root}: dvc.yaml: {err}") from None
+
+
+def _toposort(stages: list[DagStage]) -> list[DagStage]:
+    """Dependencies first; otherwise keep dvc.yaml order (DVC has already rejected cycles)."""
+    done: set[str] = set()
+    order: list[DagStage] = []
+    pending = list(stages)
+    while pending:
+        ready = next(s for s in pending if all(u in done for u in s.upstream))
+        pending.remove(ready)
+        done.add(ready.name)
+        order.append(ready)
+    return order
+
+
+def load_dag(root: str | Path) -> list[DagStage]:
+    """Every stage with a command, in dependency order, read from DVC's index (dvc.yaml + foreach)."""
+    from dvc.stage import PipelineStage
+
+    repo, stages, graph = _index_stages(Path(root))
+    try:
+        names = {s: _address(s, repo.root_dir) for s in stages if isinstance(s, PipelineStage) and s.cmd}
+        dag = []
+        for s, name in names.items():
+            # DVC's graph points from a stage to the stages it depends on.
+            upstream = tuple(sorted(names[d] for d in graph.successors(s) if d in names))
+            cmd = s.cmd if isinstance(s.cmd, str) else " && ".join(s.cmd)
+            dag.append(DagStage(name=name, cmd=cmd, upstream=upstream,
+                                outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
+                                metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric)))
+        return _toposort(dag)
+    finally:
+        repo.close()
+
+
+def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:
+    """Which of `names` DVC finds out of date, by the check `dvc repro` makes (`Stage.changed()`).
+
+    Returns None when DVC's repo lock is busy (another dvc command is running): then ask nothing.
+    """
+    from dvc.lock import LockError
+    from dvc.repo import lock_repo
+
+    wanted = set(names)
+    repo, _, _ = _index_stages(Path(root))
+    try:
+        with lock_repo(repo):
+            return {name for s in repo.index.stages if (name := _address(s, repo.root_dir)) in wanted and s.changed()}
+    except LockError:
+        return None
+    finally:
+        repo.close()
+
+
+def select_stages(dag: Sequence[DagStage], names: Iterable[str] | None) -> list[DagStage]:
+    """The named stages (exact name, or a foreach group like `collect_demos`) plus everything upstream."""
+    names = list(names or [])
+    if not names:
+        return list(dag)
+    by_name = {s.name: s for s in dag}
+    wanted: set[str] = set()
+    for name in names:
+        hits = [s.name for s in dag if s.name == name or s.group == name]
+        if not hits:
+            raise DagError(f"unknown stage {name!r} (stages: {', '.join(s.name for s in dag)})")
+        wanted.update(hits)
+    todo = list(wanted)
+    while todo:
+        for up in by_name[todo.pop()].upstream:
+            if up not in wanted:
+                wanted.add(up)
+                todo.append(up)
+    return [s for s in dag if s.name in wanted]
+
+
+def data_fingerprint(root: str | Path, prefixes: Sequence[str] = DATA_STAGE_PREFIXES) -> Fingerprint:
+    """Digest of the md5s DVC records for the data stages' outputs and for `dvc add`-ed data."""
+    from dvc.stage import PipelineStage
+
+    repo, stages, _ = _index_stages(Path(root))
+    try:
+        parts: dict[str, str] = {}
+        for s in stages:
+            is_data_stage = isinstance(s, PipelineStage) and s.name.split("@", 1)[0].startswith(tuple(prefixes))
+            if is_data_stage or s.is_data_source or s.is_import:
+                for out in s.outs:
+                    if not out.metric and not out.plot:
+                        parts[_rel(repo.root_dir, out.fs_path)] = out.hash_info.value or "missing"
+    finally:
+        repo.close()
+    blob = json.dumps(parts, sort_keys=True).encode()
+    return Fingerprint(digest=hashlib.sha256(blob).hexdigest()[:16], parts=parts)

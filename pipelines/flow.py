@@ -1,0 +1,247 @@
+"""The Prefect flow over the DVC DAG: each stage is a task running `dvc repro --single-item <stage>`.
+
+  python -m pipelines.flow [--stages NAME ...] [--params-set KEY=VALUE ...]
+                           [--task-runner threads|dask] [--max-workers N] [--dask-address tcp://HOST:8786]
+
+DVC decides what is out of date (an unchanged stage prints "Stage ... didn't change, skipping");
+Prefect orders the stages, runs independent ones in parallel, retries failures with backoff and
+keeps every stage's output in the flow run's logs. One MLflow parent run per flow run.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import logging
+import os
+import sys
+import uuid
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from prefect import Flow, flow, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+from prefect.futures import PrefectFuture
+from prefect.runtime import flow_run as flow_run_ctx
+from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
+
+from diwa.cli_orchestration import add_runner_arguments, check_runner_arguments
+from diwa.config import TrackingConfig
+from diwa.errors import DiwaError
+from pipelines.dag import DagStage, changed_stages, data_fingerprint, find_root, load_dag, select_stages
+from pipelines.params import apply_params_set
+from pipelines.runs import finish_parent_run, last_fingerprint, start_parent_run, tracking_config
+from pipelines.stage import Outcome, run_stage_process
+
+FLOW_NAME = "diwa-pipeline"
+LOCK_FILE = ".dvc/tmp/diwa-flow.lock"
+TASK_RUNNERS = ("threads", "dask")  # the choices of diwa.cli_orchestration.add_runner_arguments
+
+
+class PipelineFailed(RuntimeError):
+    """One or more stages failed; the message names them with their last output lines."""
+
+
+@contextlib.contextmanager
+def flow_lock(root: Path, wait: bool = True) -> Iterator[bool]:
+    """Hold the repository's flow lock (one flow run per checkout); yields False if busy and not waiting."""
+    path = root / LOCK_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def backoff(retries: int, first_delay_s: float) -> list[float]:
+    """Retry delays that double: first_delay_s, 2*first_delay_s, ... (one per retry)."""
+    return [first_delay_s * 2 ** i for i in range(retries)]
+
+
+@task(name="dvc-stage", task_run_name="{name}", cache_policy=NO_CACHE, persist_result=False)
+def run_stage(name: str, root: str, extra_env: dict[str, str], up_to_date: bool = False) -> str:
+    """Reproduce one DVC stage (DVC skips it when up to date); its output goes to the task run's log."""
+    logger = get_run_logger()
+    if up_to_date:  # DVC's check at the start of the flow run said so, and nothing upstream runs
+        logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", name)
+        return Outcome.SKIPPED.value
+    return run_stage_process(name, Path(root), extra_env, logger.info).value
+
+
+def _outcome(future: PrefectFuture[Any]) -> tuple[str, str]:
+    state = future.state
+    if state.is_completed():
+        return future.result(), ""
+    if state.is_failed() or state.is_crashed():
+        err = future.result(raise_on_failure=False)
+        return Outcome.FAILED.value, str(err) if isinstance(err, BaseException) else (state.message or state.name)
+    return Outcome.NOT_RUN.value, state.message or state.name
+
+
+def may_run(dag: Sequence[DagStage], changed: set[str] | None) -> set[str]:
+    """Stages that need `dvc repro`: the changed ones and everything downstream of them (all if unknown)."""
+    if changed is None:
+        return {s.name for s in dag}
+    out: set[str] = set()
+    for stage in dag:  # dependency order: upstream stages are decided first
+        if stage.name in changed or any(u in out for u in stage.upstream):
+            out.add(stage.name)
+    return out
+
+
+def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retries: int,
+            retry_delay_s: float) -> tuple[dict[str, str], dict[str, str]]:
+    """Submit every stage after its upstream stages; return (stage -> outcome, stage -> error message).
+
+    One in-process DVC check first (about a second) spares a `dvc repro` process (about two seconds
+    each) for every stage that is up to date with nothing upstream of it to run; the others run
+    `dvc repro --single-item`, which checks again and may still skip them.
+    """
+    stage_task = run_stage.with_options(retries=retries, retry_delay_seconds=backoff(retries, retry_delay_s))
+    to_run = may_run(dag, changed_stages(root, [s.name for s in dag]))
+    futures: dict[str, PrefectFuture[Any]] = {}
+    for stage in dag:  # dag is in dependency order
+        futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env, up_to_date=stage.name not in to_run,
+                                                wait_for=[futures[u] for u in stage.upstream if u in futures])
+    outcomes, errors = {}, {}
+    for name, future in futures.items():
+        future.wait()
+        outcomes[name], message = _outcome(future)
+        if outcomes[name] == Outcome.FAILED.value:
+            errors[name] = message
+    return outcomes, errors
+
+
+def _has_new_data(root: Path, cfg: TrackingConfig) -> bool:
+    """Whether the data fingerprint differs from the one the last pipeline run recorded in MLflow."""
+    logger = get_run_logger()
+    current, last = data_fingerprint(root).digest, last_fingerprint(root, cfg)
+    if current == last:
+        logger.info("no new data: fingerprint %s is the one the last pipeline run recorded", current)
+        return False
+    logger.info("new data: fingerprint %s (last pipeline run recorded %s)", current, last)
+    return True
+
+
+def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selected: Sequence[DagStage],
+                 params_set: Sequence[str], retries: int,
+                 retry_delay_s: float) -> tuple[dict[str, str], dict[str, str]]:
+    """Run the selected stages as children of one MLflow parent run, closed even if the flow crashes."""
+    pipeline_run_id = os.environ.get("DIWA_PIPELINE_RUN_ID") or str(flow_run_ctx.id or uuid.uuid4()).replace("-", "")
+    parent = start_parent_run(root, cfg, pipeline_run_id, {"diwa.prefect_flow_run_id": str(flow_run_ctx.id),
+                                                           "diwa.params_set": " ".join(params_set)})
+    outcomes: dict[str, str] = {}
+    errors: dict[str, str] = {}
+    status = "FAILED"
+    try:
+        outcomes, errors = run_dag(selected, root, parent.env, retries, retry_delay_s)
+        status = "FAILED" if errors else "FINISHED"
+    finally:
+        finish_parent_run(parent, root, dag, outcomes, data_fingerprint(root).digest, status)
+    return outcomes, errors
+
+
+@flow(name=FLOW_NAME, task_runner=ThreadPoolTaskRunner(max_workers=os.cpu_count() or 2))
+def pipeline(repo: str | None = None, stages: list[str] | None = None, params_set: list[str] | None = None,
+             retries: int = 2, retry_delay_s: float = 5.0, only_if_new_data: bool = False) -> dict[str, str]:
+    """Run the DVC DAG (or `stages` and their upstream stages); return stage -> ran/skipped/restored/...."""
+    logger = get_run_logger()
+    root = find_root(repo)
+    with flow_lock(root, wait=not only_if_new_data) as locked:
+        if not locked:
+            logger.info("another pipeline run holds %s: skipping this new-data check", root / LOCK_FILE)
+            return {}
+        cfg = tracking_config(root)
+        if only_if_new_data and not _has_new_data(root, cfg):
+            return {}
+        if params_set:
+            apply_params_set(root / "params.yaml", params_set)
+            logger.warning("--params-set wrote %s into %s (kept after the run, like `dvc exp run -S`)",
+                           " ".join(params_set), root / "params.yaml")
+        dag = load_dag(root)
+        selected = select_stages(dag, stages)
+        logger.info("%d stage(s): %s", len(selected), ", ".join(s.name for s in selected))
+        outcomes, errors = _run_tracked(root, cfg, dag, selected, params_set or [], retries, retry_delay_s)
+        for name, outcome in outcomes.items():
+            logger.info("%-40s %s", name, outcome)
+        if errors:
+            raise PipelineFailed(f"{len(errors)} stage(s) failed: " + "; ".join(f"{n}: {m}" for n, m in errors.items()))
+        return outcomes
+
+
+def make_task_runner(kind: str = "threads", max_workers: int | None = None,
+                     dask_address: str | None = None) -> TaskRunner:
+    """Threads (default), or Dask: a scheduler at `dask_address`, else a local cluster of `max_workers`."""
+    if kind == "threads":
+        if dask_address:
+            raise DiwaError("--dask-address needs --task-runner dask")
+        return ThreadPoolTaskRunner(max_workers=max_workers or os.cpu_count() or 2)
+    if kind == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        logging.getLogger("distributed").setLevel(logging.WARNING)  # not every worker start and stop
+        if dask_address:
+            return DaskTaskRunner(address=dask_address)
+        # Stages run as `dvc` subprocesses, so worker threads are enough: no worker processes to start.
+        return DaskTaskRunner(cluster_kwargs={"n_workers": max_workers or 2, "threads_per_worker": 1,
+                                              "processes": False, "dashboard_address": None})
+    raise DiwaError(f"unknown task runner {kind!r} (choose from: {', '.join(TASK_RUNNERS)})")
+
+
+def build_flow(task_runner: str = "threads", max_workers: int | None = None,
+               dask_address: str | None = None) -> Flow[..., dict[str, str]]:
+    """The pipeline flow with the chosen task runner."""
+    return pipeline.with_options(task_runner=make_task_runner(task_runner, max_workers, dask_address))
+
+
+def check_inputs(repo: str | None, stages: Sequence[str] | None, params_set: Sequence[str] | None) -> Path:
+    """Fail fast, before Prefect starts, on a bad repo, stage name or override; return the repo root."""
+    from diwa.config import load_params
+
+    root = find_root(repo)
+    if params_set:
+        load_params(root / "params.yaml", params_set)
+    elif stages:  # with --params-set the DAG (e.g. the foreach items) may change: the flow checks then
+        select_stages(load_dag(root), stages)
+    return root
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: run the flow once; exit 0 if every stage succeeded, 1 if one failed, 2 on bad input."""
+    parser = argparse.ArgumentParser(prog="python -m pipelines.flow", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--stages", nargs="+", metavar="NAME",
+                        help="run these stages (or foreach groups) and their upstream stages only")
+    parser.add_argument("--params-set", nargs="+", metavar="KEY=VALUE",
+                        help="edit params.yaml IN PLACE before running (kept afterwards, like dvc exp run -S)")
+    add_runner_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        check_runner_arguments(args)
+        root = check_inputs(args.repo, args.stages, args.params_set)
+        if args.params_set:
+            print(f"warning: --params-set edits {root / 'params.yaml'} in place and leaves it changed "
+                  f"(`git diff params.yaml` shows it, `git checkout params.yaml` undoes it)", file=sys.stderr)
+        flow_fn = build_flow(args.task_runner, args.max_workers, args.dask_address)
+    except DiwaError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    state = flow_fn(repo=str(root), stages=args.stages, params_set=args.params_set, retries=args.retries,
+                    retry_delay_s=args.retry_delay, return_state=True)
+    if not state.is_completed():
+        print(f"error: {state.message}", file=sys.stderr)
+        return 1
+    for name, outcome in state.result().items():
+        print(f"{name}: {outcome}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Run one DVC stage as `dvc repro --single-item`, streaming its output line by line."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from collections import deque
+from collections.abc import Callable, Mapping
+from enum import StrEnum
+from pathlib import Path
+
+# DVC's own words for what it did with a stage (dvc/stage/__init__.py, run.py, cache.py).
+_RAN = re.compile(r"^Running stage '(?P<name>[^']+)'")
+_SKIPPED = re.compile(r"^Stage '(?P<name>[^']+)' didn't change, skipping")
+_RESTORED = re.compile(r"^Stage '(?P<name>[^']+)' is cached - skipping run, checking out outputs")
+TAIL_LINES = 15
+
+
+class Outcome(StrEnum):
+    """What DVC did with a stage."""
+
+    RAN = "ran"            # the command ran (DVC found a changed dep, param or out)
+    SKIPPED = "skipped"    # up to date: DVC printed "didn't change, skipping"
+    RESTORED = "restored"  # found in DVC's run cache: outputs checked out, command not run
+    FAILED = "failed"
+    NOT_RUN = "not run"    # an upstream stage failed
+
+
+class StageFailed(RuntimeError):
+    """`dvc repro` of a stage exited non-zero; the message ends with the last lines it printed."""
+
+
+def dvc_command(name: str) -> list[str]:
+    """The command that reproduces one stage: DVC checks it is out of date and commits it to dvc.lock."""
+    # --wait-for-lock: parallel `dvc repro` processes queue for the repo lock instead of failing after 3 s.
+    return [sys.executable, "-m", "dvc", "--wait-for-lock", "repro", "--single-item", name]
+
+
+def stage_env(extra: Mapping[str, str]) -> dict[str, str]:
+    """This process's environment with this Python first on PATH, unbuffered output and `extra` added."""
+    env = dict(os.environ)
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    env.setdefault("DVC_NO_ANALYTICS", "1")
+    env["PYTHONUNBUFFERED"] = "1"  # stage output reaches the log as it is printed
+    env.update(extra)
+    return env
+
+
+def outcome_of(lines: list[str], name: str) -> Outcome:
+    """Read DVC's output for what it did with the stage (`ran` unless DVC said it skipped or restored)."""
+    for line in lines:
+        for pattern, outcome in ((_SKIPPED, Outcome.SKIPPED), (_RESTORED, Outcome.RESTORED), (_RAN, Outcome.RAN)):
+            m = pattern.match(line.strip())
+            if m and m.group("name") == name:
+                return outcome
+    return Outcome.RAN
+
+
+def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
+                      log: Callable[[str], None]) -> Outcome:
+    """Run `dvc repro --single-item name` in `root`, passing each output line to `log`; raise StageFailed."""
+    proc = subprocess.Popen(dvc_command(name), cwd=root, env=stage_env(extra_env), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, bufsize=1,
+                            errors="replace")
+    status_lines: list[str] = []  # DVC's lines about the stage (a stage can print a lot)
+    tail: deque[str] = deque(maxlen=TAIL_LINES)
+    assert proc.stdout is not None
+    try:
+        for raw in proc.stdout:
+            line = raw.rstrip("\n").split("\r")[-1]  # keep the last state of a redrawn progress line
+            if not line.strip():
+                continue
+            log(line)
+            tail.append(line)
+            if line.startswith(("Running stage", "Stage '")):
+                status_lines.append(line)
+    except BaseException:  # cancelled or interrupted: do not leave the stage running
+        proc.terminate()
+        proc.wait(timeout=30)
+        raise
+    rc = proc.wait()
+    if rc != 0:
+        said = [line for line in tail if not line.startswith(("Running stage", "> "))]  # drop DVC's echo
+        raise StageFailed(f"stage {name!r} failed (dvc exit code {rc}):\n" + "\n".join(said))
+    return outcome_of(status_lines, name)

@@ -1,0 +1,153 @@
+"""`diwa schedule`: cron + new-data deployments served against a real Prefect server on loopback."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO
+from diwa.cli_orchestration import add_subcommands
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("DVC_NO_ANALYTICS", "1")
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from pipelines.schedule import SERVER_PID, ScheduleError, check_cron, healthy, prefect_api  # noqa: E402
+
+HELLO_DAG = '''\
+stages:
+  hello:
+    cmd: python -c "open('hello.txt', 'w').write('hi')"
+    outs:
+      - hello.txt
+'''
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(1)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _schedule_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_subcommands(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["schedule", *argv])
+
+
+def hello_repo(path: Path) -> Path:
+    """A git + DVC repository with this checkout's pipelines/ and a one-stage dvc.yaml."""
+    from dvc.repo import Repo
+
+    path.mkdir()
+    subprocess.run(["git", "init", "-q"], cwd=path, check=True)
+    Repo.init(str(path)).close()
+    shutil.copytree(REPO / "pipelines", path / "pipelines", ignore=shutil.ignore_patterns("__pycache__"))
+    (path / "dvc.yaml").write_text(HELLO_DAG)
+    return path
+
+
+def test_bad_cron_and_unreachable_api_are_one_line_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert check_cron("*/15 2-4 * * 1-5") == "*/15 2-4 * * 1-5"
+    with pytest.raises(ScheduleError, match="--cron '0 3 \\* \\*': .*expected five fields"):
+        check_cron("0 3 * *")
+    with pytest.raises(ScheduleError, match="--timezone 'Mars/Base'"):
+        check_cron("0 3 * * *", "Mars/Base")
+    monkeypatch.setenv("PREFECT_API_URL", f"http://127.0.0.1:{_free_port()}/api")
+    with pytest.raises(ScheduleError, match="no healthy Prefect API there"), prefect_api(tmp_path):
+        pass
+    monkeypatch.delenv("PREFECT_API_URL")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(ScheduleError, match="is in use: choose --port"), \
+                prefect_api(tmp_path, port=busy.getsockname()[1]):
+            pass
+
+
+def test_schedule_command_checks_its_flags_before_starting_anything(tmp_path: Path) -> None:
+    from diwa.cli_orchestration import cmd_schedule
+    from diwa.errors import DiwaError
+
+    repo = hello_repo(tmp_path / "r")
+    with pytest.raises(DiwaError, match="--cron 'daily'"):
+        cmd_schedule(_schedule_args("--repo", str(repo), "--cron", "daily"))
+    with pytest.raises(DiwaError, match="unknown stage 'nope' \\(stages: hello\\)"):
+        cmd_schedule(_schedule_args("--repo", str(repo), "--stages", "nope"))
+    with pytest.raises(DiwaError, match="no pipelines/flow.py"):
+        cmd_schedule(_schedule_args("--repo", str(_bare_dvc_repo(tmp_path / "bare"))))
+
+
+def _bare_dvc_repo(path: Path) -> Path:
+    from dvc.repo import Repo
+
+    path.mkdir()
+    subprocess.run(["git", "init", "-q"], cwd=path, check=True)
+    Repo.init(str(path)).close()
+    return path
+
+
+@pytest.mark.slow
+def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server(tmp_path: Path) -> None:
+    from prefect.client.orchestration import SyncPrefectClient
+
+    repo = hello_repo(tmp_path / "repo")
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}/api"
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'm.db'}",
+               PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "diwa.cli_orchestration", "schedule", "--repo", str(repo), "--port", str(port),
+           "--cron", "30 4 * * 1-5", "--timezone", "Europe/Berlin", "--poll-interval", "3600",
+           "--server-timeout", "150"]
+    started = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    deployments: dict = {}
+    try:
+        deadline = time.monotonic() + 240
+        while len(deployments) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, f"diwa schedule exited {proc.returncode}:\n{proc.stdout.read()}"
+            if healthy(url):
+                with SyncPrefectClient(api=url) as client:
+                    deployments = {d.name: d for d in client.read_deployments()}
+            time.sleep(1)
+        ready = time.perf_counter() - started
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)  # what a supervisor's stop does
+        try:
+            out, _ = proc.communicate(timeout=90)
+        finally:
+            pid_file = repo / SERVER_PID
+            if pid_file.exists():  # the server outlived diwa schedule: clean up, the assertions below fail
+                with contextlib.suppress(ProcessLookupError, ValueError):
+                    os.killpg(int(pid_file.read_text()), signal.SIGKILL)
+    print(f"\ndiwa schedule: server started and deployments registered in {ready:.1f} s")
+    assert set(deployments) == {"scheduled", "new-data"}, out
+    cron, poll = deployments["scheduled"], deployments["new-data"]
+    assert [(s.schedule.cron, s.schedule.timezone, s.active) for s in cron.schedules] == \
+        [("30 4 * * 1-5", "Europe/Berlin", True)]
+    assert [s.schedule.interval for s in poll.schedules] == [datetime.timedelta(hours=1)]
+    assert cron.parameters["repo"] == str(repo) and "only_if_new_data" not in cron.parameters
+    assert poll.parameters["only_if_new_data"] is True
+    assert f"serving diwa-pipeline on {url}: cron '30 4 * * 1-5', new-data check every 3600 s" in out
+    assert proc.returncode == 0, out
+    assert not _port_open(port) and not (repo / SERVER_PID).exists(), "the Prefect server was left running"
