@@ -8,7 +8,6 @@ the model is written.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np

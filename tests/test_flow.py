@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from conftest import REPO, copy_repo
 
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -315,21 +315,12 @@ def test_dask_task_runner_on_a_local_two_worker_cluster(tmp_path: Path, prefect_
 # ---------------------------------------------------------------- the tiny real pipeline
 
 
-def _copy_repo(dest: Path) -> None:
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
-                           capture_output=True, text=True, check=True).stdout.split()
-    for name in files:
-        if (REPO / name).is_file():
-            (dest / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(REPO / name, dest / name)
-
-
 def tiny_repo(work: Path) -> Path:
     """A copy of this repository (a git repo of its own) at the tiny play scale, without dvc.lock."""
     import yaml
 
     work.mkdir()
-    _copy_repo(work)
+    copy_repo(work)
     params = yaml.safe_load((work / "params.yaml").read_text())
     params["play"].update(TINY_PLAY)
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -14,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import copy_repo
 from diwa.data.hdf5 import EpisodeReader
 
 TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
@@ -22,15 +21,6 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
                         "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
                         "eval_horizons": [1, 2, 4, 8], "eval_windows": 8}}
-
-
-def _copy_repo(dest: Path) -> None:
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO,
-                           capture_output=True, text=True, check=True).stdout.split()
-    for name in files:
-        if (REPO / name).is_file():
-            (dest / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(REPO / name, dest / name)
 
 
 def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -43,7 +33,7 @@ def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedP
 def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[str, str]) -> None:
     work = tmp_path / "repo"
     work.mkdir()
-    _copy_repo(work)
+    copy_repo(work)
     params = yaml.safe_load((work / "params.yaml").read_text())
     for section, values in TINY.items():
         params[section].update(values)
