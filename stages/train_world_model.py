@@ -17,7 +17,7 @@ from diwa.config import load_stage_params, params_hash, resolve_device, section_
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.sequences import SequenceSampler, split_episodes
 from diwa.tracking import stage_run
-from diwa.world_model.evaluate import open_loop_errors
+from diwa.world_model.evaluate import image_strip, open_loop_errors
 from diwa.world_model.train import WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
@@ -101,6 +101,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             run.log_metrics({"open_loop/model_error": m, "open_loop/copy_last_error": c}, step=h)
         save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), root / PLOT)
         run.log_artifact(root / PLOT)
+        for key in model.image_keys:  # real (top) vs imagined (bottom) frames, for people to look at
+            strip = image_strip(model, val_eps, key=key, context=cfg.eval_context, horizons=cfg.eval_horizons,
+                                rng=np.random.default_rng(params.seed + 3), device=device)
+            run.log_image(strip, f"open_loop_{key}.png")
         checkpoint.unlink(missing_ok=True)
 
 

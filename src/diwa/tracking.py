@@ -146,6 +146,10 @@ class StageRun:
         """Copy a local file or folder into the run's artifacts."""
         self.client.log_artifact(self.run_id, str(path), artifact_path)
 
+    def log_image(self, image: Any, name: str) -> None:
+        """Log an (H, W, 3) uint8 array as image artifact file `name` (e.g. 'open_loop.png')."""
+        self.client.log_image(self.run_id, image, artifact_file=name)
+
     def log_dict(self, d: Mapping[str, Any], name: str) -> None:
         """Log a mapping as a JSON (or YAML, by extension) artifact file `name`."""
         self.client.log_dict(self.run_id, dict(d), name)

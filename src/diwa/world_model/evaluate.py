@@ -19,15 +19,10 @@ def _windows(episodes: list[Episode], length: int, count: int, rng: np.random.Ge
 
 
 @torch.inference_mode()
-def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int, horizons: Sequence[int],
-                     windows: int, rng: np.random.Generator, device: torch.device) -> dict[str, dict[str, list[float]]]:
-    """Filter `context` real frames, imagine ahead with the recorded actions, compare to the real frames.
-
-    Vector keys: mean squared error in units of the dataset std per dimension; images: mean squared
-    error of pixels in [0, 1]. Returns {key: {"model_error": [...], "copy_last_error": [...]}} per horizon.
-    """
-    horizon = max(horizons)
-    picks = _windows(episodes, context + horizon, windows, rng)
+def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
+                      horizon: int, device: torch.device) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Real frames (N, context + horizon, ...) of windows `picks` and the model's open-loop predictions
+    (N, horizon, ...) of the frames after the context, from the recorded actions."""
     obs = {k: torch.from_numpy(np.stack([episodes[i].obs[k][s: s + context + horizon] for i, s in picks])).to(device)
            for k in model.obs_shapes}
     obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
@@ -39,7 +34,19 @@ def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int
     last = State(post.h[:, -1], post.z[:, -1])
     # Frame context-1+k follows action context-2+k: imagine with actions from the last context frame on.
     imagined = model.rssm.imagine(last, actions[:, context - 1: context - 1 + horizon], sample=False)
-    predicted = model.decode(imagined.features())  # {key: (N, H, ...)}
+    return obs, model.decode(imagined.features())
+
+
+def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int, horizons: Sequence[int],
+                     windows: int, rng: np.random.Generator, device: torch.device) -> dict[str, dict[str, list[float]]]:
+    """Filter `context` real frames, imagine ahead with the recorded actions, compare to the real frames.
+
+    Vector keys: mean squared error in units of the dataset std per dimension; images: mean squared
+    error of pixels in [0, 1]. Returns {key: {"model_error": [...], "copy_last_error": [...]}} per horizon.
+    """
+    horizon = max(horizons)
+    picks = _windows(episodes, context + horizon, windows, rng)
+    obs, predicted = predict_open_loop(model, episodes, picks, context=context, horizon=horizon, device=device)
     results: dict[str, dict[str, list[float]]] = {}
     for key in model.obs_shapes:
         real = obs[key][:, context: context + horizon].float()
@@ -54,3 +61,14 @@ def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int
         results[key] = {"model_error": [float(err_model[:, h - 1].mean()) for h in horizons],
                         "copy_last_error": [float(err_copy[:, h - 1].mean()) for h in horizons]}
     return results
+
+
+def image_strip(model: WorldModel, episodes: list[Episode], *, key: str, context: int, horizons: Sequence[int],
+                rng: np.random.Generator, device: torch.device) -> np.ndarray:
+    """One held-out window as an image: real frames (top row) over imagined ones (bottom) at `horizons`."""
+    horizon = max(horizons)
+    picks = _windows(episodes, context + horizon, 1, rng)
+    obs, predicted = predict_open_loop(model, episodes, picks, context=context, horizon=horizon, device=device)
+    real = [obs[key][0, context - 1 + h].cpu().numpy() for h in horizons]
+    imagined = [predicted[key][0, h - 1].round().clamp(0, 255).to(torch.uint8).cpu().numpy() for h in horizons]
+    return np.concatenate([np.concatenate(real, 1), np.concatenate(imagined, 1)], 0)  # (2H, len*W, 3)

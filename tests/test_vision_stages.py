@@ -1,0 +1,48 @@
+"""The vision variant end to end at a tiny scale: play and demos with both cameras, world model, encoding."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import pytest
+import yaml
+
+from conftest import REPO
+from diwa.data.hdf5 import EpisodeReader
+
+VISION = {
+    "env": {"obs_keys": ["proprio", "rgb_static", "rgb_gripper"], "image_size": 32},
+    "play": {"episodes": 2, "steps_per_episode": 40},
+    "demos": {"episodes": 2},
+    "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "cnn_depth": 4, "batch": 2, "seq_len": 8,
+                    "steps": 6, "val_every": 3, "eval_context": 2, "eval_horizons": [1, 2, 4], "eval_windows": 2},
+}
+
+
+@pytest.mark.slow
+def test_vision_world_model_trains_and_encodes(tmp_path: Path, run_env: dict[str, str]) -> None:
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    for section, values in VISION.items():
+        params[section].update(values)
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    env = dict(run_env, DVC_ROOT=str(tmp_path))
+    for stage in (["collect_play"], ["collect_demos", "--skill", "turn_on_led"], ["train_world_model"],
+                  ["encode_demos", "--skill", "turn_on_led"]):
+        proc = subprocess.run([sys.executable, "-m", f"stages.{stage[0]}", *stage[1:], "--params", str(path)],
+                              cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, f"{stage}: {proc.stderr[-2000:]}"
+    with EpisodeReader(tmp_path / "data/play.hdf5", required_obs=["rgb_static", "rgb_gripper"]) as reader:
+        assert reader.episode(0).obs["rgb_static"].shape == (40, 32, 32, 3)
+    metrics = json.loads((tmp_path / "data/metrics/world_model.json").read_text())
+    assert set(metrics["open_loop"]["by_key"]) == {"proprio", "rgb_static", "rgb_gripper"}
+    with EpisodeReader(tmp_path / "data/latents/turn_on_led.hdf5", kind="latents") as reader:
+        assert reader.array("start_features").shape == (2, 32 + 16)
+    client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
+    run = client.search_runs([client.get_experiment_by_name("diwa").experiment_id],
+                             "attributes.run_name = 'train_world_model'")[0]
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"open_loop_rgb_static.png", "open_loop_rgb_gripper.png"} <= artifacts
