@@ -55,7 +55,6 @@ stages:
     params:
       - seed
       - device
-      - env.obs_keys
       - world_model
     outs:
       - data/world_model.pt

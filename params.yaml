@@ -5,7 +5,7 @@ device: cpu            # cpu | cuda | cuda:N | auto
 
 env:
   name: playtable      # a registered name, or "package.module:register" to load another env
-  obs_keys: [proprio, scene]   # any of: proprio, scene, rgb_static, rgb_gripper
+  obs_keys: [proprio, scene, blocks]   # recorded; any of: proprio, scene, blocks, rgb_static, rgb_gripper
   image_size: 64
   frame_skip: 20       # physics steps (2 ms each) per env step: 25 Hz control
   render_backend: auto # auto | osmesa | egl | glfw  (used only when an rgb_* key is asked for)
@@ -46,6 +46,7 @@ world_model:
   seq_len: 32          # steps per sequence
   reset_prob: 0.01     # probability of resetting the recurrent state
   steps: 2000
+  obs_keys: [proprio, scene]  # what the world model (and so the policy) sees, a subset of env.obs_keys
   unimix: 0.01         # uniform mix into the latent categoricals
   cnn_depth: 16        # first conv channels (only with rgb_* obs keys)
   val_fraction: 0.1    # play episodes held out

@@ -34,7 +34,7 @@ def main() -> None:
 
     from diwa.envs.playtable import PlayTableEnv
 
-    vector = PlayTableEnv(obs_keys=["proprio", "scene"])
+    vector = PlayTableEnv(obs_keys=["proprio", "scene", "blocks"])
     vec_rate, states = _rate(vector, np.random.default_rng(0), args.steps)
     # Raw physics: the same frame_skip physics steps from the same recorded states.
     start = time.perf_counter()
@@ -47,11 +47,11 @@ def main() -> None:
         mujoco.mj_setState(vector.model, vector.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
     physics -= time.perf_counter() - set_state  # remove the cost of restoring states
     physics_rate = len(states) / physics
-    image = PlayTableEnv(obs_keys=["proprio", "scene", "rgb_static", "rgb_gripper"])
+    image = PlayTableEnv(obs_keys=["proprio", "scene", "blocks", "rgb_static", "rgb_gripper"])
     img_rate, _ = _rate(image, np.random.default_rng(0), max(args.steps // 10, 50))
     image.close()
     print(f"frame_skip {vector.frame_skip} (physics dt {vector.model.opt.timestep} s)")
-    print(f"env steps/s, vector obs (proprio + scene):        {vec_rate:9.1f}")
+    print(f"env steps/s, vector obs (proprio, scene, blocks): {vec_rate:9.1f}")
     print(f"env steps/s, + two 64x64 RGB cameras ({__import__('os').environ.get('MUJOCO_GL')}): {img_rate:9.1f}")
     print(f"raw physics (mj_step x {vector.frame_skip}) per env step/s:      {physics_rate:9.1f}")
     ratio = physics_rate / vec_rate

@@ -30,7 +30,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     phash = params_hash(params, ["env", "play"])
     section = {"seed": params.seed, "env": params.env.model_dump(), "play": params.play.model_dump()}
     with stage_run("collect_play", repo_root=root, cfg=params.tracking, params=section, params_hash=phash) as run:
-        scenes: list[np.ndarray] = []
+        tracked_keys = {key for key, _ in spec.tracked_objects.values()}
+        tracked_obs: list[dict[str, np.ndarray]] = []  # vector keys only, for the motion statistics
         attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
         with EpisodeWriter(root / OUT, kind="play", env_name=spec.name, params_hash=phash, attrs=attrs) as writer, \
                 progress() as bar:
@@ -39,12 +40,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      seed=params.seed, noise=params.play.noise)
             for i, episode in enumerate(episodes):
                 writer.add(episode)
-                if "scene" in episode.obs:
-                    scenes.append(episode.obs["scene"])
+                tracked_obs.append({k: v for k, v in episode.obs.items() if k in tracked_keys})
                 bar.advance(task)
                 run.log_metrics({"episodes_done": i + 1}, step=i)
         frames = params.play.episodes * params.play.steps_per_episode
-        motion = motion_fraction(scenes, spec.tracked_objects) if scenes else {}
+        motion = motion_fraction(tracked_obs, spec.tracked_objects)
         metrics = {"frames": frames, "episodes": params.play.episodes, "object_motion_fraction": motion}
         write_json(root / METRICS, metrics)
         run.log_metrics(metrics)

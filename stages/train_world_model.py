@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device, section_hash
+from diwa.errors import ConfigError
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.sequences import SequenceSampler, split_episodes
 from diwa.tracking import stage_run
@@ -32,11 +33,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
     params = load_stage_params(args.params, ["env", "world_model", "tracking"], args.overrides)
     cfg, root = params.world_model, repo_root()
+    missing = [k for k in cfg.obs_keys if k not in params.env.obs_keys]
+    if missing:
+        raise ConfigError(f"world_model.obs_keys: {', '.join(missing)} not recorded (env.obs_keys: "
+                          f"{', '.join(params.env.obs_keys)})")
     device = resolve_device(params.device)
-    with EpisodeReader(root / PLAY, kind="play", required_obs=params.env.obs_keys) as reader:
+    with EpisodeReader(root / PLAY, kind="play", required_obs=cfg.obs_keys) as reader:
         episodes = list(reader)
-    for ep in episodes:  # keep only the modalities the pipeline uses
-        ep.obs = {k: ep.obs[k] for k in params.env.obs_keys}
+    for ep in episodes:  # keep only the modalities the world model sees
+        ep.obs = {k: ep.obs[k] for k in cfg.obs_keys}
     rng = np.random.default_rng(params.seed)
     torch.manual_seed(params.seed)
     train_ids, val_ids = split_episodes(len(episodes), cfg.val_fraction, rng)
@@ -50,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     phash = params_hash(params, ["env", "world_model"])
     # A checkpoint is reusable when everything but the step budget and logging cadence is the same.
     cadence = {"steps", "val_every", "val_batches", "checkpoint_every"}
-    resume_key = (f"{params.seed}:{','.join(params.env.obs_keys)}:"
+    resume_key = (f"{params.seed}:"
                   f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
     checkpoint = root / CHECKPOINT
     if checkpoint.exists():
@@ -63,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         else:
             print(f"ignoring {CHECKPOINT}: written for other params or data")
     section = {"seed": params.seed, "device": params.device, "world_model": cfg.model_dump(),
-               "obs_keys": list(params.env.obs_keys)}
+               "recorded_obs_keys": list(params.env.obs_keys)}
     with stage_run("train_world_model", repo_root=root, cfg=params.tracking, params=section,
                    params_hash=phash) as run:
         start, start_step = time.perf_counter(), trainer.step

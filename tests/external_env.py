@@ -87,5 +87,5 @@ def register() -> EnvSpec:
         make_expert=lambda skill, env, rng, noise: GoRight(rng, noise),
         make_play_agent=lambda rng, noise: Wander(rng, noise),
         obs_keys=("proprio", "scene"),
-        tracked_objects={"point_x": slice(0, 1)},
+        tracked_objects={"point_x": ("scene", slice(0, 1))},
     )

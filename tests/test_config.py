@@ -50,7 +50,7 @@ def test_wrong_type_names_path_and_expected(tmp_path: Path) -> None:
 def test_bad_literal_lists_allowed_values(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as e:
         load_params(_write(tmp_path, {"env": {"obs_keys": ["depth"]}}))
-    assert ("env.obs_keys.0: must be one of 'proprio', 'scene', 'rgb_static', 'rgb_gripper', got 'depth'"
+    assert ("env.obs_keys.0: must be one of 'proprio', 'scene', 'blocks', 'rgb_static', 'rgb_gripper', got 'depth'"
             in str(e.value))
 
 

@@ -41,11 +41,12 @@ def test_reset_meets_skill_precondition_and_not_yet_successful(skill: str) -> No
 
 def test_random_resets_vary_objects_and_keep_blocks_on_the_table() -> None:
     env = PlayTableEnv()
-    scenes = np.stack([env.reset(seed=s)[0]["scene"] for s in range(20)])
+    observations = [env.reset(seed=s)[0] for s in range(20)]
+    scenes = np.stack([o["scene"] for o in observations])
     assert scenes[:, SCENE_INDEX["drawer"]].std() > 0.02
     assert scenes[:, SCENE_INDEX["slider"]].std() > 0.03
     assert 0 < scenes[:, SCENE_INDEX["led"]].mean() < 1
-    block_z = scenes[:, [6 + 7 * i + 2 for i in range(len(BLOCKS))]]
+    block_z = np.stack([o["blocks"] for o in observations])[:, [7 * i + 2 for i in range(len(BLOCKS))]]
     np.testing.assert_allclose(block_z, 0.02, atol=2e-3)
 
 

@@ -51,8 +51,9 @@ def _anchor(skill: str) -> str:
 
 def test_play_moves_every_articulated_object(spec) -> None:
     env = spec.make_env(obs_keys=["scene"])
-    scenes = [ep.obs["scene"] for ep in play_episodes(spec, env, episodes=2, steps=400, seed=0)]
-    motion = motion_fraction(scenes, spec.tracked_objects)
+    episodes = [ep.obs for ep in play_episodes(spec, env, episodes=2, steps=400, seed=0)]
+    motion = motion_fraction(episodes, spec.tracked_objects)
+    assert not any(name.startswith("block") for name in motion)  # blocks were not recorded
     for name in ("drawer", "slider", "button", "switch"):
         assert motion[name] > 0.01, motion
     assert motion["led"] > 0 and motion["bulb"] > 0
@@ -61,5 +62,5 @@ def test_play_moves_every_articulated_object(spec) -> None:
 def test_motion_fraction_counts_moving_frames() -> None:
     scene = np.zeros((5, 2))
     scene[2:, 0] = [0.01, 0.02, 0.02]  # moves on transitions 1->2 and 2->3 of 4
-    motion = motion_fraction([scene], {"a": slice(0, 1), "b": slice(1, 2)})
+    motion = motion_fraction([{"scene": scene}], {"a": ("scene", slice(0, 1)), "b": ("scene", slice(1, 2))})
     assert motion == {"a": 0.5, "b": 0.0}

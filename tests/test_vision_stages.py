@@ -17,7 +17,8 @@ VISION = {
     "env": {"obs_keys": ["proprio", "rgb_static", "rgb_gripper"], "image_size": 32},
     "play": {"episodes": 2, "steps_per_episode": 40},
     "demos": {"episodes": 2},
-    "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "cnn_depth": 4, "batch": 2, "seq_len": 8,
+    "world_model": {"obs_keys": ["proprio", "rgb_static", "rgb_gripper"], "deter": 32, "stoch": 4, "classes": 4,
+                    "hidden": 32, "cnn_depth": 4, "batch": 2, "seq_len": 8,
                     "steps": 6, "val_every": 3, "eval_context": 2, "eval_horizons": [1, 2, 4], "eval_windows": 2},
 }
 

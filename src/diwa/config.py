@@ -29,7 +29,7 @@ def _unique(values: list[Any]) -> list[Any]:
     return values
 
 
-ObsKey = Literal["proprio", "scene", "rgb_static", "rgb_gripper"]
+ObsKey = Literal["proprio", "scene", "blocks", "rgb_static", "rgb_gripper"]
 Unique = AfterValidator(_unique)
 Layers = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
 
@@ -43,7 +43,7 @@ class EnvConfig(_Section):
 
     name: str = Field("playtable", description="Registered env name, or 'package.module:function' to import one.")
     obs_keys: Annotated[list[ObsKey], Unique] = Field(
-        ["proprio", "scene"], min_length=1, description="Observation keys the policy sees.")
+        ["proprio", "scene", "blocks"], min_length=1, description="Observation keys recorded in the datasets.")
     image_size: int = Field(64, ge=16, le=256, description="Side of the square RGB images in pixels.")
     frame_skip: int = Field(20, ge=1, description="Physics steps (2 ms each) per env step.")
     render_backend: Literal["auto", "osmesa", "egl", "glfw"] = Field(
@@ -106,6 +106,8 @@ class WorldModelConfig(_Section):
     seq_len: int = Field(32, ge=2, description="Steps per training sequence.")
     reset_prob: float = Field(0.01, ge=0.0, le=1.0, description="Probability of resetting the recurrent state.")
     steps: int = Field(2000, ge=1, description="Training steps.")
+    obs_keys: Annotated[list[ObsKey], Unique] = Field(
+        ["proprio", "scene"], min_length=1, description="Recorded observation keys the world model sees.")
     unimix: float = Field(0.01, ge=0.0, lt=1.0, description="Uniform mix into the latent categoricals.")
     cnn_depth: int = Field(16, ge=1, description="Channels of the first image-encoder conv (images only).")
     val_fraction: float = Field(0.1, gt=0.0, lt=1.0, description="Share of play episodes held out.")

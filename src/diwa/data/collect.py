@@ -132,8 +132,15 @@ def expert_success_rates(spec: EnvSpec, env: gym.Env, skills: list[str], *, epis
     return rates
 
 
-def motion_fraction(scenes: list[np.ndarray], tracked: Mapping[str, slice],
+def motion_fraction(episodes_obs: list[Mapping[str, np.ndarray]], tracked: Mapping[str, tuple[str, slice]],
                     threshold: float = MOTION_THRESHOLD) -> dict[str, float]:
-    """Fraction of frame transitions in which each tracked object's scene slice changes by > threshold."""
-    deltas = np.concatenate([np.abs(np.diff(s, axis=0)) for s in scenes])  # (N, D)
-    return {name: float((deltas[:, sl].max(axis=1) > threshold).mean()) for name, sl in tracked.items()}
+    """Fraction of frame transitions in which each tracked object's (obs key, slice) changes by > threshold.
+
+    Objects whose observation key was not recorded are left out.
+    """
+    fractions = {}
+    for name, (key, sl) in tracked.items():
+        if all(key in obs for obs in episodes_obs) and episodes_obs:
+            deltas = np.concatenate([np.abs(np.diff(obs[key][:, sl], axis=0)) for obs in episodes_obs])  # (N, d)
+            fractions[name] = float((deltas.max(axis=1) > threshold).mean())
+    return fractions

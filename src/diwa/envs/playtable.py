@@ -12,13 +12,14 @@ import numpy as np
 
 
 ASSET = "playtable.xml"
-OBS_KEYS = ("proprio", "scene", "rgb_static", "rgb_gripper")
+OBS_KEYS = ("proprio", "scene", "blocks", "rgb_static", "rgb_gripper")
 PROPRIO_DIM = 8  # ee xyz (3), palm roll/pitch/yaw (3), finger opening (1), commanded gripper (1)
 BLOCKS = ("block_red", "block_blue", "block_pink")
 JOINTS = ("drawer", "slider", "button", "switch")
-# scene = [drawer, slider, button, switch, led, bulb] + per block [x, y, z, qw, qx, qy, qz]
+# scene = [drawer, slider, button, switch, led, bulb]; blocks = per block [x, y, z, qw, qx, qy, qz]
 SCENE_INDEX = {"drawer": 0, "slider": 1, "button": 2, "switch": 3, "led": 4, "bulb": 5}
-SCENE_DIM = 6 + 7 * len(BLOCKS)
+SCENE_DIM = len(SCENE_INDEX)
+BLOCKS_DIM = 7 * len(BLOCKS)
 
 MAX_TRANSLATION = 0.02  # metres per env step at |action| = 1
 MAX_ROTATION = 0.1      # radians per env step at |action| = 1
@@ -91,7 +92,7 @@ class PlayTableEnv(gym.Env):
 
     def __init__(
         self,
-        obs_keys: tuple[str, ...] | list[str] = ("proprio", "scene"),
+        obs_keys: tuple[str, ...] | list[str] = ("proprio", "scene", "blocks"),
         image_size: int = 64,
         frame_skip: int = 20,
         skill: str | None = None,
@@ -125,6 +126,8 @@ class PlayTableEnv(gym.Env):
                 spaces[key] = gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)
             elif key == "scene":
                 spaces[key] = gym.spaces.Box(-np.inf, np.inf, (SCENE_DIM,), np.float32)
+            elif key == "blocks":
+                spaces[key] = gym.spaces.Box(-np.inf, np.inf, (BLOCKS_DIM,), np.float32)
             else:
                 spaces[key] = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(spaces)
@@ -164,16 +167,14 @@ class PlayTableEnv(gym.Env):
 
     # ----------------------------------------------------------------------------- observations
     def scene_state(self) -> np.ndarray:
-        """Scene vector (see SCENE_INDEX): joint positions, lights, block poses."""  # (SCENE_DIM,)
-        q = self.data.qpos
-        adr = self._ids["qpos"]
-        out = np.empty(SCENE_DIM)
-        out[:4] = [q[adr[name]] for name in JOINTS]
-        out[4] = self.data.userdata[LED]
-        out[5] = self.data.userdata[BULB]
-        for i, name in enumerate(BLOCKS):
-            out[6 + 7 * i: 13 + 7 * i] = q[adr[name]: adr[name] + 7]
-        return out
+        """Scene vector (see SCENE_INDEX): articulated joint positions and lights."""  # (SCENE_DIM,)
+        q, adr = self.data.qpos, self._ids["qpos"]
+        return np.array([*(q[adr[name]] for name in JOINTS), self.data.userdata[LED], self.data.userdata[BULB]])
+
+    def blocks_state(self) -> np.ndarray:
+        """Block poses: per block position (3) and quaternion (w, x, y, z)."""  # (BLOCKS_DIM,)
+        q, adr = self.data.qpos, self._ids["qpos"]
+        return np.concatenate([q[adr[name]: adr[name] + 7] for name in BLOCKS])
 
     def ee_position(self) -> np.ndarray:
         """Position of the point between the fingertips."""  # (3,)
@@ -201,6 +202,8 @@ class PlayTableEnv(gym.Env):
                 obs[key] = self.proprio().astype(np.float32)
             elif key == "scene":
                 obs[key] = self.scene_state().astype(np.float32)
+            elif key == "blocks":
+                obs[key] = self.blocks_state().astype(np.float32)
             else:
                 obs[key] = self.render_camera("static_cam" if key == "rgb_static" else "gripper_cam")
         return obs

@@ -41,7 +41,7 @@ class EnvSpec:
     make_expert: Callable[[str, gym.Env, np.random.Generator, float], Agent]
     make_play_agent: Callable[[np.random.Generator, float], Agent]
     obs_keys: tuple[str, ...]
-    tracked_objects: Mapping[str, slice] = field(default_factory=dict)  # slices of obs["scene"]
+    tracked_objects: Mapping[str, tuple[str, slice]] = field(default_factory=dict)  # name -> (obs key, slice)
 
 
 _REGISTRY: dict[str, EnvSpec] = {}
@@ -56,8 +56,8 @@ def register(spec: EnvSpec) -> EnvSpec:
 def _playtable() -> EnvSpec:
     from diwa.envs import experts, play, playtable, skills
 
-    tracked = {name: slice(i, i + 1) for name, i in playtable.SCENE_INDEX.items()}
-    tracked.update({name: slice(6 + 7 * i, 9 + 7 * i) for i, name in enumerate(playtable.BLOCKS)})
+    tracked = {name: ("scene", slice(i, i + 1)) for name, i in playtable.SCENE_INDEX.items()}
+    tracked.update({name: ("blocks", slice(7 * i, 7 * i + 3)) for i, name in enumerate(playtable.BLOCKS)})
     return EnvSpec(
         name="playtable",
         make_env=playtable.PlayTableEnv,
