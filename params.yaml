@@ -36,9 +36,9 @@ world_model:
   classes: 16          # classes per latent
   hidden: 256          # MLP width
   kl_balance: 0.8      # loss = (1-b)*KL(post||sg prior) + b*KL(sg post||prior)
-  kl_scale: 1.0
+  kl_scale: 0.3        # the paper's value in simulation
   free_nats: 1.0
-  lr: 3.0e-4
+  lr: 1.0e-3           # 3e-4 in the paper (bigger model, longer training)
   eps: 1.0e-5
   weight_decay: 0.05
   grad_clip: 100.0
