@@ -10,9 +10,8 @@ from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import DemoStats, demo_episodes
 from diwa.data.hdf5 import EpisodeWriter
 from diwa.envs import check_skills, get_env_spec
-from diwa.envs.rendering import select_backend
 from diwa.tracking import stage_run
-from stages.common import parse_args, progress, repo_root, run_main, write_json
+from stages.common import make_env, parse_args, progress, repo_root, run_main, write_json
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,11 +24,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     root = repo_root()
     spec = get_env_spec(params.env.name)
     check_skills(spec, [args.skill])
-    if any(k.startswith("rgb_") for k in params.env.obs_keys):
-        select_backend(params.env.render_backend)
     cfg = params.demos
-    env = spec.make_env(obs_keys=params.env.obs_keys, image_size=params.env.image_size,
-                        frame_skip=params.env.frame_skip, skill=args.skill)
+    env = make_env(spec, params.env, skill=args.skill)
     phash = params_hash(params, ["env", "demos"])
     section = {"seed": params.seed, "env": params.env.model_dump(), "demos": cfg.model_dump(exclude={"skills"})}
     with stage_run("collect_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,

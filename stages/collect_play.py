@@ -9,9 +9,8 @@ from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import motion_fraction, play_episodes
 from diwa.data.hdf5 import EpisodeWriter
 from diwa.envs import get_env_spec
-from diwa.envs.rendering import select_backend
 from diwa.tracking import stage_run
-from stages.common import parse_args, progress, repo_root, run_main, save_figure, write_json
+from stages.common import make_env, parse_args, progress, repo_root, run_main, save_figure, write_json
 
 OUT = "data/play.hdf5"
 METRICS = "data/metrics/play.json"
@@ -23,10 +22,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "play", "tracking"], args.overrides)
     root = repo_root()
     spec = get_env_spec(params.env.name)
-    if any(k.startswith("rgb_") for k in params.env.obs_keys):
-        select_backend(params.env.render_backend)
-    env = spec.make_env(obs_keys=params.env.obs_keys, image_size=params.env.image_size,
-                        frame_skip=params.env.frame_skip)
+    env = make_env(spec, params.env)
     phash = params_hash(params, ["env", "play"])
     section = {"seed": params.seed, "env": params.env.model_dump(), "play": params.play.model_dump()}
     with stage_run("collect_play", repo_root=root, cfg=params.tracking, params=section, params_hash=phash) as run:

@@ -47,6 +47,16 @@ def run_main(main: Callable[[Sequence[str] | None], None], argv: Sequence[str] |
         sys.exit(130)
 
 
+def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
+    """The registered env as params.env configures it; picks a rendering backend only for rgb_* keys."""
+    if any(k.startswith("rgb_") for k in env_cfg.obs_keys):
+        from diwa.envs.rendering import select_backend
+
+        select_backend(env_cfg.render_backend)
+    return spec.make_env(obs_keys=env_cfg.obs_keys, image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip,
+                         **kwargs)
+
+
 def write_json(path: Path, obj: Any) -> None:
     """Write JSON atomically (temporary file, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)

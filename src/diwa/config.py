@@ -398,14 +398,18 @@ def _apply_override(data: dict[str, Any], root: Any, override: str, prefix: Sequ
 
 def load_params(path: str | Path = "params.yaml", overrides: Sequence[str] = ()) -> Params:
     """Read params.yaml, apply `key.path=value` overrides and validate everything."""
-    path = Path(path)
+    return _load(Path(path), Params, overrides)
+
+
+def _load(path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseModel:
+    """Read `path`, apply overrides against `model` and validate; errors become one ConfigError."""
     data = _read_yaml(path)
     for ov in overrides:
-        _apply_override(data, Params, ov)
+        _apply_override(data, model, ov)
     try:
-        return Params.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, str(path), Params)) from None
+        raise ConfigError(format_validation_error(e, str(path), model)) from None
 
 
 def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequence[str] = ()) -> BaseModel:
@@ -424,13 +428,7 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
         __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
     )
-    data = _read_yaml(path)
-    for ov in overrides:
-        _apply_override(data, model, ov)
-    try:
-        return model.model_validate(data)
-    except ValidationError as e:
-        raise ConfigError(format_validation_error(e, str(path), model)) from None
+    return _load(path, model, overrides)
 
 
 def load_section(path: str | Path, section: str, overrides: Sequence[str] = ()) -> BaseModel:
