@@ -81,3 +81,131 @@ stages:
       metrics:
         - data/metrics/latents/${item}.json:
             cache: false
+
+  encode_play:
+    cmd: python -m stages.encode_play
+    deps:
+      - data/world_model.pt
+      - data/play.hdf5
+      - src/diwa/world_model
+      - stages/encode_play.py
+    params:
+      - device
+    outs:
+      - data/latents/play.hdf5
+    metrics:
+      - data/metrics/latents/play.json:
+          cache: false
+
+  train_classifier:
+    foreach: ${demos.skills}
+    do:
+      cmd: python -m stages.train_classifier --skill ${item}
+      deps:
+        - data/world_model.pt
+        - data/demos/${item}.hdf5
+        - data/latents/${item}.hdf5
+        - data/latents/play.hdf5
+        - src/diwa/reward
+        - src/diwa/data/labels.py
+        - stages/train_classifier.py
+      params:
+        - seed
+        - device
+        - demos.max_steps
+        - classifier
+      outs:
+        - data/reward/${item}.pt
+      metrics:
+        - data/metrics/classifier/${item}.json:
+            cache: false
+
+  pretrain_policy:
+    foreach: ${demos.skills}
+    do:
+      cmd: python -m stages.pretrain_policy --skill ${item}
+      deps:
+        - data/latents/${item}.hdf5
+        - src/diwa/policy
+        - stages/pretrain_policy.py
+      params:
+        - seed
+        - device
+        - policy
+      outs:
+        - data/policy/${item}/base.pt
+      metrics:
+        - data/metrics/pretrain/${item}.json:
+            cache: false
+      plots:
+        - data/plots/pretrain/${item}.png:
+            cache: false
+
+  finetune:
+    foreach: ${demos.skills}
+    do:
+      cmd: python -m stages.finetune --skill ${item}
+      deps:
+        - data/world_model.pt
+        - data/reward/${item}.pt
+        - data/policy/${item}/base.pt
+        - data/latents/${item}.hdf5
+        - data/latents/play.hdf5
+        - src/diwa/rl
+        - src/diwa/policy
+        - stages/finetune.py
+      params:
+        - seed
+        - device
+        - finetune
+      outs:
+        - data/policy/${item}/finetuned.pt
+      metrics:
+        - data/metrics/finetune/${item}.json:
+            cache: false
+      plots:
+        - data/plots/finetune/${item}.png:
+            cache: false
+
+  evaluate:
+    foreach: ${demos.skills}
+    do:
+      cmd: python -m stages.evaluate --skill ${item}
+      deps:
+        - data/world_model.pt
+        - data/policy/${item}/base.pt
+        - data/policy/${item}/finetuned.pt
+        - src/diwa/envs
+        - src/diwa/evaluation
+        - src/diwa/policy
+        - stages/evaluate.py
+      params:
+        - seed
+        - device
+        - env
+        - evaluate
+      metrics:
+        - data/metrics/eval/${item}.json:
+            cache: false
+
+  report:
+    cmd: python -m stages.report
+    deps:
+      - data/metrics/eval
+      - data/metrics/finetune
+      - data/metrics/classifier
+      - stages/report.py
+      - src/diwa/evaluation/stats.py
+    params:
+      - demos.skills
+    outs:
+      - data/report/summary.md:
+          cache: false
+    metrics:
+      - data/report/summary.json:
+          cache: false
+    plots:
+      - data/plots/report_success.png:
+          cache: false
+      - data/plots/report_imagined_vs_real.png:
+          cache: false

@@ -62,9 +62,16 @@ classifier:
   embed: [256, 256]
   head: [256, 256]
   temperature: 0.5
-  lr: 3.0e-4
+  lr: 3.0e-4           # AdamW
   steps: 1000
   batch: 256
+  embed_dim: 128       # embedding the contrastive loss sees (L2-normalised there); the head reads it too
+  positive_fraction: 0.5   # class balancing: share of positives in every batch
+  ce_weight: 1.0       # loss = ce_weight * BCE + contrastive_weight * supervised NT-Xent
+  contrastive_weight: 1.0
+  weight_decay: 1.0e-4
+  val_fraction: 0.2    # demo (and play) episodes held out, split by episode, never by frame
+  play_negatives: 20000  # most play frames labelled failure kept as negatives (null: all)
 
 # diffusion policy pretraining on demonstrations (paper: MLP [512, 512, 512])
 policy:
@@ -82,6 +89,12 @@ policy:
   weight_decay: 1.0e-6
   batch: 256
   epochs: 200
+  ddim_steps: null     # DDIM steps for act() (deterministic); null: DDPM over all K steps
+  time_dim: 32         # sinusoidal timestep embedding size (even)
+  unet_dims: [64, 128] # unet1d channels per level (one stride-2 downsample between levels)
+  transformer_dim: 128 # transformer token width (a multiple of the heads)
+  transformer_heads: 4
+  transformer_layers: 2  # decoder layers: self-attention over action tokens + cross-attention to cond tokens
 
 # PPO fine-tuning over the denoising chain, inside the world model (no simulator steps)
 finetune:
@@ -107,6 +120,9 @@ finetune:
   minibatch: 500
   reward_scaling: true
   critic_warmup_iters: 2
+  play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
+  success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
+  sample_latents: false   # imagine with the prior's modes (the policy was cloned on posterior modes)
 
 # evaluation in the real simulator from fixed start states
 evaluate:
@@ -114,3 +130,4 @@ evaluate:
   start_seed: 1000     # episode i starts from seed start_seed + i
   max_steps: 72
   num_envs: 10
+  render_episodes: 2   # episodes per policy rendered (static camera) and logged to MLflow as image strips

@@ -20,7 +20,13 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "demos": {"skills": ["open_drawer", "turn_on_led"], "episodes": 3},
         "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
                         "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
-                        "eval_horizons": [1, 2, 4, 8], "eval_windows": 8}}
+                        "eval_horizons": [1, 2, 4, 8], "eval_windows": 8},
+        "classifier": {"embed": [32], "head": [32], "embed_dim": 16, "steps": 30, "batch": 32},
+        "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
+        "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
+                     "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1,
+                     "play_starts": 10},
+        "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1}}
 
 
 def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -77,6 +83,23 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
         with EpisodeReader(work / f"data/demos/{skill}.hdf5", kind="demos") as reader:
             assert reader.num_episodes == 3 and reader.attrs["skill"] == skill
     assert (work / "data/plots/play_motion.png").stat().st_size > 1000
+    for skill in TINY["demos"]["skills"]:
+        classifier = json.loads((work / f"data/metrics/classifier/{skill}.json").read_text())
+        assert {"precision", "recall", "f1", "auroc", "imagination"} <= set(classifier)
+        pretrain = json.loads((work / f"data/metrics/pretrain/{skill}.json").read_text())
+        assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
+        finetune = json.loads((work / f"data/metrics/finetune/{skill}.json").read_text())
+        assert finetune["env_steps"] == 0 and finetune["iterations"] == 2
+        assert {"first", "last"} <= set(finetune["imagined_success_rate"])
+        evaluation = json.loads((work / f"data/metrics/eval/{skill}.json").read_text())
+        for name in ("base", "finetuned"):
+            e = evaluation[name]
+            assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
+        assert (work / f"data/policy/{skill}/finetuned.pt").exists()
+    summary = json.loads((work / "data/report/summary.json").read_text())
+    assert set(summary["skills"]) == set(TINY["demos"]["skills"])
+    assert {"mean_base", "mean_finetuned"} <= set(summary)
+    assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)
     assert "Data and pipelines are up to date" in second.stdout
@@ -89,6 +112,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     runs = client.search_runs([experiment.experiment_id], "tags.`diwa.pipeline_run_id` = 'tiny-e2e'")
     names = {r.info.run_name for r in runs}
     assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
-            "encode_demos@open_drawer", "encode_demos@turn_on_led"} <= names
+            "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
+            "pretrain_policy@turn_on_led", "finetune@open_drawer", "evaluate@turn_on_led", "report"} <= names
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"

@@ -126,9 +126,23 @@ class ClassifierConfig(_Section):
     embed: Layers = Field([256, 256], description="Hidden widths of the embedding MLP.")
     head: Layers = Field([256, 256], description="Hidden widths of the classifier MLP.")
     temperature: float = Field(0.5, gt=0.0, description="NT-Xent temperature.")
-    lr: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
+    lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
     steps: int = Field(1000, ge=1, description="Training steps.")
     batch: int = Field(256, ge=2, description="Latents per batch.")
+    embed_dim: int = Field(128, ge=1, description="Size of the embedding the contrastive loss sees.")
+    positive_fraction: float = Field(0.5, gt=0.0, lt=1.0, description="Share of positives in each training batch.")
+    ce_weight: float = Field(1.0, ge=0.0, description="Weight of the binary cross-entropy loss.")
+    contrastive_weight: float = Field(1.0, ge=0.0, description="Weight of the supervised NT-Xent loss.")
+    weight_decay: float = Field(1e-4, ge=0.0, description="AdamW weight decay.")
+    val_fraction: float = Field(0.2, ge=0.0, lt=1.0, description="Share of demo (and play) episodes held out.")
+    play_negatives: int | None = Field(
+        20000, ge=0, description="Most play frames labelled failure that are kept (null: all).")
+
+    @model_validator(mode="after")
+    def _check(self) -> ClassifierConfig:
+        if self.ce_weight == 0.0 and self.contrastive_weight == 0.0:
+            raise ValueError("ce_weight and contrastive_weight must not both be 0")
+        return self
 
 
 class PolicyConfig(_Section):
@@ -148,11 +162,23 @@ class PolicyConfig(_Section):
     weight_decay: float = Field(1e-6, ge=0.0, description="AdamW weight decay.")
     batch: int = Field(256, ge=1, description="Samples per batch.")
     epochs: int = Field(200, ge=1, description="Training epochs.")
+    ddim_steps: int | None = Field(
+        None, ge=1, description="DDIM steps used by `act` (deterministic); null: DDPM ancestral sampling over all K.")
+    time_dim: int = Field(32, ge=2, multiple_of=2, description="Size of the sinusoidal timestep embedding.")
+    unet_dims: Layers = Field([64, 128], description="Channels per U-Net level (unet1d); a downsample between levels.")
+    transformer_dim: int = Field(128, ge=8, description="Token width of the transformer denoiser.")
+    transformer_heads: int = Field(4, ge=1, description="Attention heads of the transformer denoiser.")
+    transformer_layers: int = Field(2, ge=1, description="Decoder layers of the transformer denoiser.")
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
         if self.execute > self.chunk:
             raise ValueError(f"execute ({self.execute}) must be <= chunk ({self.chunk})")
+        if self.ddim_steps is not None and self.ddim_steps > self.denoising_steps:
+            raise ValueError(f"ddim_steps ({self.ddim_steps}) must be <= denoising_steps ({self.denoising_steps})")
+        if self.transformer_dim % self.transformer_heads:
+            raise ValueError(f"transformer_dim ({self.transformer_dim}) must be a multiple of "
+                             f"transformer_heads ({self.transformer_heads})")
         if self.lr_final > self.lr:
             raise ValueError(f"lr_final ({self.lr_final}) must be <= lr ({self.lr})")
         return self
@@ -183,6 +209,10 @@ class FinetuneConfig(_Section):
     minibatch: int = Field(500, ge=1, description="Samples per PPO minibatch.")
     reward_scaling: bool = Field(True, description="Scale rewards by a running return std.")
     critic_warmup_iters: int = Field(2, ge=0, description="Iterations training only the critic.")
+    play_starts: int = Field(500, ge=0, description="Most play frames meeting the skill's precondition used as starts.")
+    success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
+                                     description="Classifier probability above which an imagined chunk succeeds.")
+    sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
 
     @model_validator(mode="after")
     def _check(self) -> FinetuneConfig:
@@ -198,6 +228,7 @@ class EvaluateConfig(_Section):
     start_seed: int = Field(1000, ge=0, description="Seed of the first episode (episode i uses start_seed + i).")
     max_steps: int = Field(72, ge=1, description="Env step limit of an episode.")
     num_envs: int = Field(10, ge=1, description="Environments run in parallel.")
+    render_episodes: int = Field(2, ge=0, description="Episodes per policy rendered and logged as image strips.")
 
 
 class Params(_Section):

@@ -16,7 +16,7 @@ from diwa.errors import DataError
 
 SCHEMA_VERSION = 1
 IMAGE_PREFIX = "rgb_"
-KINDS = ("play", "demos", "latents")  # latents: world-model features of demos, obs/features
+KINDS = ("play", "demos", "latents")  # latents: world-model features (obs/features) of demos or of play
 _RESERVED_ATTRS = ("schema_version", "env_name", "skill", "params_hash", "kind")
 _EPISODE_KEYS = ("obs", "actions", "states", "dones")
 
@@ -65,7 +65,7 @@ def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, where: st
         arrays["success"] = np.asarray(ep.success)
         if arrays["success"].ndim != 1:
             raise DataError(f"{where}: success must be 1-D (T,), got shape {arrays['success'].shape}")
-    elif kind in ("demos", "latents"):
+    elif kind == "demos":
         raise DataError(f"{where}: kind {kind!r} requires per-frame success")
     for name, arr in arrays.items():
         if arr.ndim == 0 or arr.shape[0] != T:
@@ -210,7 +210,7 @@ class EpisodeReader:
         n = len(data)
         if sorted(data) != sorted(f"demo_{i}" for i in range(n)):
             raise DataError(f"{p}: /data must hold demo_0..demo_{n - 1}, found {sorted(data)}")
-        required = [*_EPISODE_KEYS, "success"] if file_kind in ("demos", "latents") else list(_EPISODE_KEYS)
+        required = [*_EPISODE_KEYS, "success"] if file_kind == "demos" else list(_EPISODE_KEYS)
         self.obs_keys: list[str] = []
         self._lengths: list[int] = []
         for i in range(n):

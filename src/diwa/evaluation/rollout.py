@@ -1,0 +1,106 @@
+"""Closed-loop rollouts of a policy in the real env, with the world model's posterior as its eyes.
+
+The policy never sees raw observations: each real frame and the action executed before it are
+filtered by the frozen world model into features concat(h, z), exactly as the demos were encoded.
+The policy samples an action chunk from the last `obs_horizon` features, `execute` actions of it
+run, and it replans. Several envs step in lockstep so that filtering and sampling run batched.
+A plain list of envs is used rather than gymnasium's SyncVectorEnv: its auto-reset would start a
+new episode from an unseeded state, and every episode here must start from its fixed seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from diwa.evaluation.stats import success_summary
+from diwa.world_model.featurizer import Featurizer
+
+ActFn = Callable[[np.ndarray], np.ndarray]  # features (B, To, D) -> action chunk (B, Ta, A)
+
+
+@dataclass
+class EvalResult:
+    """Per-episode outcome of an evaluation, in start-seed order."""
+
+    seeds: list[int] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
+
+    def summary(self) -> dict[str, float | int]:
+        """Success rate with its 95% Wilson interval and episode lengths."""
+        return success_summary(self.successes, self.lengths)
+
+
+def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[str, np.ndarray]:
+    return {k: np.stack([o[k] for o in obs]) for k in keys}
+
+
+def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
+               max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
+               camera: str) -> tuple[list[bool], list[int], list[np.ndarray]]:
+    """Run len(seeds) episodes at once, one per env; returns successes, lengths and rendered frames."""
+    n = len(seeds)
+    envs = envs[:n]
+    keys = list(featurizer.model.obs_shapes)
+    obs = [env.reset(seed=int(s), options={"skill": skill})[0] for env, s in zip(envs, seeds)]
+    action_dim = envs[0].action_space.shape[0]
+    state = featurizer.initial(n)
+    state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
+                                   np.ones(n, dtype=bool))
+    history = [feats] * obs_horizon  # the start is padded by repeating the first frame, as in training
+    done = np.zeros(n, dtype=bool)
+    success = np.zeros(n, dtype=bool)
+    lengths = np.full(n, max_steps)
+    frames: list[list[np.ndarray]] = [[env.unwrapped.render_camera(camera)] if r else []
+                                      for env, r in zip(envs, render)]
+    steps = 0
+    while steps < max_steps and not done.all():
+        chunk = act(np.stack(history[-obs_horizon:], 1))  # (n, Ta, A)
+        for j in range(min(execute, chunk.shape[1])):
+            if steps >= max_steps or done.all():
+                break
+            actions = np.asarray(chunk[:, j], dtype=np.float32)  # (n, A)
+            for i, env in enumerate(envs):
+                if done[i]:
+                    continue  # finished envs keep their last observation; their features are ignored
+                obs[i], _, _, _, info = env.step(actions[i])
+                if render[i]:
+                    frames[i].append(env.unwrapped.render_camera(camera))
+                if info.get("success", False):
+                    done[i], success[i], lengths[i] = True, True, steps + 1
+            steps += 1
+            state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
+            history.append(feats)
+    return success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f]
+
+
+def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
+                    start_seeds: Sequence[int], max_steps: int, execute: int, obs_horizon: int = 1,
+                    render_episodes: int = 0, camera: str = "static_cam",
+                    on_batch: Callable[[int], None] | None = None) -> EvalResult:
+    """Roll `act` out from every seeded start (skill precondition met), len(envs) episodes at a time."""
+    if not envs:
+        raise ValueError("evaluate_policy needs at least one env")
+    result = EvalResult()
+    for lo in range(0, len(start_seeds), len(envs)):
+        seeds = list(start_seeds[lo: lo + len(envs)])
+        render = [lo + i < render_episodes for i in range(len(seeds))]
+        successes, lengths, frames = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
+                                                execute=execute, obs_horizon=obs_horizon, render=render,
+                                                camera=camera)
+        result.seeds += seeds
+        result.successes += successes
+        result.lengths += lengths
+        result.frames += frames
+        if on_batch is not None:
+            on_batch(len(seeds))
+    return result
+
+
+def rollout_strip(frames: np.ndarray, columns: int = 8) -> np.ndarray:
+    """`columns` evenly spaced frames of one episode (T, H, W, 3) side by side → (H, columns*W, 3)."""
+    picks = np.linspace(0, len(frames) - 1, num=min(columns, len(frames))).round().astype(int)
+    return np.concatenate([frames[i] for i in picks], 1)

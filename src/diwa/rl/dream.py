@@ -1,0 +1,83 @@
+"""The Dream Diffusion MDP's environment part: a batch of imagined episodes in the world model's latent space.
+
+Nothing here touches a simulator: start states are features of real frames taken from the
+datasets, a chunk of actions is executed by rolling the world model's prior, and the reward is the
+latent success classifier's verdict on the state at the end of the chunk.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from diwa.world_model.rssm import WorldModel
+
+RewardFn = Callable[[torch.Tensor], torch.Tensor]  # features (B, D) -> P(success) (B,)
+
+
+@dataclass
+class DreamStep:
+    """What one chunk step of the imagined envs returns; all tensors (B, ...)."""
+
+    obs: torch.Tensor  # (B, To, D) the policy's condition for the next decision (fresh starts where episodes ended)
+    final_obs: torch.Tensor  # (B, To, D) the condition the chunk reached, before any reset (for bootstrapping)
+    reward: torch.Tensor  # (B,) 1.0 where the classifier says success at the chunk's end
+    success_prob: torch.Tensor  # (B,) the classifier's probability
+    terminated: torch.Tensor  # (B,) bool: success
+    truncated: torch.Tensor  # (B,) bool: episode step limit reached without success
+
+
+class DreamEnv:
+    """`num_envs` imagined episodes that auto-reset to random start features; one step executes a chunk."""
+
+    def __init__(self, model: WorldModel, reward_fn: RewardFn, start_feats: torch.Tensor, *, num_envs: int,
+                 max_episode_steps: int, obs_horizon: int = 1, success_threshold: float = 0.5,
+                 sample_latents: bool = False,
+                 generator: torch.Generator | None = None) -> None:
+        if start_feats.ndim != 2 or len(start_feats) == 0:
+            raise ValueError(f"start_feats must be (N, D) with N >= 1, got shape {tuple(start_feats.shape)}")
+        self.model, self.reward_fn = model.eval(), reward_fn
+        self.start_feats = start_feats
+        self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
+        self.success_threshold, self.sample_latents = success_threshold, sample_latents
+        self.generator = generator
+        self.device = start_feats.device
+        self.obs_horizon = obs_horizon
+        self.history = torch.zeros(num_envs, obs_horizon, start_feats.shape[1], device=self.device)  # (B, To, D)
+        self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+
+    def _draw_starts(self, n: int) -> torch.Tensor:
+        idx = torch.randint(len(self.start_feats), (n,), generator=self.generator, device="cpu")
+        return self.start_feats[idx.to(self.device)]
+
+    def reset(self) -> torch.Tensor:
+        """Start every env from a random start state; returns the policy's condition (B, To, D)."""
+        starts = self._draw_starts(self.num_envs)
+        self.history = starts[:, None].repeat(1, self.obs_horizon, 1)  # the start padded, as in training
+        self.elapsed.zero_()
+        return self.history.clone()
+
+    @torch.no_grad()
+    def step(self, chunk: torch.Tensor) -> DreamStep:
+        """Execute actions (B, Te, A) in the prior; reward and terminate by the classifier at the chunk's end."""
+        rssm = self.model.rssm
+        state = rssm.split_features(self.history[:, -1])
+        visited = []
+        for j in range(chunk.shape[1]):
+            state = rssm.img_step(state, chunk[:, j], self.sample_latents)
+            visited.append(state.features())
+        final = visited[-1]  # (B, D)
+        self.elapsed += chunk.shape[1]
+        prob = self.reward_fn(final)
+        terminated = prob > self.success_threshold
+        truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
+        ends = terminated | truncated
+        # The last To imagined frames, as the replanning loop in the real env keeps the last To filtered ones.
+        self.history = torch.cat([self.history, torch.stack(visited, 1)], 1)[:, -self.obs_horizon:]
+        final_obs = self.history.clone()
+        if ends.any():
+            self.history[ends] = self._draw_starts(int(ends.sum()))[:, None].repeat(1, self.obs_horizon, 1)
+            self.elapsed[ends] = 0
+        return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=terminated.float(), success_prob=prob,
+                         terminated=terminated, truncated=truncated)

@@ -1,0 +1,61 @@
+"""Stage encode_play: play episodes through the frozen world model → data/latents/play.hdf5.
+
+Each play episode becomes obs/features (T, D) with its scene states (obs/scene) kept beside them:
+the reward classifier labels play frames with the skill oracles on those scene states, and
+fine-tuning draws imagined start states from play frames where a skill's precondition holds.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
+from diwa.tracking import stage_run
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import parse_args, progress, repo_root, run_main, write_json
+
+WORLD_MODEL = "data/world_model.pt"
+PLAY = "data/play.hdf5"
+OUT = "data/latents/play.hdf5"
+BATCH = 16  # episodes filtered at once
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
+    root = repo_root()
+    device = resolve_device(params.device)
+    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    featurizer = Featurizer(model, device)
+    keys = list(model.obs_shapes)
+    phash = params_hash(params, ["env"])
+    with stage_run("encode_play", repo_root=root, cfg=params.tracking, params={"seed": params.seed},
+                   params_hash=phash) as run, \
+            EpisodeReader(root / PLAY, kind="play", required_obs=sorted(set(keys) | {"scene"})) as reader:
+        attrs = {"world_model_digest": file_digest(root / WORLD_MODEL), "feat_dim": featurizer.feat_dim,
+                 "source": PLAY}
+        frames = 0
+        with EpisodeWriter(root / OUT, kind="latents", env_name=reader.attrs["env_name"], skill="play",
+                           params_hash=phash, attrs=attrs) as writer, progress() as bar:
+            task = bar.add_task("encode play", total=reader.num_episodes)
+            for lo in range(0, reader.num_episodes, BATCH):
+                episodes = [reader.episode(i) for i in range(lo, min(lo + BATCH, reader.num_episodes))]
+                for length in {e.length for e in episodes}:  # equal lengths batch together
+                    group = [e for e in episodes if e.length == length]
+                    feats = featurizer.filter_batch({k: np.stack([e.obs[k] for e in group]) for k in keys},
+                                                    np.stack([e.actions for e in group]))  # (B, T, D)
+                    for e, f in zip(group, feats):
+                        writer.add(Episode(obs={"features": f, "scene": e.obs["scene"]}, actions=e.actions,
+                                           states=e.states))
+                        frames += e.length
+                bar.advance(task, len(episodes))
+        metrics = {"episodes": reader.num_episodes, "frames": frames, "feat_dim": featurizer.feat_dim}
+        write_json(root / "data/metrics/latents/play.json", metrics)
+        run.log_metrics(metrics)
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,80 @@
+"""Stage evaluate: one skill's base and fine-tuned policies in the real simulator → data/metrics/eval/<skill>.json.
+
+Every policy starts from the same seeded start states (episode i resets with seed
+evaluate.start_seed + i, the skill's precondition met), sees the world model's filtered features
+of the real observations, samples a chunk, executes `policy.execute` actions and replans. Success
+is the oracle's; rates come with 95% Wilson intervals.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Sequence
+
+import torch
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.envs import check_skills, get_env_spec
+from diwa.evaluation import evaluate_policy
+from diwa.evaluation.rollout import rollout_strip
+from diwa.policy import load_policy
+from diwa.tracking import stage_run
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, parse_args, progress, repo_root, run_main, write_json
+
+WORLD_MODEL = "data/world_model.pt"
+POLICIES = ("base", "finetuned")
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill to evaluate")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    params = load_stage_params(args.params, ["env", "evaluate", "tracking"], args.overrides)
+    cfg, root, skill = params.evaluate, repo_root(), args.skill
+    if cfg.render_episodes > 0:  # before MuJoCo is imported (it reads MUJOCO_GL once)
+        from diwa.envs.rendering import select_backend
+
+        select_backend(params.env.render_backend)
+    spec = get_env_spec(params.env.name)
+    check_skills(spec, [skill])
+    device = resolve_device(params.device)
+    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    featurizer = Featurizer(model, device)
+    obs_keys = list(model.obs_shapes)
+    env_cfg = params.env.model_copy(update={"obs_keys": obs_keys})
+    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, cfg.episodes))]
+    seeds = [cfg.start_seed + i for i in range(cfg.episodes)]
+    present = [name for name in POLICIES if (root / f"data/policy/{skill}/{name}.pt").exists()]
+    if "base" not in present:
+        raise FileNotFoundError(f"data/policy/{skill}/base.pt: no base policy to evaluate (run pretrain_policy)")
+    section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
+    metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
+    with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
+                   params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
+        for name in present:
+            policy = load_policy(str(root / f"data/policy/{skill}/{name}.pt"), device)
+            task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
+            torch.manual_seed(params.seed)  # the same sampling noise for every policy compared
+            start = time.perf_counter()
+            result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds,
+                                     max_steps=cfg.max_steps, execute=policy.cfg.execute,
+                                     obs_horizon=policy.cfg.obs_horizon,
+                                     render_episodes=cfg.render_episodes,
+                                     on_batch=lambda n, t=task: bar.advance(t, n))
+            summary = {**result.summary(), "seconds": time.perf_counter() - start,
+                       "per_episode_success": [bool(s) for s in result.successes]}
+            metrics[name] = summary
+            run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
+            for i, frames in enumerate(result.frames):
+                run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
+        if "base" in metrics and "finetuned" in metrics:
+            metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
+        write_json(root / f"data/metrics/eval/{skill}.json", metrics)
+
+
+if __name__ == "__main__":
+    run_main(main)

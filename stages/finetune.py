@@ -1,0 +1,126 @@
+"""Stage finetune: PPO over the denoising chain inside the world model → data/policy/<skill>/finetuned.pt.
+
+No simulator is built or stepped: start states are features of real frames from the datasets
+(every demo's first frame, and play frames where the skill's precondition holds), chunks run in the
+world model's prior, and the reward is the latent success classifier at each chunk's end.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import EpisodeReader
+from diwa.data.labels import precondition_mask
+from diwa.envs import check_skills, get_env_spec
+from diwa.policy import load_policy, policy_checkpoint
+from diwa.reward import load_classifier
+from diwa.rl.dream import DreamEnv
+from diwa.rl.finetune import finetune
+from diwa.rl.ppo import DiffusionPPO
+from diwa.tracking import stage_run
+from diwa.world_model.train import load_world_model
+from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+
+WORLD_MODEL = "data/world_model.pt"
+PLAY_LATENTS = "data/latents/play.hdf5"
+LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
+          "value_loss", "policy_loss", "bc_loss", "std", "ratio", "epochs", "seconds", "episodes")
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill to fine-tune")
+
+
+def start_features(skill_name: str, spec, root, max_play: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Imagination start states (N, D): every demo's first frame plus play frames meeting the precondition."""
+    with EpisodeReader(root / f"data/latents/{skill_name}.hdf5", kind="latents") as reader:
+        demo_starts = reader.array("start_features")  # (N, D)
+    index = {name: sl.start for name, (key, sl) in spec.tracked_objects.items() if key == "scene"}
+    play_starts = []
+    if max_play > 0:
+        with EpisodeReader(root / PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
+            for episode in reader:
+                mask = precondition_mask(spec.skills[skill_name], episode.obs["scene"], index)
+                if mask is not None:
+                    play_starts.append(episode.obs["features"][mask])
+    play = np.concatenate(play_starts) if play_starts else np.zeros((0, demo_starts.shape[1]), np.float32)
+    if len(play) > max_play:
+        play = play[rng.choice(len(play), max_play, replace=False)]
+    return np.concatenate([demo_starts, play]).astype(np.float32), {"demo_starts": len(demo_starts),
+                                                                     "play_starts": len(play)}
+
+
+def _curve_plot(history: list[dict], skill: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    its = [h["iteration"] for h in history]
+    ax.plot(its, [h["imagined_success_rate"] for h in history], "o-", label="imagined success rate")
+    ax.plot(its, [h["success_prob_mean"] for h in history], "s--", label="mean classifier P(success)")
+    ax.set_xlabel("PPO iteration")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"fine-tuning in imagination: {skill}")
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
+    cfg, root, skill = params.finetune, repo_root(), args.skill
+    spec = get_env_spec(params.env.name)
+    check_skills(spec, [skill])
+    device = resolve_device(params.device)
+    torch.manual_seed(params.seed)
+    rng = np.random.default_rng(params.seed)
+    world_model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    world_model.requires_grad_(False)
+    classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
+    classifier.requires_grad_(False)
+    policy = load_policy(str(root / f"data/policy/{skill}/base.pt"), device)
+    starts, start_counts = start_features(skill, spec, root, cfg.play_starts, rng)
+    env = DreamEnv(world_model, classifier.probability, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
+                   max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
+                   success_threshold=cfg.success_threshold, sample_latents=cfg.sample_latents,
+                   generator=torch.Generator().manual_seed(params.seed))
+    ppo = DiffusionPPO(policy, cfg, device)
+    section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), **start_counts}
+    with stage_run("finetune", repo_root=root, cfg=params.tracking, params=section, skill=skill,
+                   params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
+        task = bar.add_task(f"finetune {skill}", total=cfg.iterations)
+        start = time.perf_counter()
+
+        def on_iteration(iteration: int, row: dict[str, float]) -> None:
+            bar.advance(task)
+            run.log_metrics({k: row[k] for k in LOGGED if k in row and np.isfinite(row[k])}, step=iteration)
+            run.log_metrics({"wall_seconds": time.perf_counter() - start}, step=iteration)
+
+        history = finetune(ppo, env, cfg, execute=policy.cfg.execute, seed=params.seed, on_iteration=on_iteration)
+        tuned = ppo.policy.eval()
+        save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
+                   root / f"data/policy/{skill}/finetuned.pt")
+        first, last = history[0], history[-1]
+        metrics = {"iterations": cfg.iterations, "env_steps": 0,
+                   "imagined_success_rate": {"first": first["imagined_success_rate"],
+                                             "last": last["imagined_success_rate"]},
+                   "success_prob_mean": {"first": first["success_prob_mean"], "last": last["success_prob_mean"]},
+                   "approx_kl_last": last["approx_kl"], "seconds": time.perf_counter() - start, **start_counts,
+                   "history": [{k: v for k, v in h.items()} for h in history]}
+        write_json(root / f"data/metrics/finetune/{skill}.json", metrics)
+        run.log_metrics({"env_steps": 0, "seconds": metrics["seconds"]})
+        plot = root / f"data/plots/finetune/{skill}.png"
+        save_figure(_curve_plot(history, skill), plot)
+        run.log_artifact(plot)
+
+
+if __name__ == "__main__":
+    run_main(main)

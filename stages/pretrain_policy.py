@@ -1,0 +1,72 @@
+"""Stage pretrain_policy: behaviour cloning of one skill's encoded demos → data/policy/<skill>/base.pt.
+
+The policy (diffusion with the backbone in policy.backbone, or the `gaussian` MSE baseline)
+maps the last policy.obs_horizon world-model features to a chunk of policy.chunk actions.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Sequence
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import EpisodeReader
+from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
+from diwa.tracking import stage_run
+from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill whose demos to clone")
+
+
+def _loss_plot(losses: list[float], skill: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(range(1, len(losses) + 1), losses)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("training loss")
+    ax.set_title(f"behaviour cloning: {skill}")
+    fig.tight_layout()
+    return fig
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    params = load_stage_params(args.params, ["policy", "tracking"], args.overrides)
+    cfg, root, skill = params.policy, repo_root(), args.skill
+    device = resolve_device(params.device)
+    with EpisodeReader(root / f"data/latents/{skill}.hdf5", kind="latents", required_obs=["features"]) as reader:
+        demos = list(reader)
+    cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
+                                cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)
+    cond_dim, action_dim = cond.shape[2], actions.shape[2]
+    policy = build_policy(cfg, cond_dim, action_dim, seed=params.seed)
+    section = {"seed": params.seed, "device": params.device, "policy": cfg.model_dump()}
+    with stage_run("pretrain_policy", repo_root=root, cfg=params.tracking, params=section, skill=skill,
+                   params_hash=params_hash(params, ["policy"])) as run:
+        with progress() as bar:
+            task = bar.add_task(f"pretrain {skill}", total=cfg.epochs)
+
+            def on_epoch(epoch: int, loss: float) -> None:
+                bar.advance(task)
+                run.log_metrics({"train/loss": loss}, step=epoch)
+
+            summary = train_policy(policy, cond, actions, cfg, seed=params.seed, device=device, on_epoch=on_epoch)
+        save_torch(policy_checkpoint(policy, cfg, cond_dim, action_dim), root / f"data/policy/{skill}/base.pt")
+        metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
+                   "samples": int(len(cond)), "demos": len(demos), "backbone": cfg.backbone,
+                   "parameters": sum(p.numel() for p in policy.parameters())}
+        write_json(root / f"data/metrics/pretrain/{skill}.json", metrics)
+        run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+        plot = root / f"data/plots/pretrain/{skill}.png"
+        save_figure(_loss_plot(summary["losses"], skill), plot)
+        run.log_artifact(plot)
+
+
+if __name__ == "__main__":
+    run_main(main)

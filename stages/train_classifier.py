@@ -1,0 +1,121 @@
+"""Stage train_classifier: one skill's latent success classifier → data/reward/<skill>.pt.
+
+Positives are demo frames the oracle marks successful and play frames where the oracle says the
+skill would have succeeded from one of the demonstrated starts; every other demo and play frame
+is a negative. Held-out demo and play episodes give precision, recall, F1 and AUROC. Reward
+fidelity in imagination: held-out demos and play windows are imagined open loop from their first
+frame with their recorded actions, and the classifier's verdict on the imagined states is
+compared with the oracle's on the real ones.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import EpisodeReader, file_digest
+from diwa.data.labels import oracle_labels
+from diwa.envs import check_skills, get_env_spec
+from diwa.reward import (build_classifier, build_dataset, classification_metrics, classifier_checkpoint,
+                         predict_probabilities, train_classifier)
+from diwa.tracking import stage_run
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import parse_args, progress, repo_root, run_main, save_torch, write_json
+
+WORLD_MODEL = "data/world_model.pt"
+PLAY_LATENTS = "data/latents/play.hdf5"
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill whose success to classify")
+
+
+def imagination_agreement(featurizer: Featurizer, classifier: torch.nn.Module, feats: list[np.ndarray],
+                          actions: list[np.ndarray], labels: list[np.ndarray], device: torch.device) -> dict:
+    """Classifier on open-loop imagined states vs the oracle on the real ones: per frame and per episode."""
+    frame_hits, frames, episode_hits, reached_real, reached_imagined = 0, 0, 0, 0, 0
+    for f, a, y in zip(feats, actions, labels):
+        imagined = featurizer.imagine(f[:1], a[None, :-1])[0]  # frames 1..T-1 from frame 0, (T-1, D)
+        probs = predict_probabilities(classifier, torch.from_numpy(np.concatenate([f[:1], imagined])).to(device))
+        verdict = probs.cpu().numpy() > 0.5
+        frame_hits += int((verdict == y).sum())
+        frames += len(y)
+        episode_hits += int(verdict.any() == y.any())
+        reached_real += int(y.any())
+        reached_imagined += int(verdict.any())
+    n = max(len(feats), 1)
+    return {"frame_agreement": frame_hits / max(frames, 1), "episode_agreement": episode_hits / n,
+            "episodes": len(feats), "oracle_success_episodes": reached_real,
+            "imagined_success_episodes": reached_imagined}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    params = load_stage_params(args.params, ["env", "demos", "classifier", "tracking"], args.overrides)
+    cfg, root, skill = params.classifier, repo_root(), args.skill
+    spec = get_env_spec(params.env.name)
+    check_skills(spec, [skill])
+    device = resolve_device(params.device)
+    torch.manual_seed(params.seed)
+    rng = np.random.default_rng(params.seed)
+    with EpisodeReader(root / f"data/demos/{skill}.hdf5", kind="demos", required_obs=["scene"]) as reader:
+        demo_starts = np.stack([reader.episode(i).obs["scene"][0] for i in range(reader.num_episodes)])
+    with EpisodeReader(root / f"data/latents/{skill}.hdf5", kind="latents", required_obs=["features"]) as reader:
+        demos = list(reader)
+    with EpisodeReader(root / PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
+        play = list(reader)
+    play_labels = [oracle_labels(spec.skills[skill], p.obs["scene"], demo_starts) for p in play]
+    train, val = build_dataset([d.obs["features"] for d in demos], [d.success for d in demos],
+                               [p.obs["features"] for p in play], play_labels, rng,
+                               val_fraction=cfg.val_fraction, play_negatives=cfg.play_negatives)
+    feat_dim = demos[0].obs["features"].shape[1]
+    model = build_classifier(feat_dim, cfg)
+    phash = params_hash(params, ["env", "demos", "classifier"])
+    section = {"seed": params.seed, "device": params.device, "classifier": cfg.model_dump()}
+    with stage_run("train_classifier", repo_root=root, cfg=params.tracking, params=section, skill=skill,
+                   params_hash=phash) as run:
+        with progress() as bar:
+            task = bar.add_task(f"classifier {skill}", total=cfg.steps)
+
+            def on_step(step: int, terms: dict[str, float]) -> None:
+                bar.advance(task)
+                if step % params.tracking.log_every == 0:
+                    run.log_metrics({f"train/{k}": v for k, v in terms.items()}, step=step)
+
+            summary = train_classifier(model, train, cfg, seed=params.seed, device=device, on_step=on_step)
+        metrics: dict = {"train": train.summary(), "val_counts": val.summary(),
+                         "loss_final": summary["loss_final"], "train_seconds": summary["seconds"],
+                         "play_positive_frames": int(sum(int(y.sum()) for y in play_labels))}
+        if len(val):
+            metrics.update(classification_metrics(predict_probabilities(model, val.feats.to(device)).cpu(),
+                                                   val.labels))
+        # Reward fidelity in imagination, on the held-out episodes only.
+        featurizer = Featurizer(load_world_model(str(root / WORLD_MODEL), device)[0], device)
+        val_demos = sorted({int(e) for e, p in zip(val.episode, val.from_play) if not p})
+        val_play = sorted({int(e) for e, p in zip(val.episode, val.from_play) if p})
+        window = params.demos.max_steps
+        play_windows = [(i, s) for i in val_play for s in range(0, play[i].length - window + 1, window)]
+        metrics["imagination"] = {
+            "demos": imagination_agreement(featurizer, model, [demos[i].obs["features"] for i in val_demos],
+                                           [demos[i].actions for i in val_demos],
+                                           [demos[i].success for i in val_demos], device),
+            "play": imagination_agreement(featurizer, model,
+                                          [play[i].obs["features"][s: s + window] for i, s in play_windows],
+                                          [play[i].actions[s: s + window] for i, s in play_windows],
+                                          [play_labels[i][s: s + window] for i, s in play_windows], device),
+        }
+        out = root / f"data/reward/{skill}.pt"
+        save_torch(classifier_checkpoint(model, cfg, feat_dim,
+                                         extra={"world_model_digest": file_digest(root / WORLD_MODEL)}), out)
+        write_json(root / f"data/metrics/classifier/{skill}.json", metrics)
+        run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+        for part, agreement in metrics["imagination"].items():
+            run.log_metrics({f"imagination/{part}/{k}": v for k, v in agreement.items()})
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,188 @@
+"""Evaluation: Wilson intervals, summaries, seeded closed-loop rollouts in the real PlayTable env, strips."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from diwa.config import WorldModelConfig
+from diwa.envs.playtable import SCENE_INDEX, PlayTableEnv
+from diwa.evaluation import EvalResult, evaluate_policy, success_summary, wilson_interval
+from diwa.evaluation.rollout import rollout_strip
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import build_world_model
+
+torch.set_num_threads(1)
+
+SKILL = "turn_on_led"
+ACTION_DIM = 7
+
+
+# ---------------------------------------------------------------- statistics
+
+
+@pytest.mark.parametrize(("k", "n", "low", "high"), [
+    # p = k/n, c = z^2/n with z = 1.96: centre = (p + c/2) / (1 + c), half = z sqrt(p(1-p)/n + c/(4n)) / (1 + c)
+    (0, 10, 0.0, 0.27754),  # centre = half = 0.19208 / 1.38416 = 0.138771
+    (10, 10, 0.72246, 1.0),  # mirror image of 0/10
+    (5, 10, 0.23659, 0.76341),  # centre 0.5, half = 1.96 * sqrt(0.034604) / 1.38416 = 0.26341
+    (16, 50, 0.20758, 0.45811),  # centre = 0.358416 / 1.076832 = 0.332843, half = 0.134887 / 1.076832 = 0.125263
+])
+def test_wilson_interval_known_values(k: int, n: int, low: float, high: float) -> None:
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(low, abs=2e-5) and hi == pytest.approx(high, abs=2e-5)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def test_wilson_interval_narrows_with_trials_and_rejects_bad_input() -> None:
+    assert np.diff(wilson_interval(50, 100)) < np.diff(wilson_interval(5, 10))
+    wide = wilson_interval(5, 10, z=2.576)  # 99%
+    assert wide[0] < wilson_interval(5, 10)[0] and wide[1] > wilson_interval(5, 10)[1]
+    with pytest.raises(ValueError, match="trials"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(-1, 10)
+
+
+def test_success_summary_fields() -> None:
+    summary = success_summary([True, False, True, False], [10, 72, 20, 72])
+    low, high = wilson_interval(2, 4)
+    assert summary == {"success_rate": 0.5, "ci_low": low, "ci_high": high, "episodes": 4, "successes": 2,
+                       "mean_length": 43.5, "mean_success_length": 15.0}
+    none = success_summary([False, False], [72, 72])
+    assert none["success_rate"] == 0.0 and none["ci_low"] == 0.0 and math.isnan(none["mean_success_length"])
+    result = EvalResult(seeds=[0, 1], successes=[False, False], lengths=[72, 72])
+    assert result.summary()["episodes"] == 2 and result.summary()["mean_length"] == 72.0
+
+
+# ---------------------------------------------------------------- rollouts in the real env
+
+
+@pytest.fixture(scope="module")
+def featurizer() -> Featurizer:
+    """An untrained, tiny world model: its features are a deterministic function of the observations."""
+    cfg = WorldModelConfig(deter=8, stoch=2, classes=2, hidden=16)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = build_world_model({"proprio": (8,), "scene": (6,)}, ACTION_DIM, cfg)
+    return Featurizer(model)
+
+
+def _envs(n: int) -> list[PlayTableEnv]:
+    return [PlayTableEnv(obs_keys=("proprio", "scene"), skill=SKILL) for _ in range(n)]
+
+
+class Recorder:
+    """An `act` that records every condition it gets and returns chunks from `policy`."""
+
+    def __init__(self, policy, chunk: int = 4) -> None:
+        self.policy, self.chunk, self.conds = policy, chunk, []
+
+    def __call__(self, cond: np.ndarray) -> np.ndarray:
+        self.conds.append(cond.copy())
+        return self.policy(len(cond), self.chunk)
+
+
+def _zeros(b: int, chunk: int) -> np.ndarray:
+    return np.zeros((b, chunk, ACTION_DIM), np.float32)
+
+
+def _random(seed: int):
+    rng = np.random.default_rng(seed)
+    return lambda b, chunk: rng.uniform(-1, 1, (b, chunk, ACTION_DIM)).astype(np.float32)
+
+
+def test_zero_actions_never_turn_on_the_led(featurizer: Featurizer) -> None:
+    result = evaluate_policy(_envs(3), Recorder(_zeros), featurizer, skill=SKILL, start_seeds=range(5),
+                             max_steps=8, execute=4)
+    assert result.seeds == [0, 1, 2, 3, 4]
+    assert result.successes == [False] * 5 and result.lengths == [8] * 5 and result.frames == []
+    assert result.summary()["success_rate"] == 0.0
+
+
+def test_batches_seeds_calls_and_condition_shapes(featurizer: Featurizer) -> None:
+    envs = _envs(2)
+    act = Recorder(_zeros, chunk=4)
+    batches, env_steps = [], []
+
+    def on_batch(n: int) -> None:
+        batches.append(n)
+        env_steps.append([env._steps for env in envs[:n]])
+
+    seeds = [7, 3, 11]
+    result = evaluate_policy(envs, act, featurizer, skill=SKILL, start_seeds=seeds, max_steps=7, execute=3,
+                             obs_horizon=2, on_batch=on_batch)
+    assert result.seeds == seeds and len(result.successes) == len(result.lengths) == 3
+    assert batches == [2, 1]  # num_envs episodes at a time, the rest in a smaller batch
+    assert env_steps == [[7, 7], [7]]  # every episode ran the full step budget
+    # ceil(7 / 3) = 3 decisions per batch, each on (B, To, D) features
+    assert [c.shape for c in act.conds] == [(2, 2, featurizer.feat_dim)] * 3 + [(1, 2, featurizer.feat_dim)] * 3
+    first = act.conds[0]
+    np.testing.assert_array_equal(first[:, 0], first[:, 1])  # the start is padded by repetition
+    assert not np.array_equal(act.conds[1][:, 0], act.conds[1][:, 1])  # then the horizon slides
+    with pytest.raises(ValueError, match="at least one env"):
+        evaluate_policy([], act, featurizer, skill=SKILL, start_seeds=seeds, max_steps=7, execute=3)
+
+
+def test_same_seeds_same_starts_and_results(featurizer: Featurizer) -> None:
+    def run(policy) -> tuple[EvalResult, Recorder]:
+        act = Recorder(policy)
+        kwargs = {"skill": SKILL, "start_seeds": [0, 1, 2, 3], "max_steps": 8, "execute": 4}
+        return evaluate_policy(_envs(2), act, featurizer, **kwargs), act
+
+    (res_a, act_a), (res_b, act_b) = run(_random(0)), run(_random(0))
+    (res_zero, act_zero) = run(_zeros)
+    assert res_a == res_b
+    assert len(act_a.conds) == len(act_b.conds) == 4
+    for ca, cb in zip(act_a.conds, act_b.conds):
+        np.testing.assert_array_equal(ca, cb)  # identical closed loops, step by step
+    # a different policy sees the same start states (first decision of each batch), then diverges
+    for i in (0, 2):
+        np.testing.assert_array_equal(act_a.conds[i], act_zero.conds[i])
+    assert not np.array_equal(act_a.conds[1], act_zero.conds[1])
+    # the start states themselves: fixed by the seed, different across seeds, precondition met
+    env_a, env_b = _envs(2)
+    for seed in (0, 1):
+        obs_a, _ = env_a.reset(seed=seed, options={"skill": SKILL})
+        obs_b, _ = env_b.reset(seed=seed, options={"skill": SKILL})
+        np.testing.assert_array_equal(obs_a["scene"], obs_b["scene"])
+        np.testing.assert_array_equal(obs_a["proprio"], obs_b["proprio"])
+        assert obs_a["scene"][SCENE_INDEX["led"]] == 0.0
+    assert not np.array_equal(env_a.reset(seed=0)[0]["proprio"], env_a.reset(seed=1)[0]["proprio"])
+
+
+def test_success_is_detected_and_ends_the_episode(featurizer: Featurizer) -> None:
+    envs = _envs(2)
+
+    def press(cond: np.ndarray) -> np.ndarray:
+        """Privileged scripted press (reads the envs directly): hover over the button, then push down."""
+        out = np.zeros((len(cond), 1, ACTION_DIM), np.float32)
+        for i, env in enumerate(envs[:len(cond)]):
+            ee, button = env.ee_position(), env.object_positions()["button_cap"]
+            above = np.linalg.norm(button[:2] - ee[:2]) <= 0.01
+            target = np.array([button[0], button[1], 0.0 if above else 0.1])
+            out[i, 0, :3] = np.clip((target - ee) / 0.02, -1, 1)
+            out[i, 0, 6] = -1
+        return out
+
+    result = evaluate_policy(envs, press, featurizer, skill=SKILL, start_seeds=[0, 1], max_steps=40, execute=1)
+    assert result.successes == [True, True]
+    assert all(0 < n < 40 for n in result.lengths)
+    for env, length in zip(envs, result.lengths):
+        assert env._steps == length  # not stepped after its success
+        assert env.scene_state()[SCENE_INDEX["led"]] == 1.0
+    assert result.summary()["success_rate"] == 1.0
+    assert result.summary()["mean_success_length"] == sum(result.lengths) / 2
+
+
+def test_rollout_strip_shape() -> None:
+    frames = np.arange(10, dtype=np.uint8)[:, None, None, None] * np.ones((1, 4, 5, 3), np.uint8)  # (T, H, W, 3)
+    strip = rollout_strip(frames, columns=8)
+    assert strip.shape == (4, 8 * 5, 3) and strip.dtype == np.uint8
+    picked = strip[0, ::5, 0]
+    assert picked[0] == 0 and picked[-1] == 9 and (np.diff(picked.astype(int)) > 0).all()
+    assert rollout_strip(frames[:3], columns=8).shape == (4, 3 * 5, 3)  # fewer frames than columns

@@ -1,0 +1,283 @@
+"""Fine-tuning in imagination: GAE, reward scaling, DPPO log-probs and updates, the dream env, the loop."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
+from diwa.policy import build_policy
+from diwa.rl.advantages import RunningRewardScaler, gae
+from diwa.rl.dream import DreamEnv
+from diwa.rl.finetune import finetune
+from diwa.rl.ppo import DiffusionPPO, clip_schedule
+from diwa.world_model.train import build_world_model
+
+torch.set_num_threads(1)
+
+COND_DIM, ACTION_DIM = 4, 2
+TINY_WM = WorldModelConfig(deter=8, stoch=2, classes=2, hidden=16)  # features: 8 + 2 * 2 = 12
+
+
+def _policy(cond_dim: int = COND_DIM, action_dim: int = ACTION_DIM, obs_horizon: int = 1, seed: int = 0):
+    """A tiny DDPM policy (K = 6, chunk 2) with normalisers fitted on data covering [-1, 1]."""
+    cfg = PolicyConfig(hidden=[32, 32], time_dim=16, denoising_steps=6, chunk=2, execute=2, obs_horizon=obs_horizon)
+    policy = build_policy(cfg, cond_dim, action_dim, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 100)
+    policy.fit_normalizers(torch.randn(256, obs_horizon, cond_dim, generator=gen),
+                           torch.rand(256, cfg.chunk, action_dim, generator=gen) * 2 - 1)
+    return policy
+
+
+def _ft(**over: object) -> FinetuneConfig:
+    base = {"ft_denoising_steps": 3, "critic_hidden": [16], "minibatch": 64, "update_epochs": 2}
+    return FinetuneConfig(**{**base, **over})
+
+
+# ---------------------------------------------------------------- advantages
+
+
+def test_gae_hand_computed_with_truncation_and_termination() -> None:
+    gamma, lam = 0.9, 0.5
+    # env 0 is truncated after step 1 (bootstraps from next_values[1] = 3.0); env 1 terminates after step 1.
+    rewards = torch.tensor([[1.0, 0.0], [0.0, 1.0], [2.0, 0.0]])  # (S=3, B=2)
+    values = torch.tensor([[0.5, 1.0], [1.0, 2.0], [2.0, 0.5]])
+    next_values = torch.tensor([[1.0, 2.0], [3.0, 5.0], [4.0, 1.0]])
+    terminated = torch.tensor([[False, False], [False, True], [False, False]])
+    ends = torch.tensor([[False, False], [True, True], [False, False]])
+    adv, ret = gae(rewards, values, next_values, terminated, ends, gamma, lam)
+    # env 0: s2: d = 2 + .9*4 - 2 = 3.6, A = 3.6 (rollout end)
+    #        s1: d = 0 + .9*3 - 1 = 1.7, A = 1.7 (episode end: nothing flows back from s2)
+    #        s0: d = 1 + .9*1 - .5 = 1.4, A = 1.4 + .9*.5*1.7 = 2.165
+    # env 1: s2: d = 0 + .9*1 - .5 = 0.4, A = 0.4
+    #        s1: d = 1 + 0 (terminated: no bootstrap from 5.0) - 2 = -1.0, A = -1.0
+    #        s0: d = 0 + .9*2 - 1 = 0.8, A = 0.8 + .45*(-1.0) = 0.35
+    expected_adv = torch.tensor([[2.165, 0.35], [1.7, -1.0], [3.6, 0.4]])
+    torch.testing.assert_close(adv, expected_adv, atol=1e-6, rtol=0)
+    # returns = advantages + values: env 0 [2.665, 2.7, 5.6], env 1 [1.35, 1.0, 0.9]
+    torch.testing.assert_close(ret, torch.tensor([[2.665, 1.35], [2.7, 1.0], [5.6, 0.9]]), atol=1e-6, rtol=0)
+
+
+def test_gae_with_lambda_one_and_no_ends_is_the_bootstrapped_discounted_return() -> None:
+    gamma = 0.5
+    rewards = torch.tensor([[1.0], [2.0], [4.0]])
+    values = torch.tensor([[10.0], [-3.0], [7.0]])  # with lambda = 1 the intermediate values cancel
+    next_values = torch.tensor([[-3.0], [7.0], [8.0]])
+    none = torch.zeros(3, 1, dtype=torch.bool)
+    _, ret = gae(rewards, values, next_values, none, none, gamma, 1.0)
+    # G0 = 1 + .5*2 + .25*4 + .125*8 = 4, G1 = 2 + .5*4 + .25*8 = 6, G2 = 4 + .5*8 = 8
+    torch.testing.assert_close(ret, torch.tensor([[4.0], [6.0], [8.0]]))
+
+
+def test_running_reward_scaler_gives_unit_scale_returns_and_resets_on_ends() -> None:
+    gamma, num_envs, steps = 0.99, 16, 3000
+    gen = torch.Generator().manual_seed(0)
+    scaler = RunningRewardScaler(num_envs, gamma)
+    scaled_return = torch.zeros(num_envs, dtype=torch.float64)
+    late = []
+    for t in range(steps):
+        rewards = 5.0 * torch.randn(num_envs, generator=gen)
+        ends = torch.rand(num_envs, generator=gen) < 0.01
+        scaled = scaler(rewards, ends)
+        ratio = scaled / rewards
+        assert torch.allclose(ratio, ratio[0].expand_as(ratio))  # one positive factor for the whole step
+        assert ratio[0] > 0
+        scaled_return = gamma * scaled_return + scaled.double()
+        if t >= steps // 2:
+            late.append(scaled_return.clone())
+        scaled_return[ends] = 0.0
+        # the scaler's own running return restarts where an episode ended
+        assert (scaler.returns[ends] == 0).all()
+        if ends.any() and (~ends).any():
+            assert (scaler.returns[~ends] != 0).all()
+    std = torch.stack(late).std().item()
+    assert 0.7 < std < 1.3, std
+    state = scaler.state_dict()
+    assert state["count"] == steps * num_envs and state["var"] > 0
+
+
+# ---------------------------------------------------------------- DPPO
+
+
+def test_clip_schedule_grows_from_base_to_clip() -> None:
+    clips = clip_schedule(6, 0.001, 0.01, 3.0)
+    assert clips.shape == (6,)
+    assert clips[0].item() == pytest.approx(0.001) and clips[-1].item() == pytest.approx(0.01)
+    steps = clips.diff()
+    assert (steps > 0).all() and (steps.diff() > 0).all()  # monotone and exponential (accelerating)
+    linear = clip_schedule(5, 0.1, 0.5, 0.0)
+    torch.testing.assert_close(linear, torch.linspace(0.1, 0.5, 5))
+    assert clip_schedule(1, 0.001, 0.01, 3.0).tolist() == [pytest.approx(0.01)]
+    ppo = DiffusionPPO(_policy(), _ft(clip_base=0.002, clip=0.02))
+    torch.testing.assert_close(ppo.clips, clip_schedule(3, 0.002, 0.02, 3.0))
+    assert ppo.denoise_discount[-1].item() == 1.0 and ppo.denoise_discount[0].item() == pytest.approx(0.99 ** 2)
+
+
+def test_ppo_rejects_bad_setups() -> None:
+    with pytest.raises(ValueError, match="ft_denoising_steps"):
+        DiffusionPPO(_policy(), _ft(ft_denoising_steps=7))
+    gaussian = build_policy(PolicyConfig(backbone="gaussian", hidden=[8], chunk=2, execute=2), COND_DIM, ACTION_DIM)
+    with pytest.raises(TypeError, match="diffusion"):
+        DiffusionPPO(gaussian, _ft())
+
+
+def test_ratio_is_exactly_one_for_the_unchanged_policy() -> None:
+    ppo = DiffusionPPO(_policy(), _ft())
+    cond = torch.randn(12, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
+    sample = ppo.sample(cond, torch.Generator().manual_seed(1))
+    assert sample.actions.shape == (12, 2, ACTION_DIM)
+    assert sample.chain.shape == (12, 4, 2, ACTION_DIM) and sample.log_probs.shape == (12, 3)
+    # the chain ends in x_0, whose clipped un-normalised value is the executed chunk
+    torch.testing.assert_close(ppo.policy.to_actions(sample.chain[:, -1]), sample.actions)
+    cond_n = ppo.base.encode_cond(cond)
+    logp, std = ppo.chain_log_probs(cond_n, sample.chain)
+    assert logp.shape == std.shape == (12, 3) and (std >= ppo.cfg.min_std - 1e-7).all()
+    assert torch.equal(logp, sample.log_probs)
+    steps = torch.arange(12) % 3
+    logp_one, std_one = ppo.chain_log_probs(cond_n, sample.chain, steps=steps)
+    assert logp_one.shape == std_one.shape == (12,)
+    ratio = (logp_one - sample.log_probs[torch.arange(12), steps]).exp()
+    torch.testing.assert_close(ratio, torch.ones(12), atol=1e-6, rtol=0)
+    torch.testing.assert_close(std_one, std[torch.arange(12), steps], atol=1e-7, rtol=0)
+    # the base's log-probs of its own chains are just as consistent
+    base_sample = ppo.sample(cond, torch.Generator().manual_seed(2), use_base=True)
+    torch.testing.assert_close(ppo.chain_log_probs(cond_n, base_sample.chain, policy=ppo.base)[0],
+                               base_sample.log_probs, atol=1e-6, rtol=0)
+
+
+def test_one_update_moves_actions_toward_the_rewarded_side() -> None:
+    ppo = DiffusionPPO(_policy(), _ft(actor_lr=1e-3, bc_alpha=0.0, target_kl=None, update_epochs=5,
+                                      minibatch=512, clip=0.2, clip_base=0.1))
+    base_params = [p.detach().clone() for p in ppo.policy.net.parameters()]
+    cond = torch.randn(256, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
+
+    def mean_first_action() -> float:  # common random numbers: the same noise before and after
+        return ppo.sample(cond, torch.Generator().manual_seed(5)).actions[:, 0, 0].mean().item()
+
+    before = mean_first_action()
+    sample = ppo.sample(cond, torch.Generator().manual_seed(1))
+    reward = (sample.actions[:, 0, 0] > 0).float()
+    assert 0.2 < reward.mean().item() < 0.8  # both outcomes occur
+    stats = ppo.update(cond, sample.chain, sample.log_probs, reward - reward.mean(), reward,
+                       generator=torch.Generator().manual_seed(2))
+    after = mean_first_action()
+    assert after > before + 0.03, (before, after)
+    assert stats["epochs"] == 5.0 and math.isnan(stats["bc_loss"])
+    assert all(math.isfinite(stats[k]) for k in ("policy_loss", "value_loss", "approx_kl", "ratio", "std"))
+    # the frozen base did not move: its samples are those of the original weights
+    for p, q in zip(ppo.base.net.parameters(), base_params):
+        assert torch.equal(p, q)
+    assert any(not torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), base_params))
+
+
+def test_critic_only_update_leaves_the_actor_alone() -> None:
+    ppo = DiffusionPPO(_policy(), _ft(bc_alpha=0.05, critic_lr=1e-2))
+    cond = torch.randn(16, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
+    sample = ppo.sample(cond, torch.Generator().manual_seed(1))
+    returns = torch.full((16,), 3.0)
+    before = [p.detach().clone() for p in ppo.policy.net.parameters()]
+    first = ppo.update(cond, sample.chain, sample.log_probs, torch.zeros(16), returns, actor=False)
+    for _ in range(40):
+        last = ppo.update(cond, sample.chain, sample.log_probs, torch.zeros(16), returns, actor=False)
+    assert all(torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), before))
+    assert math.isnan(first["policy_loss"]) and last["value_loss"] < 0.1 * first["value_loss"]
+    assert ppo.value(cond).sub(3.0).abs().mean().item() < 0.4  # the critic learned the returns
+
+
+# ---------------------------------------------------------------- the dream env
+
+
+def _world_model(seed: int = 0):
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build_world_model({"proprio": (3,)}, ACTION_DIM, TINY_WM)
+
+
+def test_dream_env_terminates_truncates_and_resets() -> None:
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    starts = 10.0 + torch.arange(5.0)[:, None].repeat(1, dim)  # recognisable start features, row i all 10 + i
+    probs = torch.tensor([0.9, 0.1, 0.6])  # envs 0 and 2 succeed whenever they step, env 1 never
+    env = DreamEnv(model, lambda feats: probs.clone(), starts, num_envs=3, max_episode_steps=4, obs_horizon=2,
+                   generator=torch.Generator().manual_seed(0))
+
+    def is_start(obs: torch.Tensor) -> bool:  # (To, D): one start row, repeated over the horizon
+        return bool((obs == obs[0]).all()) and bool((starts == obs[0]).all(1).any())
+
+    obs = env.reset()
+    assert obs.shape == (3, 2, dim) and all(is_start(o) for o in obs)
+    chunk = torch.rand(3, 2, ACTION_DIM, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    # what the prior predicts from these starts (modes of the latents)
+    expected = model.rssm.imagine(model.rssm.split_features(obs[:, -1]), chunk, sample=False).features()
+    out = env.step(chunk)
+    assert out.obs.shape == out.final_obs.shape == (3, 2, dim)
+    torch.testing.assert_close(out.final_obs, expected)  # the last To imagined frames, before any reset
+    assert out.terminated.tolist() == [True, False, True] and out.truncated.tolist() == [False, False, False]
+    assert out.reward.tolist() == [1.0, 0.0, 1.0] and torch.equal(out.success_prob, probs)
+    assert is_start(out.obs[0]) and is_start(out.obs[2])  # auto-reset where the episode ended
+    assert not is_start(out.final_obs[0])
+    torch.testing.assert_close(out.obs[1], out.final_obs[1])  # env 1 goes on
+    assert env.elapsed.tolist() == [0, 2, 0]
+
+    out = env.step(chunk)  # env 1 reaches 4 env steps (2 chunks of 2): truncated, not terminated
+    assert out.terminated.tolist() == [True, False, True] and out.truncated.tolist() == [False, True, False]
+    assert out.reward[1].item() == 0.0
+    assert all(is_start(o) for o in out.obs) and not is_start(out.final_obs[1])
+    assert env.elapsed.tolist() == [0, 0, 0]
+
+    # one action per step: the horizon slides by one imagined frame
+    prev = out.obs.clone()
+    env.success_threshold = 0.95  # nobody succeeds now
+    out = env.step(chunk[:, :1])
+    assert not out.terminated.any() and not out.truncated.any()
+    torch.testing.assert_close(out.obs[:, 0], prev[:, 1])
+    torch.testing.assert_close(out.obs[:, 1], model.rssm.img_step(model.rssm.split_features(prev[:, 1]),
+                                                                   chunk[:, 0], False).features())
+    with pytest.raises(ValueError, match="start_feats"):
+        DreamEnv(model, lambda f: probs, torch.zeros(0, dim), num_envs=3, max_episode_steps=4)
+
+
+def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    import mujoco
+
+    from diwa.envs.playtable import PlayTableEnv
+
+    def no_simulator(*args, **kwargs):
+        raise AssertionError("fine-tuning touched the simulator")
+
+    monkeypatch.setattr(PlayTableEnv, "__init__", no_simulator)
+    monkeypatch.setattr(PlayTableEnv, "step", no_simulator)
+    monkeypatch.setattr(mujoco, "mj_step", no_simulator)
+
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    gen = torch.Generator().manual_seed(0)
+    starts = torch.randn(20, dim, generator=gen)
+
+    def reward_fn(feats: torch.Tensor) -> torch.Tensor:  # success for about half of the imagined states
+        return torch.sigmoid(20 * feats[:, 0])
+
+    cfg = _ft(envs=4, steps_per_iter=3, max_episode_steps=4, iterations=2, critic_warmup_iters=1, minibatch=16)
+    policy = _policy(cond_dim=dim, obs_horizon=2)
+    ppo = DiffusionPPO(policy, cfg)
+    env = DreamEnv(model, reward_fn, starts, num_envs=cfg.envs, max_episode_steps=cfg.max_episode_steps,
+                   obs_horizon=2, generator=torch.Generator().manual_seed(1))
+    initial = [p.detach().clone() for p in ppo.policy.net.parameters()]
+    actor_moved = []
+
+    def on_iteration(iteration: int, row: dict[str, float]) -> None:
+        actor_moved.append(any(not torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), initial)))
+
+    history = finetune(ppo, env, cfg, execute=2, seed=0, on_iteration=on_iteration)
+    assert [row["iteration"] for row in history] == [1, 2]
+    assert [row["actor_updated"] for row in history] == [0.0, 1.0]
+    assert actor_moved == [False, True]  # the first iteration warms up the critic only
+    for row in history:
+        assert math.isfinite(row["value_loss"])
+        rate = row["imagined_success_rate"]
+        assert math.isnan(rate) or 0.0 <= rate <= 1.0
+        assert 0.0 <= row["success_prob_mean"] <= 1.0 and row["episodes"] >= 0
+    assert math.isnan(history[0]["policy_loss"]) and math.isfinite(history[1]["policy_loss"])
+    # 3 chunks of 2 env steps against a limit of 4: every env ends at least one episode per iteration
+    assert all(row["episodes"] >= cfg.envs for row in history)
