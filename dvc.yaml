@@ -188,6 +188,28 @@ stages:
         - data/metrics/eval/${item}.json:
             cache: false
 
+  finetune_online:
+    foreach: ${finetune.online_skills}  # empty by default: the DPPO baseline is slow on a 2-core CPU
+    do:
+      cmd: python -m stages.finetune_online --skill ${item}
+      deps:
+        - data/world_model.pt
+        - data/policy/${item}/base.pt
+        - data/metrics/eval/${item}.json
+        - src/diwa/rl
+        - src/diwa/envs
+        - stages/finetune_online.py
+      params:
+        - seed
+        - device
+        - env
+        - finetune
+      outs:
+        - data/policy/${item}/online.pt
+      metrics:
+        - data/metrics/finetune_online/${item}.json:
+            cache: false
+
   report:
     cmd: python -m stages.report
     deps:

@@ -123,6 +123,9 @@ finetune:
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
   sample_latents: false   # imagine with the prior's modes (the policy was cloned on posterior modes)
+  online_skills: []    # skills that also get finetune_online (DPPO in the real simulator), e.g. [open_drawer]
+  online_iterations: 20
+  online_envs: 10
 
 # evaluation in the real simulator from fixed start states
 evaluate:
@@ -131,3 +134,4 @@ evaluate:
   max_steps: 72
   num_envs: 10
   render_episodes: 2   # episodes per policy rendered (static camera) and logged to MLflow as image strips
+  register_policy: true  # register the fine-tuned policy (diwa-<skill>), alias "champion" when it beats the current one

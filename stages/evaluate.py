@@ -18,7 +18,8 @@ from diwa.envs import check_skills, get_env_spec
 from diwa.evaluation import evaluate_policy
 from diwa.evaluation.rollout import rollout_strip
 from diwa.policy import load_policy
-from diwa.tracking import stage_run
+from diwa.compare import register_policy
+from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
 from stages.common import make_env, parse_args, progress, repo_root, run_main, write_json
@@ -73,6 +74,15 @@ def main(argv: Sequence[str] | None = None) -> None:
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
         if "base" in metrics and "finetuned" in metrics:
             metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
+            run.log_metrics({"difference": metrics["difference"]})
+        for name in present:  # the evaluated state dicts, registered with their real-simulator success
+            run.log_artifact(root / f"data/policy/{skill}/{name}.pt", "policy")
+        if "finetuned" in present and cfg.register_policy:
+            version = register_policy(run.client, run_id=run.run_id, artifact_path="policy/finetuned.pt",
+                                      name=f"diwa-{skill}", success_rate=metrics["finetuned"]["success_rate"],
+                                      code_version=git_commit(root), tags={"diwa.skill": skill})
+            metrics["registered"] = {"name": version.name, "version": version.version, "champion": version.champion}
+            print(f"registered {version.name} v{version.version}" + (" (champion)" if version.champion else ""))
         write_json(root / f"data/metrics/eval/{skill}.json", metrics)
 
 

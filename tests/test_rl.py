@@ -281,3 +281,24 @@ def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> N
     assert math.isnan(history[0]["policy_loss"]) and math.isfinite(history[1]["policy_loss"])
     # 3 chunks of 2 env steps against a limit of 4: every env ends at least one episode per iteration
     assert all(row["episodes"] >= cfg.envs for row in history)
+
+
+def test_online_env_batch_counts_real_steps_and_resets_without_touching_other_envs() -> None:
+    from diwa.envs.playtable import PlayTableEnv
+    from diwa.rl.online import RealEnvBatch
+    from diwa.world_model.featurizer import Featurizer
+
+    torch.manual_seed(0)
+    model = build_world_model({"proprio": (8,), "scene": (6,)}, 7, TINY_WM)
+    featurizer = Featurizer(model)
+    envs = [PlayTableEnv(obs_keys=("proprio", "scene")) for _ in range(2)]
+    batch = RealEnvBatch(envs, featurizer, skill="turn_on_led", max_episode_steps=6, obs_horizon=2, seed=3)
+    obs = batch.reset()
+    assert obs.shape == (2, 2, featurizer.feat_dim) and torch.equal(obs[:, 0], obs[:, 1])
+    out = batch.step(torch.zeros(2, 4, 7))  # no-op actions never press the button
+    assert batch.env_steps == 8 and not out.terminated.any() and not out.truncated.any()
+    h_before = batch.state.h.clone()
+    out = batch.step(torch.zeros(2, 4, 7))  # 4 more steps would pass the limit: both stop at 6 and reset
+    assert batch.env_steps == 12 and out.truncated.all() and (batch.elapsed == 0).all()
+    assert not torch.equal(batch.state.h, h_before)  # new episodes were filtered from their first frame
+    assert not torch.equal(out.obs, out.final_obs)

@@ -213,6 +213,9 @@ class FinetuneConfig(_Section):
     success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
                                      description="Classifier probability above which an imagined chunk succeeds.")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
+    online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
+    online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
+    online_envs: int = Field(10, ge=1, description="Real envs stepped in parallel by the online baseline.")
 
     @model_validator(mode="after")
     def _check(self) -> FinetuneConfig:
@@ -229,6 +232,7 @@ class EvaluateConfig(_Section):
     max_steps: int = Field(72, ge=1, description="Env step limit of an episode.")
     num_envs: int = Field(10, ge=1, description="Environments run in parallel.")
     render_episodes: int = Field(2, ge=0, description="Episodes per policy rendered and logged as image strips.")
+    register_policy: bool = Field(True, description="Register the fine-tuned policy in the MLflow model registry.")
 
 
 class Params(_Section):

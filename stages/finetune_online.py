@@ -1,0 +1,81 @@
+"""Stage finetune_online: the DPPO baseline, the same PPO in the real PlayTable with the oracle's reward.
+
+Off by default (finetune.online_skills: []). It starts from the same base policy, counts every
+simulator step, and reports how many it needed before its training-episode success rate reached
+the success of the offline fine-tuned policy in evaluation (data/metrics/eval/<skill>.json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.envs import check_skills, get_env_spec
+from diwa.policy import load_policy, policy_checkpoint
+from diwa.rl.finetune import finetune
+from diwa.rl.online import RealEnvBatch
+from diwa.rl.ppo import DiffusionPPO
+from diwa.tracking import stage_run
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, parse_args, progress, repo_root, run_main, save_torch, write_json
+
+WORLD_MODEL = "data/world_model.pt"
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--skill", required=True, help="skill to fine-tune online")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
+    cfg, root, skill = params.finetune, repo_root(), args.skill
+    spec = get_env_spec(params.env.name)
+    check_skills(spec, [skill])
+    device = resolve_device(params.device)
+    torch.manual_seed(params.seed)
+    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    featurizer = Featurizer(model, device)
+    policy = load_policy(str(root / f"data/policy/{skill}/base.pt"), device)
+    target = json.loads((root / f"data/metrics/eval/{skill}.json").read_text())["finetuned"]["success_rate"]
+    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(cfg.online_envs)]
+    env = RealEnvBatch(envs, featurizer, skill=skill, max_episode_steps=cfg.max_episode_steps,
+                       obs_horizon=policy.cfg.obs_horizon, seed=params.seed + 7919)  # not the evaluation starts
+    run_cfg = cfg.model_copy(update={"iterations": cfg.online_iterations, "envs": cfg.online_envs})
+    ppo = DiffusionPPO(policy, run_cfg, device)
+    curve: list[dict[str, float]] = []
+    section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), "target": target}
+    with stage_run("finetune_online", repo_root=root, cfg=params.tracking, params=section, skill=skill,
+                   params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
+        task = bar.add_task(f"online DPPO {skill}", total=run_cfg.iterations)
+        start = time.perf_counter()
+
+        def on_iteration(iteration: int, row: dict[str, float]) -> None:
+            bar.advance(task)
+            point = {"iteration": iteration, "env_steps": env.env_steps, "success_rate": row["imagined_success_rate"]}
+            curve.append(point)
+            run.log_metrics({"success_rate": point["success_rate"], "env_steps": env.env_steps,
+                             "approx_kl": row["approx_kl"], "value_loss": row["value_loss"]}, step=env.env_steps)
+
+        finetune(ppo, env, run_cfg, execute=policy.cfg.execute, seed=params.seed, on_iteration=on_iteration)
+        reached = [p["env_steps"] for p in curve if p["iteration"] > cfg.critic_warmup_iters
+                   and np.isfinite(p["success_rate"]) and p["success_rate"] >= target]
+        metrics = {"env_steps": env.env_steps, "target_success_rate": target,
+                   "steps_to_match": reached[0] if reached else None, "curve": curve,
+                   "seconds": time.perf_counter() - start}
+        tuned = ppo.policy.eval()
+        save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
+                   root / f"data/policy/{skill}/online.pt")
+        write_json(root / f"data/metrics/finetune_online/{skill}.json", metrics)
+        run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1})
+
+
+if __name__ == "__main__":
+    run_main(main)
