@@ -11,7 +11,7 @@ env:
   render_backend: auto # auto | osmesa | egl | glfw  (used only when an rgb_* key is asked for)
 
 play:
-  episodes: 80
+  episodes: 240        # 36k frames: collection is cheap (~20 s), and more play shrinks the WM's val gap
   steps_per_episode: 150
   noise: 0.1           # std of Gaussian noise on the play agent's actions
 
@@ -36,16 +36,17 @@ world_model:
   classes: 16          # classes per latent
   hidden: 256          # MLP width
   kl_balance: 0.8      # loss = (1-b)*KL(post||sg prior) + b*KL(sg post||prior)
-  kl_scale: 0.3        # the paper's value in simulation
+  kl_scale: 0.1        # the paper: 0.3 in simulation (measured: 0.1 gives sharper reconstructions here)
   free_nats: 1.0
   lr: 1.0e-3           # 3e-4 in the paper (bigger model, longer training)
+  lr_final: 1.0e-4     # cosine decay to this at the last step
   eps: 1.0e-5
   weight_decay: 0.05
   grad_clip: 100.0
   batch: 16           # sequences per batch
   seq_len: 32          # steps per sequence
   reset_prob: 0.01     # probability of resetting the recurrent state
-  steps: 2000
+  steps: 3500
   obs_keys: [proprio, scene]  # what the world model (and so the policy) sees, a subset of env.obs_keys
   unimix: 0.01         # uniform mix into the latent categoricals
   cnn_depth: 16        # first conv channels (only with rgb_* obs keys)
@@ -98,26 +99,26 @@ policy:
 
 # PPO fine-tuning over the denoising chain, inside the world model (no simulator steps)
 finetune:
-  envs: 50             # imagined environments in parallel
-  steps_per_iter: 36   # chunk steps per env per iteration
+  envs: 200            # imagined environments in parallel (paper: 50; imagination is cheap, updates are not)
+  steps_per_iter: 18   # chunk steps per env per iteration (paper: 36)
   max_episode_steps: 72
   iterations: 20
-  actor_lr: 1.0e-5
+  actor_lr: 1.0e-4     # paper: 1e-5 over many more iterations
   critic_lr: 1.0e-3
   critic_hidden: [256, 256, 256]
   gamma: 0.999
   gae_lambda: 0.95
   denoise_gamma: 0.99
-  ft_denoising_steps: 10   # fine-tune the last K' denoising steps (<= policy.denoising_steps)
+  ft_denoising_steps: 5    # fine-tune the last K' denoising steps (paper: 10 of 20)
   min_std: 0.1
   noise_clip: 3.0
-  clip: 0.01           # PPO clip at the final denoising step
-  clip_base: 0.001     # PPO clip at the first fine-tuned step, growing exponentially to clip
+  clip: 0.05           # PPO clip at the final denoising step (paper: ~0.01)
+  clip_base: 0.005     # PPO clip at the first fine-tuned step, growing exponentially to clip (paper: 0.001)
   clip_rate: 3.0
   bc_alpha: 0.05
   target_kl: 0.1       # null: no early stopping on KL
   update_epochs: 5
-  minibatch: 500
+  minibatch: 3600      # (decision, denoising step) samples per PPO minibatch
   reward_scaling: true
   critic_warmup_iters: 2
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts

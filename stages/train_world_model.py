@@ -53,8 +53,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     train_sampler = SequenceSampler(train_eps, cfg.seq_len, rng, cfg.reset_prob)
     val_sampler = SequenceSampler(val_eps, cfg.seq_len, np.random.default_rng(params.seed + 1))
     phash = params_hash(params, ["env", "world_model"])
-    # A checkpoint is reusable when everything but the step budget and logging cadence is the same.
-    cadence = {"steps", "val_every", "val_batches", "checkpoint_every"}
+    # A checkpoint is reusable when everything but the logging cadence is the same.
+    cadence = {"val_every", "val_batches", "checkpoint_every"}  # not steps: the LR schedule spans them
     resume_key = (f"{params.seed}:"
                   f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
     checkpoint = root / CHECKPOINT

@@ -99,6 +99,7 @@ class WorldModelConfig(_Section):
     kl_scale: float = Field(1.0, gt=0.0, description="Scale of the KL loss.")
     free_nats: float = Field(1.0, ge=0.0, description="KL below this many nats is not penalised.")
     lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
+    lr_final: float = Field(1e-4, gt=0.0, description="Learning rate reached by the cosine decay at the last step.")
     eps: float = Field(1e-5, gt=0.0, description="AdamW epsilon.")
     weight_decay: float = Field(0.05, ge=0.0, description="AdamW weight decay.")
     grad_clip: float = Field(100.0, gt=0.0, description="Gradient norm clip.")

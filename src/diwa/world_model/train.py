@@ -38,6 +38,9 @@ class WorldModelTrainer:
     def __init__(self, model: WorldModel, cfg: WorldModelConfig, device: torch.device) -> None:
         self.model, self.cfg, self.device = model.to(device), cfg, device
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, eps=cfg.eps, weight_decay=cfg.weight_decay)
+        # Cosine decay to lr_final over the step budget: the last steps refine rather than jitter.
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=cfg.steps,
+                                                                    eta_min=cfg.lr_final)
         self.step = 0
 
     def _loss(self, batch: SequenceBatch):
@@ -53,8 +56,10 @@ class WorldModelTrainer:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         self.optimizer.step()
+        self.scheduler.step()
         self.step += 1
-        return {**{k: float(v.detach()) for k, v in terms.items()}, "grad_norm": float(grad_norm)}
+        return {**{k: float(v.detach()) for k, v in terms.items()}, "grad_norm": float(grad_norm),
+                "lr": self.optimizer.param_groups[0]["lr"]}
 
     @torch.no_grad()
     def validate(self, sampler: SequenceSampler, batches: int, batch_size: int) -> dict[str, float]:
@@ -69,12 +74,14 @@ class WorldModelTrainer:
 
     def state_dict(self) -> dict[str, Any]:
         """Model, optimizer and step (torch.load(weights_only=True) can read it)."""
-        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step}
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "step": self.step}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Resume from `state_dict()`."""
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
 
 
