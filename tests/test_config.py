@@ -68,7 +68,7 @@ def test_cross_field_constraints() -> None:
     with pytest.raises(ConfigError, match=r"policy: execute \(8\) must be <= chunk \(4\)"):
         load_params(REPO_PARAMS, ["policy.execute=8"])
     with pytest.raises(ConfigError, match="ft_denoising_steps .* must be <= policy.denoising_steps"):
-        load_params(REPO_PARAMS, ["policy.denoising_steps=5"])
+        load_params(REPO_PARAMS, ["policy.denoising_steps=5", "finetune.ft_denoising_steps=8"])
 
 
 @pytest.mark.parametrize("device", ["cpu", "auto", "cuda", "cuda:1", "mps"])
