@@ -85,7 +85,7 @@ policy:
   execute: 4           # actions executed per chunk (<= chunk)
   ema_decay: 0.995
   ema_start_epoch: 20
-  lr: 1.0e-4
+  lr: 1.0e-3           # paper: 1e-4 (over far more epochs); measured: 1e-4 underfits here (loss 0.15 vs 0.076, open_drawer base 0.20 vs 0.54)
   lr_final: 1.0e-5     # cosine decay target
   weight_decay: 1.0e-6
   batch: 256
