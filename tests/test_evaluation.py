@@ -186,3 +186,28 @@ def test_rollout_strip_shape() -> None:
     picked = strip[0, ::5, 0]
     assert picked[0] == 0 and picked[-1] == 9 and (np.diff(picked.astype(int)) > 0).all()
     assert rollout_strip(frames[:3], columns=8).shape == (4, 3 * 5, 3)  # fewer frames than columns
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "unet1d", "transformer", "gaussian"])
+def test_each_backbone_trains_then_acts_in_the_simulator(backbone: str) -> None:
+    """Tiny scale: behaviour cloning of random chunks, then closed-loop episodes in PlayTable."""
+    from diwa.config import PolicyConfig
+    from diwa.policy import build_policy, train_policy
+
+    torch.manual_seed(0)
+    model = build_world_model({"proprio": (8,), "scene": (6,)}, 7, WorldModelConfig(deter=8, stoch=2, classes=2,
+                                                                                      hidden=16))
+    featurizer = Featurizer(model)
+    cfg = PolicyConfig(backbone=backbone, hidden=[16, 16], denoising_steps=4, chunk=2, execute=2, epochs=2, batch=16,
+                       ema_start_epoch=1, unet_dims=[8, 16], transformer_dim=16, transformer_heads=2,
+                       transformer_layers=1, time_dim=8)
+    rng = np.random.default_rng(0)
+    cond = rng.normal(size=(64, 1, featurizer.feat_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(64, 2, 7)).astype(np.float32)
+    policy = build_policy(cfg, featurizer.feat_dim, 7, seed=0)
+    summary = train_policy(policy, cond, actions, cfg, seed=0)
+    assert summary["epochs"] == 2 and np.isfinite(summary["final_loss"])
+    envs = [PlayTableEnv(obs_keys=("proprio", "scene")) for _ in range(2)]
+    result = evaluate_policy(envs, policy.act, featurizer, skill="open_drawer", start_seeds=[0, 1, 2], max_steps=6,
+                             execute=cfg.execute)
+    assert result.seeds == [0, 1, 2] and len(result.successes) == 3 and all(1 <= n <= 6 for n in result.lengths)
