@@ -1,7 +1,6 @@
 """Stage collect_demos: scripted expert demonstrations of one skill → data/demos/<skill>.hdf5."""
 from __future__ import annotations
 
-import argparse
 from typing import Sequence
 
 import numpy as np
@@ -9,21 +8,16 @@ import numpy as np
 from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import DemoStats, demo_episodes
 from diwa.data.hdf5 import EpisodeWriter
-from diwa.envs import check_skills, get_env_spec
 from diwa.tracking import stage_run
-from stages.common import make_env, parse_args, progress, repo_root, run_main, write_json
+from stages.common import make_env, parse_args, progress, repo_root, run_main, skill_argument, skill_spec, write_json
 
-
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill to demonstrate (one of demos.skills)")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__, argv, _add_arguments)
+    args = parse_args(__doc__, argv, skill_argument("skill to demonstrate (one of demos.skills)"))
     params = load_stage_params(args.params, ["env", "demos", "tracking"], args.overrides)
     root = repo_root()
-    spec = get_env_spec(params.env.name)
-    check_skills(spec, [args.skill])
+    spec = skill_spec(params.env.name, args.skill)
     cfg = params.demos
     env = make_env(spec, params.env, skill=args.skill)
     phash = params_hash(params, ["env", "demos"])

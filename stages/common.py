@@ -13,6 +13,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from diwa.errors import DiwaError
 
+WORLD_MODEL = "data/world_model.pt"  # the frozen world model every downstream stage reads
+
 
 def repo_root() -> Path:
     """The repository root: DVC_ROOT inside `dvc repro`, else the folder above stages/."""
@@ -57,12 +59,35 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
                          **kwargs)
 
 
-def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
+def write_text(path: Path, text: str) -> None:
+    """Write a text file atomically (temporary file, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def skill_argument(what: str) -> Callable[[argparse.ArgumentParser], None]:
+    """An `add_arguments` hook for parse_args: the required `--skill NAME` of a per-skill stage."""
+
+    def add(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--skill", required=True, help=what)
+
+    return add
+
+
+def skill_spec(env_name: str, skill: str) -> Any:
+    """The registered env's spec, after checking that it defines `skill` (a one-line error otherwise)."""
+    from diwa.envs import check_skills, get_env_spec
+
+    spec = get_env_spec(env_name)
+    check_skills(spec, [skill])
+    return spec
 
 
 def save_figure(fig: Any, path: Path) -> None:

@@ -6,7 +6,6 @@ simulator states and per-frame success; /start_features (N, D) holds every demo'
 """
 from __future__ import annotations
 
-import argparse
 from typing import Sequence
 
 import numpy as np
@@ -16,17 +15,13 @@ from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import parse_args, progress, repo_root, run_main, write_json
-
-WORLD_MODEL = "data/world_model.pt"
+from stages.common import WORLD_MODEL, parse_args, progress, repo_root, run_main, skill_argument, write_json
 
 
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill whose demos to encode")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to encode"))
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
     device = resolve_device(params.device)

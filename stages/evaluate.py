@@ -7,14 +7,12 @@ is the oracle's; rates come with 95% Wilson intervals.
 """
 from __future__ import annotations
 
-import argparse
 import time
 from typing import Sequence
 
 import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
-from diwa.envs import check_skills, get_env_spec
 from diwa.evaluation import evaluate_policy
 from diwa.evaluation.rollout import rollout_strip
 from diwa.policy import load_policy
@@ -22,26 +20,22 @@ from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import make_env, parse_args, progress, repo_root, run_main, write_json
+from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_main,
+                           skill_argument, skill_spec, write_json)
 
-WORLD_MODEL = "data/world_model.pt"
 POLICIES = ("base", "finetuned")
 
 
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill to evaluate")
-
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to evaluate"))
     params = load_stage_params(args.params, ["env", "evaluate", "tracking"], args.overrides)
     cfg, root, skill = params.evaluate, repo_root(), args.skill
     if cfg.render_episodes > 0:  # before MuJoCo is imported (it reads MUJOCO_GL once)
         from diwa.envs.rendering import select_backend
 
         select_backend(params.env.render_backend)
-    spec = get_env_spec(params.env.name)
-    check_skills(spec, [skill])
+    spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     model, _ = load_world_model(str(root / WORLD_MODEL), device)
     featurizer = Featurizer(model, device)

@@ -6,7 +6,6 @@ world model's prior, and the reward is the latent success classifier at each chu
 """
 from __future__ import annotations
 
-import argparse
 import time
 from typing import Sequence
 
@@ -16,7 +15,6 @@ import torch
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.data.labels import precondition_mask
-from diwa.envs import check_skills, get_env_spec
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.reward import load_classifier
 from diwa.rl.dream import DreamEnv
@@ -24,16 +22,13 @@ from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.train import load_world_model
-from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_main, save_figure,
+                           save_torch, skill_argument, skill_spec, write_json)
 
-WORLD_MODEL = "data/world_model.pt"
 PLAY_LATENTS = "data/latents/play.hdf5"
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
           "value_loss", "policy_loss", "bc_loss", "std", "ratio", "epochs", "seconds", "episodes")
 
-
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill to fine-tune")
 
 
 def start_features(skill_name: str, spec, root, max_play: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
@@ -74,11 +69,10 @@ def _curve_plot(history: list[dict], skill: str):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune"))
     params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
     cfg, root, skill = params.finetune, repo_root(), args.skill
-    spec = get_env_spec(params.env.name)
-    check_skills(spec, [skill])
+    spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)

@@ -6,7 +6,6 @@ the success of the offline fine-tuned policy in evaluation (data/metrics/eval/<s
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from typing import Sequence
@@ -15,7 +14,6 @@ import numpy as np
 import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
-from diwa.envs import check_skills, get_env_spec
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.rl.finetune import finetune
 from diwa.rl.online import RealEnvBatch
@@ -23,21 +21,17 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import make_env, parse_args, progress, repo_root, run_main, save_torch, write_json
+from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_main,
+                           save_torch, skill_argument, skill_spec, write_json)
 
-WORLD_MODEL = "data/world_model.pt"
 
-
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill to fine-tune online")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune online"))
     params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
     cfg, root, skill = params.finetune, repo_root(), args.skill
-    spec = get_env_spec(params.env.name)
-    check_skills(spec, [skill])
+    spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     model, _ = load_world_model(str(root / WORLD_MODEL), device)

@@ -5,18 +5,14 @@ maps the last policy.obs_horizon world-model features to a chunk of policy.chunk
 """
 from __future__ import annotations
 
-import argparse
 from typing import Sequence
 
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
-from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, skill_argument, write_json
 
-
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill whose demos to clone")
 
 
 def _loss_plot(losses: list[float], skill: str):
@@ -36,7 +32,7 @@ def _loss_plot(losses: list[float], skill: str):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to clone"))
     params = load_stage_params(args.params, ["policy", "tracking"], args.overrides)
     cfg, root, skill = params.policy, repo_root(), args.skill
     device = resolve_device(params.device)

@@ -15,7 +15,7 @@ import numpy as np
 from diwa.config import load_stage_params
 from diwa.evaluation import difference_interval
 from diwa.tracking import stage_run
-from stages.common import parse_args, repo_root, run_main, save_figure, write_json
+from stages.common import parse_args, repo_root, run_main, save_figure, write_json, write_text
 
 SUCCESS_PLOT = "data/plots/report_success.png"
 IMAGINED_PLOT = "data/plots/report_imagined_vs_real.png"
@@ -52,7 +52,8 @@ def skill_row(root: Path, skill: str) -> dict[str, Any]:
 
 def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Means over skills (and the pooled difference interval) on top of the per-skill rows."""
-    out: dict[str, Any] = {"skills": rows, "mean_base": float(np.mean([r["base"]["success_rate"] for r in rows.values()]))}
+    base = [r["base"]["success_rate"] for r in rows.values()]
+    out: dict[str, Any] = {"skills": rows, "mean_base": float(np.mean(base))}
     tuned = [r for r in rows.values() if "finetuned" in r]
     if len(tuned) == len(rows):
         out["mean_finetuned"] = float(np.mean([r["finetuned"]["success_rate"] for r in tuned]))
@@ -110,7 +111,8 @@ def _success_plot(summary: dict[str, Any]):
         if any(r is None for r in rows):
             continue
         rate = np.array([r["success_rate"] for r in rows])
-        err = np.array([[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]])
+        err = np.array([[r["success_rate"] - r["ci_low"] for r in rows],
+                        [r["ci_high"] - r["success_rate"] for r in rows]])
         ax.bar(x + offset, rate, 0.4, yerr=err, capsize=3, label=name, color=colour)
     ax.set_xticks(x, [s.replace("_", "\n") for s in skills], fontsize=8)
     ax.set_ylim(0, 1)
@@ -155,11 +157,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         summary["world_model_val_loss"] = world_model["val_loss"]
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills}) as run:
         write_json(root / "data/report/summary.json", summary)
-        (root / "data/report").mkdir(parents=True, exist_ok=True)
         table = markdown(summary)
-        tmp = root / "data/report/summary.md.tmp"
-        tmp.write_text(table)
-        tmp.replace(root / "data/report/summary.md")
+        write_text(root / "data/report/summary.md", table)
         save_figure(_success_plot(summary), root / SUCCESS_PLOT)
         save_figure(_imagined_plot(summary), root / IMAGINED_PLOT)
         for path in (SUCCESS_PLOT, IMAGINED_PLOT, "data/report/summary.md", "data/report/summary.json"):

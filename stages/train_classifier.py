@@ -9,7 +9,6 @@ compared with the oracle's on the real ones.
 """
 from __future__ import annotations
 
-import argparse
 from typing import Sequence
 
 import numpy as np
@@ -18,20 +17,16 @@ import torch
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.labels import oracle_labels
-from diwa.envs import check_skills, get_env_spec
 from diwa.reward import (build_classifier, build_dataset, classification_metrics, classifier_checkpoint,
                          predict_probabilities, train_classifier)
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import parse_args, progress, repo_root, run_main, save_torch, write_json
+from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_main, save_torch,
+                           skill_argument, skill_spec, write_json)
 
-WORLD_MODEL = "data/world_model.pt"
 PLAY_LATENTS = "data/latents/play.hdf5"
 
-
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--skill", required=True, help="skill whose success to classify")
 
 
 def imagination_agreement(featurizer: Featurizer, classifier: torch.nn.Module, feats: list[np.ndarray],
@@ -54,11 +49,10 @@ def imagination_agreement(featurizer: Featurizer, classifier: torch.nn.Module, f
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose success to classify"))
     params = load_stage_params(args.params, ["env", "demos", "classifier", "tracking"], args.overrides)
     cfg, root, skill = params.classifier, repo_root(), args.skill
-    spec = get_env_spec(params.env.name)
-    check_skills(spec, [skill])
+    spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)

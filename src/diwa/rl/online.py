@@ -36,21 +36,32 @@ class RealEnvBatch:
     def _new_seed(self) -> int:
         return int(self.seeds.spawn(1)[0].generate_state(1)[0])
 
-    def _filter(self, actions: np.ndarray, first: np.ndarray) -> torch.Tensor:
+    def _filter(self, actions: np.ndarray) -> torch.Tensor:
+        """Filter every env's latest frame after `actions` (B, A); returns features (B, D)."""
         obs = {k: np.stack([o[k] for o in self._obs]) for k in self.keys}
-        self.state, feats = self.featurizer.step(self.state, obs, actions, first)
+        self.state, feats = self.featurizer.step(self.state, obs, actions, np.zeros(self.num_envs, dtype=bool))
         return torch.from_numpy(feats)
 
-    def _reset_envs(self, which: np.ndarray) -> None:
-        for i in np.flatnonzero(which):
+    def _start_episodes(self, which: np.ndarray) -> None:
+        """Reset envs `which` (B,) bool to fresh seeded starts and filter their first frames; the others keep
+        their model state."""
+        idx = np.flatnonzero(which)
+        for i in idx:
             self._obs[i], _ = self.envs[i].reset(seed=self._new_seed(), options={"skill": self.skill})
             self.elapsed[i] = 0
+        obs = {k: np.stack([self._obs[i][k] for i in idx]) for k in self.keys}
+        post, feats = self.featurizer.step(self.featurizer.initial(len(idx)), obs,
+                                           np.zeros((len(idx), self.action_dim), np.float32),
+                                           np.ones(len(idx), dtype=bool))
+        rows = torch.from_numpy(idx).to(self.state.h.device)
+        h, z = self.state.h.clone(), self.state.z.clone()
+        h[rows], z[rows] = post.h, post.z
+        self.state = State(h, z)
+        self.history[torch.from_numpy(idx)] = torch.from_numpy(feats)[:, None].repeat(1, self.obs_horizon, 1)
 
     def reset(self) -> torch.Tensor:
         """Reset every env to a fresh seeded start; returns the policy's condition (B, To, D)."""
-        self._reset_envs(np.ones(self.num_envs, dtype=bool))
-        feats = self._filter(np.zeros((self.num_envs, self.action_dim), np.float32), np.ones(self.num_envs, bool))
-        self.history = feats[:, None].repeat(1, self.obs_horizon, 1)
+        self._start_episodes(np.ones(self.num_envs, dtype=bool))
         return self.history.clone()
 
     def step(self, chunk: torch.Tensor) -> DreamStep:
@@ -69,25 +80,15 @@ class RealEnvBatch:
                     success[i], active[i] = True, False
                 elif self.elapsed[i] >= self.max_episode_steps:
                     active[i] = False
-            feats = self._filter(actions[:, j], np.zeros(self.num_envs, bool))
+            feats = self._filter(actions[:, j])
             self.history = torch.cat([self.history[:, 1:], feats[:, None]], 1)
             if not active.any():
                 break
         final_obs = self.history.clone()
         truncated = ~success & (self.elapsed >= self.max_episode_steps)
         ends = success | truncated
-        if ends.any():  # filter the first frame of the new episodes only; the others keep their state
-            self._reset_envs(ends)
-            idx = np.flatnonzero(ends)
-            obs = {k: np.stack([self._obs[i][k] for i in idx]) for k in self.keys}
-            post, feats = self.featurizer.step(self.featurizer.initial(len(idx)), obs,
-                                               np.zeros((len(idx), self.action_dim), np.float32),
-                                               np.ones(len(idx), dtype=bool))
-            rows = torch.from_numpy(idx).to(self.state.h.device)
-            h, z = self.state.h.clone(), self.state.z.clone()
-            h[rows], z[rows] = post.h, post.z
-            self.state = State(h, z)
-            self.history[torch.from_numpy(idx)] = torch.from_numpy(feats)[:, None].repeat(1, self.obs_horizon, 1)
+        if ends.any():
+            self._start_episodes(ends)
         return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=torch.from_numpy(success).float(),
                          success_prob=torch.from_numpy(success).float(), terminated=torch.from_numpy(success),
                          truncated=torch.from_numpy(truncated))
