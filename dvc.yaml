@@ -175,15 +175,19 @@ stages:
         - data/world_model.pt
         - data/policy/${item}/base.pt
         - data/policy/${item}/finetuned.pt
+        - data/reward/${item}.pt
         - src/diwa/envs
         - src/diwa/evaluation
         - src/diwa/policy
+        - src/diwa/rl/dream.py
         - stages/evaluate.py
       params:
         - seed
         - device
         - env
         - evaluate
+        - finetune.success_threshold
+        - finetune.sample_latents
       metrics:
         - data/metrics/eval/${item}.json:
             cache: false

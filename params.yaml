@@ -136,3 +136,4 @@ evaluate:
   num_envs: 10
   render_episodes: 2   # episodes per policy rendered (static camera) and logged to MLflow as image strips
   register_policy: true  # register the fine-tuned policy (diwa-<skill>), alias "champion" when it beats the current one
+  imagined_repeats: 4    # also imagine each policy from each real start (world model + classifier): imagined vs real

@@ -4,18 +4,26 @@ Every policy starts from the same seeded start states (episode i resets with see
 evaluate.start_seed + i, the skill's precondition met), sees the world model's filtered features
 of the real observations, samples a chunk, executes `policy.execute` actions and replans. Success
 is the oracle's; rates come with 95% Wilson intervals.
+
+With evaluate.imagined_repeats > 0 each policy is also run in imagination (the world model's prior,
+rewarded by the skill's classifier, as fine-tuning sees it) from the filtered first frame of every
+real episode: the imagined success rate beside the real one, and whether imagination succeeds on
+the starts that succeed for real, measure how far the fine-tuning signal can be trusted.
 """
 from __future__ import annotations
 
 import time
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
-from diwa.evaluation import evaluate_policy
+from diwa.evaluation import evaluate_policy, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
 from diwa.policy import load_policy
+from diwa.reward import load_classifier
+from diwa.rl.dream import imagined_successes
 from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
@@ -29,7 +37,7 @@ POLICIES = ("base", "finetuned")
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to evaluate"))
-    params = load_stage_params(args.params, ["env", "evaluate", "tracking"], args.overrides)
+    params = load_stage_params(args.params, ["env", "evaluate", "finetune", "tracking"], args.overrides)
     cfg, root, skill = params.evaluate, repo_root(), args.skill
     if cfg.render_episodes > 0:  # before MuJoCo is imported (it reads MUJOCO_GL once)
         from diwa.envs.rendering import select_backend
@@ -46,6 +54,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     present = [name for name in POLICIES if (root / f"data/policy/{skill}/{name}.pt").exists()]
     if "base" not in present:
         raise FileNotFoundError(f"data/policy/{skill}/base.pt: no base policy to evaluate (run pretrain_policy)")
+    classifier = None
+    if cfg.imagined_repeats > 0:
+        classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
@@ -62,6 +73,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      on_batch=lambda n, t=task: bar.advance(t, n))
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
+            if classifier is not None:
+                torch.manual_seed(params.seed)
+                imagined = imagined_successes(
+                    model, classifier.probability, policy.act_batch,
+                    torch.from_numpy(np.stack(result.start_features)).to(device), repeats=cfg.imagined_repeats,
+                    max_episode_steps=cfg.max_steps, execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
+                    success_threshold=params.finetune.success_threshold,
+                    sample_latents=params.finetune.sample_latents)
+                summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
+                run.log_metrics({f"{name}/imagined_{k}": v for k, v in summary["imagination"].items()
+                                 if isinstance(v, float)})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
             for i, frames in enumerate(result.frames):

@@ -9,7 +9,7 @@ import torch
 
 from diwa.config import WorldModelConfig
 from diwa.envs.playtable import SCENE_INDEX, PlayTableEnv
-from diwa.evaluation import EvalResult, evaluate_policy, success_summary, wilson_interval
+from diwa.evaluation import EvalResult, evaluate_policy, imagination_calibration, success_summary, wilson_interval
 from diwa.evaluation.rollout import rollout_strip
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import build_world_model
@@ -46,6 +46,20 @@ def test_wilson_interval_narrows_with_trials_and_rejects_bad_input() -> None:
         wilson_interval(11, 10)
     with pytest.raises(ValueError, match="successes"):
         wilson_interval(-1, 10)
+
+
+def test_imagination_calibration_separates_faithful_from_blind_imagination() -> None:
+    real = [True, True, False, False]
+    faithful = np.array([[1, 1, 0, 0], [1, 0, 0, 0]], dtype=bool)  # (R=2, N=4)
+    out = imagination_calibration(real, faithful)
+    assert out["imagined_success_rate"] == pytest.approx(3 / 8) and out["real_success_rate"] == 0.5
+    assert out["given_real_success"] == pytest.approx(0.75) and out["given_real_failure"] == 0.0
+    assert out["correlation"] > 0.8 and out["repeats"] == 2
+    blind = imagination_calibration(real, np.ones((2, 4), dtype=bool))  # always success: no information
+    assert blind["given_real_success"] == blind["given_real_failure"] == 1.0 and blind["correlation"] is None
+    assert imagination_calibration([True], np.ones((1, 1)))["given_real_failure"] is None
+    with pytest.raises(ValueError, match="repeats"):
+        imagination_calibration(real, np.ones((2, 3)))
 
 
 def test_success_summary_fields() -> None:
@@ -123,6 +137,8 @@ def test_batches_seeds_calls_and_condition_shapes(featurizer: Featurizer) -> Non
     assert [c.shape for c in act.conds] == [(2, 2, featurizer.feat_dim)] * 3 + [(1, 2, featurizer.feat_dim)] * 3
     first = act.conds[0]
     np.testing.assert_array_equal(first[:, 0], first[:, 1])  # the start is padded by repetition
+    np.testing.assert_array_equal(np.stack(result.start_features[:2]), first[:, 0])  # kept for imagination
+    assert len(result.start_features) == 3
     assert not np.array_equal(act.conds[1][:, 0], act.conds[1][:, 1])  # then the horizon slides
     with pytest.raises(ValueError, match="at least one env"):
         evaluate_policy([], act, featurizer, skill=SKILL, start_seeds=seeds, max_steps=7, execute=3)

@@ -9,7 +9,7 @@ import torch
 from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.dream import DreamEnv
+from diwa.rl.dream import DreamEnv, imagine_episodes, imagined_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.world_model.train import build_world_model
@@ -236,6 +236,43 @@ def test_dream_env_terminates_truncates_and_resets() -> None:
                                                                    chunk[:, 0], False).features())
     with pytest.raises(ValueError, match="start_feats"):
         DreamEnv(model, lambda f: probs, torch.zeros(0, dim), num_envs=3, max_episode_steps=4)
+
+
+def test_imagined_episodes_start_where_told_and_end_at_first_success_or_the_limit() -> None:
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    starts = torch.randn(3, dim, generator=torch.Generator().manual_seed(2))
+    seen = []
+
+    def act(obs: torch.Tensor) -> torch.Tensor:  # (B, To, D) -> (B, 2, A), records what it was shown
+        seen.append(obs.clone())
+        return torch.zeros(len(obs), 2, ACTION_DIM)
+
+    calls = iter([torch.tensor([0.0, 0.9, 0.0]), torch.tensor([0.0, 0.0, 0.7]), torch.tensor([0.9, 0.9, 0.9])])
+    env = DreamEnv(model, lambda f: next(calls), starts[:1], num_envs=3, max_episode_steps=4)
+    success, length = imagine_episodes(env, act, starts, execute=2)
+    torch.testing.assert_close(seen[0][:, 0], starts)  # each env starts from its own given start, not a random one
+    # env 1 succeeds after 2 steps, env 2 after 4; env 0 hits the 4-step limit (its later success is a new episode)
+    assert success.tolist() == [False, True, True] and length.tolist() == [4, 2, 4] and len(seen) == 2
+    with pytest.raises(ValueError, match="starts must be"):
+        env.reset(starts[:2])
+
+
+def test_imagined_successes_tile_every_start_repeats_times() -> None:
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    starts = torch.stack([torch.full((dim,), -5.0), torch.full((dim,), 5.0)])  # (2, D)
+    first = []
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        if not first:
+            first.append(obs[:, 0, 0].clone())
+        return torch.zeros(len(obs), 1, ACTION_DIM)
+
+    # success exactly for the envs that started from the second start (the reward reads the sign of the start)
+    out = imagined_successes(model, lambda f: (first[0] > 0).float(), act, starts, repeats=3, max_episode_steps=2,
+                             execute=1)
+    assert out.shape == (3, 2) and out.tolist() == [[False, True]] * 3
 
 
 def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -234,6 +234,8 @@ class EvaluateConfig(_Section):
     num_envs: int = Field(10, ge=1, description="Environments run in parallel.")
     render_episodes: int = Field(2, ge=0, description="Episodes per policy rendered and logged as image strips.")
     register_policy: bool = Field(True, description="Register the fine-tuned policy in the MLflow model registry.")
+    imagined_repeats: int = Field(4, ge=0, description="Imagined episodes per real start, to measure how well "
+                                  "imagination predicts real success (0: skip).")
 
 
 class Params(_Section):

@@ -28,6 +28,7 @@ class EvalResult:
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
+    start_features: list[np.ndarray] = field(default_factory=list)  # each episode's filtered first frame (D,)
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
@@ -40,8 +41,8 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: str) -> tuple[list[bool], list[int], list[np.ndarray]]:
-    """Run len(seeds) episodes at once, one per env; returns successes, lengths and rendered frames."""
+               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], np.ndarray]:
+    """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, start features."""
     n = len(seeds)
     envs = envs[:n]
     keys = list(featurizer.model.obs_shapes)
@@ -50,6 +51,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
     state = featurizer.initial(n)
     state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
                                    np.ones(n, dtype=bool))
+    start_features = feats.copy()  # (n, D)
     history = [feats] * obs_horizon  # the start is padded by repeating the first frame, as in training
     done = np.zeros(n, dtype=bool)
     success = np.zeros(n, dtype=bool)
@@ -74,7 +76,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             steps += 1
             state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
             history.append(feats)
-    return success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f]
+    return success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f], start_features
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
@@ -88,13 +90,14 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])
         render = [lo + i < render_episodes for i in range(len(seeds))]
-        successes, lengths, frames = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
+        successes, lengths, frames, starts = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
                                                 execute=execute, obs_horizon=obs_horizon, render=render,
                                                 camera=camera)
         result.seeds += seeds
         result.successes += successes
         result.lengths += lengths
         result.frames += frames
+        result.start_features += list(starts)
         if on_batch is not None:
             on_batch(len(seeds))
     return result

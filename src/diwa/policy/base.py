@@ -74,8 +74,16 @@ class ChunkPolicy(nn.Module):
         """Action chunks (B, Ta, A) in data units for raw features (B, To, D)."""
         raise NotImplementedError
 
+    def act_defaults(self) -> dict[str, Any]:
+        """The sampler settings `act` and `act_batch` use unless given (none here)."""
+        return {}
+
+    def act_batch(self, cond: torch.Tensor, **sample_kwargs: Any) -> torch.Tensor:
+        """Torch features (B, To, D) -> action chunks (B, Ta, A) as `act` samples them, without autograd."""
+        with torch.inference_mode():
+            return self.sample(cond.float(), **{**self.act_defaults(), **sample_kwargs})
+
     def act(self, cond_np: np.ndarray, **sample_kwargs: Any) -> np.ndarray:
         """numpy features (B, To, D) -> numpy action chunks (B, Ta, A), float32, without autograd."""
-        with torch.inference_mode():
-            actions = self.sample(torch.as_tensor(np.asarray(cond_np), dtype=torch.float32), **sample_kwargs)
+        actions = self.act_batch(torch.as_tensor(np.asarray(cond_np), dtype=torch.float32), **sample_kwargs)
         return actions.cpu().numpy().astype(np.float32, copy=False)

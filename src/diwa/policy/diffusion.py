@@ -115,7 +115,6 @@ class DiffusionPolicy(ChunkPolicy):
                 for i, t in enumerate(self.timesteps.tolist())]
         return torch.stack(cols, dim=1)
 
-    def act(self, cond_np: np.ndarray, **sample_kwargs: object) -> np.ndarray:
-        """numpy features (B, To, D) -> numpy chunks (B, Ta, A); DDIM with cfg.ddim_steps unless given."""
-        sample_kwargs.setdefault("ddim_steps", self.ddim_steps)
-        return super().act(cond_np, **sample_kwargs)
+    def act_defaults(self) -> dict[str, object]:
+        """`act` samples by DDIM with cfg.ddim_steps (None: DDPM over all K steps) unless told otherwise."""
+        return {"ddim_steps": self.ddim_steps}

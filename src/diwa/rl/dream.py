@@ -51,9 +51,12 @@ class DreamEnv:
         idx = torch.randint(len(self.start_feats), (n,), generator=self.generator, device="cpu")
         return self.start_feats[idx.to(self.device)]
 
-    def reset(self) -> torch.Tensor:
-        """Start every env from a random start state; returns the policy's condition (B, To, D)."""
-        starts = self._draw_starts(self.num_envs)
+    def reset(self, starts: torch.Tensor | None = None) -> torch.Tensor:
+        """Start every env from a random start state (or the given ones, (B, D)); returns the condition (B, To, D)."""
+        if starts is None:
+            starts = self._draw_starts(self.num_envs)
+        elif starts.shape != (self.num_envs, self.start_feats.shape[1]):
+            raise ValueError(f"starts must be ({self.num_envs}, {self.start_feats.shape[1]}), got {tuple(starts.shape)}")
         self.history = starts[:, None].repeat(1, self.obs_horizon, 1)  # the start padded, as in training
         self.elapsed.zero_()
         return self.history.clone()
@@ -81,3 +84,37 @@ class DreamEnv:
             self.elapsed[ends] = 0
         return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=terminated.float(), success_prob=prob,
                          terminated=terminated, truncated=truncated)
+
+
+ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> action chunk (B, Ta, A)
+
+
+@torch.no_grad()
+def imagine_episodes(env: DreamEnv, act: ChunkFn, starts: torch.Tensor, execute: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """One imagined episode per start (B, D), run to success or the step limit; returns success (B,) and length (B,)."""
+    obs = env.reset(starts)
+    success = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+    done = torch.zeros_like(success)
+    length = torch.full((env.num_envs,), env.max_episode_steps, dtype=torch.long, device=env.device)
+    steps = 0
+    while not done.all():
+        out = env.step(act(obs)[:, :execute])
+        steps += execute
+        newly = out.terminated & ~done
+        success |= newly
+        length[newly] = steps
+        done |= out.terminated | out.truncated
+        obs = out.obs
+    return success, length
+
+
+@torch.no_grad()
+def imagined_successes(model: WorldModel, reward_fn: RewardFn, act: ChunkFn, starts: torch.Tensor, *, repeats: int,
+                       max_episode_steps: int, execute: int, obs_horizon: int = 1, success_threshold: float = 0.5,
+                       sample_latents: bool = False) -> torch.Tensor:
+    """Imagined outcomes (repeats, N) of `act` from each of N start features (N, D), every start `repeats` times."""
+    tiled = starts.repeat(repeats, 1)  # (R*N, D), start i at rows i, N+i, ...
+    env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
+                   obs_horizon=obs_horizon, success_threshold=success_threshold, sample_latents=sample_latents)
+    success, _ = imagine_episodes(env, act, tiled, execute)
+    return success.view(repeats, len(starts))
