@@ -121,98 +121,98 @@ stages:
             cache: false
 
   pretrain_policy:
-    foreach: ${demos.skills}
-    do:
-      cmd: python -m stages.pretrain_policy --skill ${item}
-      deps:
-        - data/latents/${item}.hdf5
-        - src/diwa/policy
-        - stages/pretrain_policy.py
-      params:
-        - seed
-        - device
-        - policy
-      outs:
-        - data/policy/${item}/base.pt
-      metrics:
-        - data/metrics/pretrain/${item}.json:
-            cache: false
-      plots:
-        - data/plots/pretrain/${item}.png:
-            cache: false
+    matrix:
+      skill: ${demos.skills}
+      seed: ${seeds}
+    cmd: python -m stages.pretrain_policy --skill ${item.skill} --seed ${item.seed}
+    deps:
+      - data/latents/${item.skill}.hdf5
+      - src/diwa/policy
+      - stages/pretrain_policy.py
+    params:
+      - device
+      - policy
+    outs:
+      - data/policy/${item.skill}/seed${item.seed}/base.pt
+    metrics:
+      - data/metrics/pretrain/${item.skill}/seed${item.seed}.json:
+          cache: false
+    plots:
+      - data/plots/pretrain/${item.skill}/seed${item.seed}.png:
+          cache: false
 
   finetune:
-    foreach: ${demos.skills}
-    do:
-      cmd: python -m stages.finetune --skill ${item}
-      deps:
-        - data/world_model.pt
-        - data/reward/${item}.pt
-        - data/policy/${item}/base.pt
-        - data/latents/${item}.hdf5
-        - data/latents/play.hdf5
-        - src/diwa/rl
-        - src/diwa/policy
-        - stages/finetune.py
-      params:
-        - seed
-        - device
-        - finetune
-      outs:
-        - data/policy/${item}/finetuned.pt
-      metrics:
-        - data/metrics/finetune/${item}.json:
-            cache: false
-      plots:
-        - data/plots/finetune/${item}.png:
-            cache: false
+    matrix:
+      skill: ${demos.skills}
+      seed: ${seeds}
+    cmd: python -m stages.finetune --skill ${item.skill} --seed ${item.seed}
+    deps:
+      - data/world_model.pt
+      - data/reward/${item.skill}.pt
+      - data/policy/${item.skill}/seed${item.seed}/base.pt
+      - data/latents/${item.skill}.hdf5
+      - data/latents/play.hdf5
+      - src/diwa/rl
+      - src/diwa/policy
+      - stages/finetune.py
+    params:
+      - device
+      - finetune
+    outs:
+      - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
+    metrics:
+      - data/metrics/finetune/${item.skill}/seed${item.seed}.json:
+          cache: false
+    plots:
+      - data/plots/finetune/${item.skill}/seed${item.seed}.png:
+          cache: false
 
   evaluate:
-    foreach: ${demos.skills}
-    do:
-      cmd: python -m stages.evaluate --skill ${item}
-      deps:
-        - data/world_model.pt
-        - data/policy/${item}/base.pt
-        - data/policy/${item}/finetuned.pt
-        - data/reward/${item}.pt
-        - src/diwa/envs
-        - src/diwa/evaluation
-        - src/diwa/policy
-        - src/diwa/rl/dream.py
-        - stages/evaluate.py
-      params:
-        - seed
-        - device
-        - env
-        - evaluate
-        - finetune.success_threshold
-        - finetune.sample_latents
-      metrics:
-        - data/metrics/eval/${item}.json:
-            cache: false
+    matrix:
+      skill: ${demos.skills}
+      seed: ${seeds}
+    cmd: python -m stages.evaluate --skill ${item.skill} --seed ${item.seed}
+    deps:
+      - data/world_model.pt
+      - data/policy/${item.skill}/seed${item.seed}/base.pt
+      - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
+      - data/reward/${item.skill}.pt
+      - src/diwa/envs
+      - src/diwa/evaluation
+      - src/diwa/policy
+      - src/diwa/rl/dream.py
+      - stages/evaluate.py
+    params:
+      - device
+      - env
+      - evaluate
+      - finetune.success_threshold
+      - finetune.sample_latents
+    metrics:
+      - data/metrics/eval/${item.skill}/seed${item.seed}.json:
+          cache: false
 
   finetune_online:
-    foreach: ${finetune.online_skills}  # empty by default: the DPPO baseline is slow on a 2-core CPU
-    do:
-      cmd: python -m stages.finetune_online --skill ${item}
-      deps:
-        - data/world_model.pt
-        - data/policy/${item}/base.pt
-        - data/metrics/eval/${item}.json
-        - src/diwa/rl
-        - src/diwa/envs
-        - stages/finetune_online.py
-      params:
-        - seed
-        - device
-        - env
-        - finetune
-      outs:
-        - data/policy/${item}/online.pt
-      metrics:
-        - data/metrics/finetune_online/${item}.json:
-            cache: false
+    matrix:  # finetune.online_skills is empty by default: the DPPO baseline is slow on a 2-core CPU
+      skill: ${finetune.online_skills}
+      seed: ${seeds}
+    cmd: python -m stages.finetune_online --skill ${item.skill} --seed ${item.seed}
+    deps:
+      - data/world_model.pt
+      - data/policy/${item.skill}/seed${item.seed}/base.pt
+      - data/metrics/eval/${item.skill}/seed${item.seed}.json
+      - src/diwa/rl
+      - src/diwa/envs
+      - stages/finetune_online.py
+    params:
+      - device
+      - env
+      - finetune
+    outs:
+      - data/policy/${item.skill}/seed${item.seed}/online.pt
+    metrics:
+      - data/metrics/finetune_online/${item.skill}/seed${item.seed}.json:
+          cache: false
 
   report:
     cmd: python -m stages.report
@@ -224,6 +224,7 @@ stages:
       - src/diwa/evaluation/stats.py
     params:
       - demos.skills
+      - seeds
     outs:
       - data/report/summary.md:
           cache: false

@@ -1,6 +1,7 @@
 # diwa parameters: the default scale (a 2-core CPU runs the whole DAG in minutes).
 # Every section is validated by a pydantic model in src/diwa/config.py.
-seed: 0
+seed: 0                # data, world model, classifiers
+seeds: [0]             # policy stages (pretrain, finetune, evaluate) run once per seed and skill; paper: [0, 1, 2]
 device: cpu            # cpu | cuda | cuda:N | auto
 
 env:

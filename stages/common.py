@@ -72,13 +72,27 @@ def write_json(path: Path, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def skill_argument(what: str) -> Callable[[argparse.ArgumentParser], None]:
-    """An `add_arguments` hook for parse_args: the required `--skill NAME` of a per-skill stage."""
+def skill_argument(what: str, seeded: bool = False) -> Callable[[argparse.ArgumentParser], None]:
+    """An `add_arguments` hook for parse_args: the required `--skill NAME` of a per-skill stage
+    (and, if `seeded`, `--seed N`, one of the `seeds` the policy stages fan out over)."""
 
     def add(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--skill", required=True, help=what)
+        if seeded:
+            parser.add_argument("--seed", type=int, default=None,
+                                help="the seed of this run (default: the first of params `seeds`)")
 
     return add
+
+
+def seeded_params(params: Any, seed: int | None) -> Any:
+    """The stage's params with `seed` set to this run's seed (the first of `seeds` when not given)."""
+    return params.model_copy(update={"seed": params.seeds[0] if seed is None else seed})
+
+
+def run_key(skill: str, seed: int) -> str:
+    """The folder of one policy run in data/policy, and the stem of its metrics and plots: `<skill>/seed<N>`."""
+    return f"{skill}/seed{seed}"
 
 
 def skill_spec(env_name: str, skill: str) -> Any:

@@ -1,4 +1,4 @@
-"""Stage evaluate: one skill's base and fine-tuned policies in the real simulator → data/metrics/eval/<skill>.json.
+"""Stage evaluate: one skill's base and fine-tuned policies in the real simulator → data/metrics/eval/<skill>/seed<N>.json.
 
 Every policy starts from the same seeded start states (episode i resets with seed
 evaluate.start_seed + i, the skill's precondition met), sees the world model's filtered features
@@ -28,17 +28,19 @@ from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_main,
-                           skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_key, run_main,
+                           seeded_params, skill_argument, skill_spec, write_json)
 
 POLICIES = ("base", "finetuned")
 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to evaluate"))
-    params = load_stage_params(args.params, ["env", "evaluate", "finetune", "tracking"], args.overrides)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to evaluate", seeded=True))
+    params = seeded_params(load_stage_params(args.params, ["env", "evaluate", "finetune", "tracking"],
+                                             args.overrides), args.seed)
     cfg, root, skill = params.evaluate, repo_root(), args.skill
+    key = run_key(skill, params.seed)
     if cfg.render_episodes > 0:  # before MuJoCo is imported (it reads MUJOCO_GL once)
         from diwa.envs.rendering import select_backend
 
@@ -51,18 +53,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     env_cfg = params.env.model_copy(update={"obs_keys": obs_keys})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, cfg.episodes))]
     seeds = [cfg.start_seed + i for i in range(cfg.episodes)]
-    present = [name for name in POLICIES if (root / f"data/policy/{skill}/{name}.pt").exists()]
+    present = [name for name in POLICIES if (root / f"data/policy/{key}/{name}.pt").exists()]
     if "base" not in present:
-        raise FileNotFoundError(f"data/policy/{skill}/base.pt: no base policy to evaluate (run pretrain_policy)")
+        raise FileNotFoundError(f"data/policy/{key}/base.pt: no base policy to evaluate (run pretrain_policy)")
     classifier = None
     if cfg.imagined_repeats > 0:
         classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
-                   params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
+                   seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
         for name in present:
-            policy = load_policy(str(root / f"data/policy/{skill}/{name}.pt"), device)
+            policy = load_policy(str(root / f"data/policy/{key}/{name}.pt"), device)
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
             torch.manual_seed(params.seed)  # the same sampling noise for every policy compared
             start = time.perf_counter()
@@ -82,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     success_threshold=params.finetune.success_threshold,
                     sample_latents=params.finetune.sample_latents)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
-                run.log_metrics({f"{name}/imagined_{k}": v for k, v in summary["imagination"].items()
+                run.log_metrics({f"{name}/imagination/{k}": v for k, v in summary["imagination"].items()
                                  if isinstance(v, float)})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
@@ -92,14 +94,14 @@ def main(argv: Sequence[str] | None = None) -> None:
             metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
             run.log_metrics({"difference": metrics["difference"]})
         for name in present:  # the evaluated state dicts, registered with their real-simulator success
-            run.log_artifact(root / f"data/policy/{skill}/{name}.pt", "policy")
+            run.log_artifact(root / f"data/policy/{key}/{name}.pt", "policy")
         if "finetuned" in present and cfg.register_policy:
             version = register_policy(run.client, run_id=run.run_id, artifact_path="policy/finetuned.pt",
                                       name=f"diwa-{skill}", success_rate=metrics["finetuned"]["success_rate"],
                                       code_version=git_commit(root), tags={"diwa.skill": skill})
             metrics["registered"] = {"name": version.name, "version": version.version, "champion": version.champion}
             print(f"registered {version.name} v{version.version}" + (" (champion)" if version.champion else ""))
-        write_json(root / f"data/metrics/eval/{skill}.json", metrics)
+        write_json(root / f"data/metrics/eval/{key}.json", metrics)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Stage finetune: PPO over the denoising chain inside the world model → data/policy/<skill>/finetuned.pt.
+"""Stage finetune: PPO over the denoising chain inside the world model → data/policy/<skill>/seed<N>/finetuned.pt.
 
 No simulator is built or stepped: start states are features of real frames from the datasets
 (every demo's first frame, and play frames where the skill's precondition holds), chunks run in the
@@ -22,8 +22,8 @@ from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_main, save_figure,
-                           save_torch, skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_key, run_main, save_figure,
+                           save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
 PLAY_LATENTS = "data/latents/play.hdf5"
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
@@ -69,9 +69,10 @@ def _curve_plot(history: list[dict], skill: str):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune"))
-    params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune", seeded=True))
+    params = seeded_params(load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides), args.seed)
     cfg, root, skill = params.finetune, repo_root(), args.skill
+    key = run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
@@ -80,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     world_model.requires_grad_(False)
     classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
     classifier.requires_grad_(False)
-    policy = load_policy(str(root / f"data/policy/{skill}/base.pt"), device)
+    policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
     starts, start_counts = start_features(skill, spec, root, cfg.play_starts, rng)
     env = DreamEnv(world_model, classifier.probability, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
                    max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
@@ -89,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ppo = DiffusionPPO(policy, cfg, device)
     section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), **start_counts}
     with stage_run("finetune", repo_root=root, cfg=params.tracking, params=section, skill=skill,
-                   params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
+                   seed=params.seed, params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
         task = bar.add_task(f"finetune {skill}", total=cfg.iterations)
         start = time.perf_counter()
 
@@ -101,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         history = finetune(ppo, env, cfg, execute=policy.cfg.execute, seed=params.seed, on_iteration=on_iteration)
         tuned = ppo.policy.eval()
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
-                   root / f"data/policy/{skill}/finetuned.pt")
+                   root / f"data/policy/{key}/finetuned.pt")
         first, last = history[0], history[-1]
         metrics = {"iterations": cfg.iterations, "env_steps": 0,
                    "imagined_success_rate": {"first": first["imagined_success_rate"],
@@ -109,9 +110,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "success_prob_mean": {"first": first["success_prob_mean"], "last": last["success_prob_mean"]},
                    "approx_kl_last": last["approx_kl"], "seconds": time.perf_counter() - start, **start_counts,
                    "history": [{k: v for k, v in h.items()} for h in history]}
-        write_json(root / f"data/metrics/finetune/{skill}.json", metrics)
+        write_json(root / f"data/metrics/finetune/{key}.json", metrics)
         run.log_metrics({"env_steps": 0, "seconds": metrics["seconds"]})
-        plot = root / f"data/plots/finetune/{skill}.png"
+        plot = root / f"data/plots/finetune/{key}.png"
         save_figure(_curve_plot(history, skill), plot)
         run.log_artifact(plot)
 

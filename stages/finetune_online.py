@@ -2,7 +2,7 @@
 
 Off by default (finetune.online_skills: []). It starts from the same base policy, counts every
 simulator step, and reports how many it needed before its training-episode success rate reached
-the success of the offline fine-tuned policy in evaluation (data/metrics/eval/<skill>.json).
+the success of the offline fine-tuned policy of the same seed in evaluation (data/metrics/eval/<skill>/seed<N>.json).
 """
 from __future__ import annotations
 
@@ -21,23 +21,24 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_main,
-                           save_torch, skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_key, run_main,
+                           save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune online"))
-    params = load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune online", seeded=True))
+    params = seeded_params(load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides), args.seed)
     cfg, root, skill = params.finetune, repo_root(), args.skill
+    key = run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     model, _ = load_world_model(str(root / WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
-    policy = load_policy(str(root / f"data/policy/{skill}/base.pt"), device)
-    target = json.loads((root / f"data/metrics/eval/{skill}.json").read_text())["finetuned"]["success_rate"]
+    policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
+    target = json.loads((root / f"data/metrics/eval/{key}.json").read_text())["finetuned"]["success_rate"]
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(cfg.online_envs)]
     env = RealEnvBatch(envs, featurizer, skill=skill, max_episode_steps=cfg.max_episode_steps,
@@ -47,7 +48,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     curve: list[dict[str, float]] = []
     section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), "target": target}
     with stage_run("finetune_online", repo_root=root, cfg=params.tracking, params=section, skill=skill,
-                   params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
+                   seed=params.seed, params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
         task = bar.add_task(f"online DPPO {skill}", total=run_cfg.iterations)
         start = time.perf_counter()
 
@@ -66,8 +67,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "seconds": time.perf_counter() - start}
         tuned = ppo.policy.eval()
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
-                   root / f"data/policy/{skill}/online.pt")
-        write_json(root / f"data/metrics/finetune_online/{skill}.json", metrics)
+                   root / f"data/policy/{key}/online.pt")
+        write_json(root / f"data/metrics/finetune_online/{key}.json", metrics)
         run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1})
 
 

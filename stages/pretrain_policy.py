@@ -1,4 +1,4 @@
-"""Stage pretrain_policy: behaviour cloning of one skill's encoded demos → data/policy/<skill>/base.pt.
+"""Stage pretrain_policy: behaviour cloning of one skill's encoded demos → data/policy/<skill>/seed<N>/base.pt.
 
 The policy (diffusion with the backbone in policy.backbone, or the `gaussian` MSE baseline)
 maps the last policy.obs_horizon world-model features to a chunk of policy.chunk actions.
@@ -11,7 +11,8 @@ from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
-from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, skill_argument, write_json
+from stages.common import (parse_args, progress, repo_root, run_key, run_main, save_figure, save_torch, seeded_params,
+                           skill_argument, write_json)
 
 
 
@@ -32,9 +33,10 @@ def _loss_plot(losses: list[float], skill: str):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to clone"))
-    params = load_stage_params(args.params, ["policy", "tracking"], args.overrides)
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to clone", seeded=True))
+    params = seeded_params(load_stage_params(args.params, ["policy", "tracking"], args.overrides), args.seed)
     cfg, root, skill = params.policy, repo_root(), args.skill
+    key = run_key(skill, params.seed)
     device = resolve_device(params.device)
     with EpisodeReader(root / f"data/latents/{skill}.hdf5", kind="latents", required_obs=["features"]) as reader:
         demos = list(reader)
@@ -44,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     policy = build_policy(cfg, cond_dim, action_dim, seed=params.seed)
     section = {"seed": params.seed, "device": params.device, "policy": cfg.model_dump()}
     with stage_run("pretrain_policy", repo_root=root, cfg=params.tracking, params=section, skill=skill,
-                   params_hash=params_hash(params, ["policy"])) as run:
+                   seed=params.seed, params_hash=params_hash(params, ["policy"])) as run:
         with progress() as bar:
             task = bar.add_task(f"pretrain {skill}", total=cfg.epochs)
 
@@ -53,13 +55,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 run.log_metrics({"train/loss": loss}, step=epoch)
 
             summary = train_policy(policy, cond, actions, cfg, seed=params.seed, device=device, on_epoch=on_epoch)
-        save_torch(policy_checkpoint(policy, cfg, cond_dim, action_dim), root / f"data/policy/{skill}/base.pt")
+        save_torch(policy_checkpoint(policy, cfg, cond_dim, action_dim), root / f"data/policy/{key}/base.pt")
         metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
                    "samples": int(len(cond)), "demos": len(demos), "backbone": cfg.backbone,
                    "parameters": sum(p.numel() for p in policy.parameters())}
-        write_json(root / f"data/metrics/pretrain/{skill}.json", metrics)
+        write_json(root / f"data/metrics/pretrain/{key}.json", metrics)
         run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
-        plot = root / f"data/plots/pretrain/{skill}.png"
+        plot = root / f"data/plots/pretrain/{key}.png"
         save_figure(_loss_plot(summary["losses"], skill), plot)
         run.log_artifact(plot)
 

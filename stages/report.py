@@ -1,6 +1,9 @@
 """Stage report: one table over skills (base, fine-tuned, difference with 95% intervals) → data/report/.
 
-Reads only metrics files (data/metrics/eval, finetune, classifier, world_model): writes
+Reads only metrics files (data/metrics/eval, finetune, classifier, world_model), for every seed of
+params `seeds`: a skill's success pools the episodes of all its seeds (Wilson and Newcombe
+intervals on the pooled counts) and, with several seeds, the spread of the difference over seeds
+is given too. It writes
 data/report/summary.json and summary.md, and plots of real success per skill and of imagined
 against real success before and after fine-tuning.
 """
@@ -13,9 +16,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from diwa.config import load_stage_params
-from diwa.evaluation import difference_interval
+from diwa.evaluation import difference_interval, wilson_interval
 from diwa.tracking import stage_run
-from stages.common import parse_args, repo_root, run_main, save_figure, write_json, write_text
+from stages.common import parse_args, repo_root, run_key, run_main, save_figure, write_json, write_text
 
 SUCCESS_PLOT = "data/plots/report_success.png"
 IMAGINED_PLOT = "data/plots/report_imagined_vs_real.png"
@@ -25,28 +28,57 @@ def _read(path: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def skill_row(root: Path, skill: str) -> dict[str, Any]:
-    """The report's numbers for one skill, from its metrics files."""
-    evaluation = _read(root / f"data/metrics/eval/{skill}.json")
-    if evaluation is None or "base" not in evaluation:
-        raise FileNotFoundError(f"data/metrics/eval/{skill}.json: no evaluation of {skill} (run evaluate)")
-    keys = ("success_rate", "ci_low", "ci_high", "episodes", "successes")
-    row: dict[str, Any] = {"base": {k: evaluation["base"][k] for k in keys}}
-    if "finetuned" in evaluation:
-        b, f = evaluation["base"], evaluation["finetuned"]
-        row["finetuned"] = {k: f[k] for k in keys}
+def _pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success over all episodes of all seeds, with its Wilson interval."""
+    k, n = sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)
+    low, high = wilson_interval(k, n)
+    return {"success_rate": k / n, "ci_low": low, "ci_high": high, "episodes": n, "successes": k}
+
+
+def _mean_of(values: list[Any]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
+
+
+def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, Any]:
+    """The report's numbers for one skill: every seed's metrics files, pooled over seeds."""
+    evaluations = []
+    for seed in seeds:
+        evaluation = _read(root / f"data/metrics/eval/{run_key(skill, seed)}.json")
+        if evaluation is None or "base" not in evaluation:
+            raise FileNotFoundError(f"data/metrics/eval/{run_key(skill, seed)}.json: no evaluation of {skill} "
+                                    f"with seed {seed} (run evaluate)")
+        evaluations.append(evaluation)
+    row: dict[str, Any] = {"seeds": list(seeds), "base": _pooled([e["base"] for e in evaluations])}
+    by_seed: dict[str, dict[str, Any]] = {str(s): {"base": e["base"]["success_rate"]} for s, e in zip(seeds, evaluations)}
+    if all("finetuned" in e for e in evaluations):
+        row["finetuned"] = _pooled([e["finetuned"] for e in evaluations])
+        b, f = row["base"], row["finetuned"]
         low, high = difference_interval(b["successes"], b["episodes"], f["successes"], f["episodes"])
         row["difference"] = {"value": f["success_rate"] - b["success_rate"], "ci_low": low, "ci_high": high}
-    finetune = _read(root / f"data/metrics/finetune/{skill}.json")
-    if finetune is not None:
-        row["imagined_success_rate"] = finetune["imagined_success_rate"]
-        row["env_steps"] = finetune["env_steps"]
+        diffs = []
+        for s, e in zip(seeds, evaluations):
+            by_seed[str(s)]["finetuned"] = e["finetuned"]["success_rate"]
+            diffs.append(e["finetuned"]["success_rate"] - e["base"]["success_rate"])
+            by_seed[str(s)]["difference"] = diffs[-1]
+        if len(diffs) > 1:
+            row["difference"]["seed_sd"] = float(np.std(diffs, ddof=1))
+    for name in ("base", "finetuned"):  # imagination from the evaluation starts (evaluate.imagined_repeats)
+        imagined = [e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations]
+        if _mean_of(imagined) is not None:
+            row.setdefault("imagined_at_eval", {})[name] = _mean_of(imagined)
+    row["by_seed"] = by_seed
+    finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
+    if all(f is not None for f in finetunes):
+        row["imagined_success_rate"] = {k: _mean_of([f["imagined_success_rate"][k] for f in finetunes])
+                                        for k in ("first", "last")}
+        row["env_steps"] = sum(f["env_steps"] for f in finetunes)
     classifier = _read(root / f"data/metrics/classifier/{skill}.json")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
-    online = _read(root / f"data/metrics/finetune_online/{skill}.json")
-    if online is not None:
-        row["online_steps_to_match"] = online.get("steps_to_match")
+    onlines = [_read(root / f"data/metrics/finetune_online/{run_key(skill, seed)}.json") for seed in seeds]
+    if any(o is not None for o in onlines):
+        row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
     return row
 
 
@@ -63,6 +95,11 @@ def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
         kf = sum(r["finetuned"]["successes"] for r in tuned)
         nf = sum(r["finetuned"]["episodes"] for r in tuned)
         out["pooled_difference_ci"] = list(difference_interval(kb, nb, kf, nf))
+        seeds = next(iter(rows.values()))["seeds"]
+        out["mean_difference_by_seed"] = {str(s): float(np.mean([r["by_seed"][str(s)]["difference"] for r in tuned]))
+                                          for s in seeds}
+        if len(seeds) > 1:
+            out["mean_difference_seed_sd"] = float(np.std(list(out["mean_difference_by_seed"].values()), ddof=1))
     return out
 
 
@@ -72,8 +109,11 @@ def _pct(x: float) -> str:
 
 def markdown(summary: dict[str, Any]) -> str:
     """The summary as a Markdown table."""
-    lines = ["| skill | base | fine-tuned | difference (95% CI) | imagined success (first → last) | env steps |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    seeds = next(iter(summary["skills"].values()))["seeds"]
+    lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
+             "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
+             "| imagined success from the evaluation starts (base → fine-tuned) | env steps |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
         b = r["base"]
         base = f"{_pct(b['success_rate'])} [{_pct(b['ci_low'])}, {_pct(b['ci_high'])}]"
@@ -82,18 +122,24 @@ def markdown(summary: dict[str, Any]) -> str:
             f, d = r["finetuned"], r["difference"]
             tuned = f"{_pct(f['success_rate'])} [{_pct(f['ci_low'])}, {_pct(f['ci_high'])}]"
             diff = f"{100 * d['value']:+.0f} pts [{100 * d['ci_low']:+.0f}, {100 * d['ci_high']:+.0f}]"
-        imagined = "—"
+            if "seed_sd" in d:
+                diff += f" (sd over seeds {100 * d['seed_sd']:.0f})"
+        imagined, at_eval = "—", "—"
         if "imagined_success_rate" in r:
             i = r["imagined_success_rate"]
             imagined = f"{_pct(i['first'])} → {_pct(i['last'])}"
-        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {r.get('env_steps', '—')} |")
+        if "imagined_at_eval" in r:
+            at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned") if k in r["imagined_at_eval"])
+        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {r.get('env_steps', '—')} |")
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
     if "mean_finetuned" in summary:
         lo, hi = summary["pooled_difference_ci"]
         mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
-                 f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled) | | |")
+                 f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
+                 + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
+                    if "mean_difference_seed_sd" in summary else "") + " | | | |")
     else:
-        mean += " — | — | | |"
+        mean += " — | — | | | |"
     return "\n".join(lines + [mean]) + "\n"
 
 
@@ -150,12 +196,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
     params = load_stage_params(args.params, ["demos", "tracking"], args.overrides)
     root = repo_root()
-    rows = {skill: skill_row(root, skill) for skill in params.demos.skills}
+    rows = {skill: skill_row(root, skill, params.seeds) for skill in params.demos.skills}
     summary = summarise(rows)
     world_model = _read(root / "data/metrics/world_model.json")
     if world_model is not None:
         summary["world_model_val_loss"] = world_model["val_loss"]
-    with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills}) as run:
+    with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
+                                                                               "seeds": params.seeds}) as run:
         write_json(root / "data/report/summary.json", summary)
         table = markdown(summary)
         write_text(root / "data/report/summary.md", table)

@@ -198,3 +198,15 @@ def test_stage_params_validate_only_their_sections(tmp_path: Path) -> None:
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match=r"play\.episodes: must be >= 1, got 0"):
         load_stage_params(path, ["env", "play"])
+
+
+@pytest.mark.parametrize("seeds, needle", [([], "must not be empty"), ([0, 0], "distinct"), ([-1], "non-negative")])
+def test_seeds_must_be_a_non_empty_list_of_distinct_seeds(tmp_path: Path, seeds: list[int], needle: str) -> None:
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["seeds"] = seeds
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=needle) as e:
+        load_params(path)
+    assert "seeds" in str(e.value)
+    assert load_params(REPO_PARAMS).seeds == [0]

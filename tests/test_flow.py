@@ -215,6 +215,12 @@ def test_real_dag_has_every_collect_item_and_a_data_fingerprint() -> None:
     dag = {s.name: s for s in load_dag(REPO)}
     assert "collect_play" in dag and "collect_demos@open_drawer" in dag
     assert dag["collect_demos@open_drawer"].metrics == ("data/metrics/demos/open_drawer.json",)
+    # matrix stages (skill x seed) are expanded with their upstream per item
+    tuned = dag["finetune@open_drawer-0"]
+    assert {"pretrain_policy@open_drawer-0", "train_classifier@open_drawer", "train_world_model"} <= set(tuned.upstream)
+    assert tuned.outs[0] == "data/policy/open_drawer/seed0/finetuned.pt"
+    assert "finetune@open_drawer-0" in dag["evaluate@open_drawer-0"].upstream
+    assert [s.name for s in select_stages(list(dag.values()), ["evaluate@open_drawer-0"])][-1] == "evaluate@open_drawer-0"
     fp = data_fingerprint(REPO)
     assert "data/play.hdf5" in fp.parts and "data/demos/open_drawer.hdf5" in fp.parts
     assert len(fp.digest) == 16 and fp == data_fingerprint(REPO)

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 import pytest
 import yaml
@@ -43,6 +44,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     params = yaml.safe_load((work / "params.yaml").read_text())
     for section, values in TINY.items():
         params[section].update(values)
+    params["seeds"] = [0, 1]  # every policy stage fans out over both seeds; the report pools them
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (work / "dvc.lock").unlink(missing_ok=True)
     env = dict(run_env, DIWA_PIPELINE_RUN_ID="tiny-e2e", GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
@@ -86,19 +88,28 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     for skill in TINY["demos"]["skills"]:
         classifier = json.loads((work / f"data/metrics/classifier/{skill}.json").read_text())
         assert {"precision", "recall", "f1", "auroc", "imagination"} <= set(classifier)
-        pretrain = json.loads((work / f"data/metrics/pretrain/{skill}.json").read_text())
-        assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
-        finetune = json.loads((work / f"data/metrics/finetune/{skill}.json").read_text())
-        assert finetune["env_steps"] == 0 and finetune["iterations"] == 2
-        assert {"first", "last"} <= set(finetune["imagined_success_rate"])
-        evaluation = json.loads((work / f"data/metrics/eval/{skill}.json").read_text())
-        for name in ("base", "finetuned"):
-            e = evaluation[name]
-            assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
-        assert (work / f"data/policy/{skill}/finetuned.pt").exists()
+        for seed in (0, 1):
+            key = f"{skill}/seed{seed}"
+            pretrain = json.loads((work / f"data/metrics/pretrain/{key}.json").read_text())
+            assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
+            finetune = json.loads((work / f"data/metrics/finetune/{key}.json").read_text())
+            assert finetune["env_steps"] == 0 and finetune["iterations"] == 2
+            assert {"first", "last"} <= set(finetune["imagined_success_rate"])
+            evaluation = json.loads((work / f"data/metrics/eval/{key}.json").read_text())
+            for name in ("base", "finetuned"):
+                e = evaluation[name]
+                assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
+                assert 0 <= e["imagination"]["imagined_success_rate"] <= 1 and e["imagination"]["repeats"] == 4
+            assert (work / f"data/policy/{key}/finetuned.pt").exists()
+        base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
+        base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
+        assert any(not torch.equal(base_seed0[k], base_seed1[k]) for k in base_seed0)  # really two seeds
     summary = json.loads((work / "data/report/summary.json").read_text())
     assert set(summary["skills"]) == set(TINY["demos"]["skills"])
-    assert {"mean_base", "mean_finetuned"} <= set(summary)
+    assert {"mean_base", "mean_finetuned", "mean_difference_seed_sd"} <= set(summary)
+    for skill, row in summary["skills"].items():
+        assert row["seeds"] == [0, 1] and row["base"]["episodes"] == 6  # 3 episodes x 2 seeds, pooled
+        assert set(row["by_seed"]) == {"0", "1"} and "seed_sd" in row["difference"]
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)
@@ -113,6 +124,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     names = {r.info.run_name for r in runs}
     assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
             "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
-            "pretrain_policy@turn_on_led", "finetune@open_drawer", "evaluate@turn_on_led", "report"} <= names
+            "pretrain_policy@turn_on_led-0", "pretrain_policy@turn_on_led-1", "finetune@open_drawer-1",
+            "evaluate@turn_on_led-0", "report"} <= names
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"

@@ -238,10 +238,18 @@ class EvaluateConfig(_Section):
                                   "imagination predicts real success (0: skip).")
 
 
+def _check_seed_list(seeds: list[int]) -> list[int]:
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"must be distinct non-negative integers, got {seeds}")
+    return seeds
+
+
 class Params(_Section):
     """The whole params.yaml."""
 
-    seed: int = Field(ge=0, description="The one seed of the pipeline.")
+    seed: int = Field(ge=0, description="The seed of the data and world-model stages (and the default elsewhere).")
+    seeds: list[int] = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
+                             "evaluate, finetune_online) fans out over, per skill; the report averages over them.")
     device: str = Field(description="Torch device: cpu, auto, cuda, cuda:N or mps.")
     env: EnvConfig = Field(description="Environment.")
     play: PlayConfig = Field(description="Play data collection.")
@@ -259,6 +267,11 @@ class Params(_Section):
         if not _DEVICE.match(v):
             raise ValueError(f"must be one of 'cpu', 'auto', 'cuda', 'cuda:N', 'mps', got {v!r}")
         return v
+
+    @field_validator("seeds")
+    @classmethod
+    def _check_seeds(cls, v: list[int]) -> list[int]:
+        return _check_seed_list(v)
 
     @model_validator(mode="after")
     def _check(self) -> Params:
@@ -451,7 +464,7 @@ def _load(path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseM
 
 
 def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequence[str] = ()) -> BaseModel:
-    """Validate `seed`, `device` and the named sections only (a stage's view of params.yaml).
+    """Validate `seed`, `seeds`, `device` and the named sections only (a stage's view of params.yaml).
 
     Other sections are not read, so a broken section elsewhere does not stop this stage, and an
     override outside these sections is an error.
@@ -462,9 +475,11 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {', '.join(sorted(SECTIONS))})")
     model = create_model(
         "StageParams", __config__=ConfigDict(extra="ignore"),
-        seed=(int, Params.model_fields["seed"]), device=(str, Params.model_fields["device"]),
+        seed=(int, Params.model_fields["seed"]), seeds=(list[int], Params.model_fields["seeds"]),
+        device=(str, Params.model_fields["device"]),
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
-        __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
+        __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v)),
+                        "check_seeds": field_validator("seeds")(lambda cls, v: _check_seed_list(v))},
     )
     return _load(path, model, overrides)
 

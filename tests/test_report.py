@@ -1,0 +1,43 @@
+"""The report pools every seed's evaluation per skill and gives the spread over seeds."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from stages.report import markdown, skill_row, summarise
+
+
+def _eval(root: Path, skill: str, seed: int, base: int, tuned: int, n: int = 50) -> None:
+    path = root / f"data/metrics/eval/{skill}/seed{seed}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    row = lambda k: {"success_rate": k / n, "successes": k, "episodes": n, "ci_low": 0.0, "ci_high": 1.0,  # noqa: E731
+                     "imagination": {"imagined_success_rate": 0.9}}
+    path.write_text(json.dumps({"base": row(base), "finetuned": row(tuned)}))
+
+
+def test_two_seeds_are_pooled_per_skill_with_their_spread(tmp_path: Path) -> None:
+    _eval(tmp_path, "a", 0, base=10, tuned=20)  # +20 points
+    _eval(tmp_path, "a", 1, base=20, tuned=20)  # +0
+    _eval(tmp_path, "b", 0, base=25, tuned=30)
+    _eval(tmp_path, "b", 1, base=25, tuned=40)
+    rows = {s: skill_row(tmp_path, s, [0, 1]) for s in ("a", "b")}
+    a = rows["a"]
+    assert a["base"]["successes"] == 30 and a["base"]["episodes"] == 100 and a["base"]["success_rate"] == 0.3
+    assert a["difference"]["value"] == pytest.approx(0.1)
+    assert a["difference"]["ci_low"] < 0.1 < a["difference"]["ci_high"]
+    assert a["difference"]["seed_sd"] == pytest.approx(0.2 / 2 ** 0.5)  # sd of (+0.2, 0.0)
+    assert a["by_seed"]["1"] == {"base": 0.4, "finetuned": 0.4, "difference": 0.0}
+    assert a["imagined_at_eval"] == {"base": 0.9, "finetuned": 0.9}
+    summary = summarise(rows)
+    assert summary["mean_difference_by_seed"] == pytest.approx({"0": 0.15, "1": 0.15})
+    assert summary["mean_difference_seed_sd"] == pytest.approx(0.0)
+    table = markdown(summary)
+    assert "Seeds [0, 1]" in table and "sd over seeds 14" in table and "90% → 90%" in table
+
+
+def test_a_missing_seed_is_a_clear_error(tmp_path: Path) -> None:
+    _eval(tmp_path, "a", 0, base=10, tuned=20)
+    with pytest.raises(FileNotFoundError, match="a/seed1.json: no evaluation of a with seed 1"):
+        skill_row(tmp_path, "a", [0, 1])
