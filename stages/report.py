@@ -79,6 +79,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     onlines = [_read(root / f"data/metrics/finetune_online/{run_key(skill, seed)}.json") for seed in seeds]
     if any(o is not None for o in onlines):
         row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
+        row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]
     return row
 
 
@@ -112,8 +113,9 @@ def markdown(summary: dict[str, Any]) -> str:
     seeds = next(iter(summary["skills"].values()))["seeds"]
     lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
              "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
-             "| imagined success from the evaluation starts (base → fine-tuned) | env steps |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| imagined success from the evaluation starts (base → fine-tuned) | env steps "
+             "| online DPPO: env steps to match |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
         b = r["base"]
         base = f"{_pct(b['success_rate'])} [{_pct(b['ci_low'])}, {_pct(b['ci_high'])}]"
@@ -130,16 +132,22 @@ def markdown(summary: dict[str, Any]) -> str:
             imagined = f"{_pct(i['first'])} → {_pct(i['last'])}"
         if "imagined_at_eval" in r:
             at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned") if k in r["imagined_at_eval"])
-        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {r.get('env_steps', '—')} |")
+        online = "—"
+        if "online_steps_to_match" in r:
+            online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
+            if "online_env_steps" in r:
+                online += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
+        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {r.get('env_steps', '—')} "
+                     f"| {online} |")
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
     if "mean_finetuned" in summary:
         lo, hi = summary["pooled_difference_ci"]
         mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
                  f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
                  + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-                    if "mean_difference_seed_sd" in summary else "") + " | | | |")
+                    if "mean_difference_seed_sd" in summary else "") + " | | | | |")
     else:
-        mean += " — | — | | | |"
+        mean += " — | — | | | | |"
     return "\n".join(lines + [mean]) + "\n"
 
 
