@@ -211,7 +211,8 @@ stages:
     outs:
       - data/policy/${item.skill}/seed${item.seed}/online.pt
     metrics:
-      - data/metrics/finetune_online/${item.skill}/seed${item.seed}.json:
+      # beside the offline metrics: inside report's data/metrics/finetune dependency
+      - data/metrics/finetune/${item.skill}/online-seed${item.seed}.json:
           cache: false
 
   report:

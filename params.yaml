@@ -37,7 +37,8 @@ world_model:
   classes: 16          # classes per latent
   hidden: 256          # MLP width
   kl_balance: 0.8      # loss = (1-b)*KL(post||sg prior) + b*KL(sg post||prior)
-  kl_scale: 0.1        # the paper: 0.3 in simulation (measured: 0.1 gives sharper reconstructions here)
+  kl_scale: 0.6        # paper 0.3; DreamerV3's dyn 0.5 / rep 0.1 ≈ 0.6 here. Measured: 0.1 reconstructs sharper but imagines
+                       # base-policy success 40 points above real; 0.6 is within 6 points (4 skills)
   free_nats: 1.0
   lr: 1.0e-3           # 3e-4 in the paper (bigger model, longer training)
   lr_final: 1.0e-4     # cosine decay to this at the last step
@@ -125,8 +126,9 @@ finetune:
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
   sample_latents: false   # imagine with the prior's modes (the policy was cloned on posterior modes)
-  online_skills: []    # skills that also get finetune_online (DPPO in the real simulator), e.g. [open_drawer]
-  online_iterations: 20
+  online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
+                  turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1.5 min/skill here); [] to skip
+  online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps
   online_envs: 10
 
 # evaluation in the real simulator from fixed start states

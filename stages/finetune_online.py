@@ -3,6 +3,8 @@
 Off by default (finetune.online_skills: []). It starts from the same base policy, counts every
 simulator step, and reports how many it needed before its training-episode success rate reached
 the success of the offline fine-tuned policy of the same seed in evaluation (data/metrics/eval/<skill>/seed<N>.json).
+One iteration's training episodes are few (about ten), so "reached" means the success rate pooled
+over the training episodes of the last MATCH_WINDOW iterations, all after the critic warm-up.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_key, run_main,
                            save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
-
+MATCH_WINDOW = 3  # iterations whose training episodes are pooled before comparing with the target
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -54,21 +56,28 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         def on_iteration(iteration: int, row: dict[str, float]) -> None:
             bar.advance(task)
-            point = {"iteration": iteration, "env_steps": env.env_steps, "success_rate": row["imagined_success_rate"]}
+            episodes = int(row["episodes"])
+            successes = round(row["imagined_success_rate"] * episodes) if episodes else 0
+            point = {"iteration": iteration, "env_steps": env.env_steps, "episodes": episodes,
+                     "successes": successes, "success_rate": successes / episodes if episodes else float("nan")}
+            window = [*curve[-(MATCH_WINDOW - 1):], point]  # training episodes of the last MATCH_WINDOW iterations
+            n = sum(p["episodes"] for p in window)
+            point["window_success_rate"] = sum(p["successes"] for p in window) / n if n else float("nan")
             curve.append(point)
-            run.log_metrics({"success_rate": point["success_rate"], "env_steps": env.env_steps,
-                             "approx_kl": row["approx_kl"], "value_loss": row["value_loss"]}, step=env.env_steps)
+            run.log_metrics({"success_rate": point["success_rate"], "window_success_rate": point["window_success_rate"],
+                             "env_steps": env.env_steps, "approx_kl": row["approx_kl"],
+                             "value_loss": row["value_loss"]}, step=env.env_steps)
 
         finetune(ppo, env, run_cfg, execute=policy.cfg.execute, seed=params.seed, on_iteration=on_iteration)
-        reached = [p["env_steps"] for p in curve if p["iteration"] > cfg.critic_warmup_iters
-                   and np.isfinite(p["success_rate"]) and p["success_rate"] >= target]
+        reached = [p["env_steps"] for p in curve if p["iteration"] >= cfg.critic_warmup_iters + MATCH_WINDOW
+                   and np.isfinite(p["window_success_rate"]) and p["window_success_rate"] >= target]
         metrics = {"env_steps": env.env_steps, "target_success_rate": target,
                    "steps_to_match": reached[0] if reached else None, "curve": curve,
                    "seconds": time.perf_counter() - start}
         tuned = ppo.policy.eval()
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
                    root / f"data/policy/{key}/online.pt")
-        write_json(root / f"data/metrics/finetune_online/{key}.json", metrics)
+        write_json(root / f"data/metrics/finetune/{skill}/online-seed{params.seed}.json", metrics)
         run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1})
 
 

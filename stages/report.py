@@ -76,7 +76,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     classifier = _read(root / f"data/metrics/classifier/{skill}.json")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
-    onlines = [_read(root / f"data/metrics/finetune_online/{run_key(skill, seed)}.json") for seed in seeds]
+    onlines = [_read(root / f"data/metrics/finetune/{skill}/online-seed{seed}.json") for seed in seeds]
     if any(o is not None for o in onlines):
         row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
         row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]

@@ -26,7 +26,7 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
                      "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1,
-                     "play_starts": 10},
+                     "play_starts": 10, "online_skills": ["turn_on_led"], "online_iterations": 3, "online_envs": 2},
         "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1}}
 
 
@@ -110,6 +110,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     for skill, row in summary["skills"].items():
         assert row["seeds"] == [0, 1] and row["base"]["episodes"] == 6  # 3 episodes x 2 seeds, pooled
         assert set(row["by_seed"]) == {"0", "1"} and "seed_sd" in row["difference"]
+    online = summary["skills"]["turn_on_led"]
+    assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)

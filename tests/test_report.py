@@ -46,8 +46,8 @@ def test_a_missing_seed_is_a_clear_error(tmp_path: Path) -> None:
 def test_online_baseline_steps_to_match_are_shown_per_seed(tmp_path: Path) -> None:
     _eval(tmp_path, "a", 0, base=10, tuned=20)
     _eval(tmp_path, "a", 1, base=10, tuned=20)
-    online = tmp_path / "data/metrics/finetune_online/a/seed0.json"
-    online.parent.mkdir(parents=True)
+    online = tmp_path / "data/metrics/finetune/a/online-seed0.json"
+    online.parent.mkdir(parents=True, exist_ok=True)
     online.write_text(json.dumps({"steps_to_match": 2880, "env_steps": 14400}))
     row = skill_row(tmp_path, "a", [0, 1])
     assert row["online_steps_to_match"] == [2880, None] and row["online_env_steps"] == [14400, None]
