@@ -59,6 +59,7 @@ world_model:
   eval_context: 8      # real frames filtered before open-loop imagination
   eval_horizons: [1, 2, 4, 8, 16, 32]
   eval_windows: 128
+  eval_samples: 8      # open-loop point forecast: the mean of 8 sampled futures (modes and one sample reported too)
 
 # reward classifier on world-model latents: NT-Xent + cross-entropy (paper: [512, 512] + [512, 512])
 classifier:

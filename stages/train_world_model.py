@@ -54,7 +54,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     val_sampler = SequenceSampler(val_eps, cfg.seq_len, np.random.default_rng(params.seed + 1))
     phash = params_hash(params, ["env", "world_model"])
     # A checkpoint is reusable when everything but the logging cadence is the same.
-    cadence = {"val_every", "val_batches", "checkpoint_every"}  # not steps: the LR schedule spans them
+    # not steps: the LR schedule spans them; evaluation settings do not change training
+    cadence = {"val_every", "val_batches", "checkpoint_every", "eval_context", "eval_horizons", "eval_windows",
+               "eval_samples"}
     resume_key = (f"{params.seed}:"
                   f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
     checkpoint = root / CHECKPOINT
@@ -90,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         val = trainer.validate(val_sampler, cfg.val_batches, cfg.batch)
         open_loop = open_loop_errors(model, val_eps, context=cfg.eval_context, horizons=cfg.eval_horizons,
                                      windows=cfg.eval_windows, rng=np.random.default_rng(params.seed + 2),
-                                     device=device)
+                                     device=device, samples=cfg.eval_samples)
         save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / OUT)
         key = "scene" if "scene" in open_loop else next(iter(open_loop))
         metrics = {
@@ -102,8 +104,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         }
         write_json(root / METRICS, metrics)
         run.log_metrics({k: v for k, v in metrics.items() if k != "open_loop"})
-        for h, m, c in zip(cfg.eval_horizons, open_loop[key]["model_error"], open_loop[key]["copy_last_error"]):
-            run.log_metrics({"open_loop/model_error": m, "open_loop/copy_last_error": c}, step=h)
+        for i, h in enumerate(cfg.eval_horizons):
+            run.log_metrics({f"open_loop/{name}": errs[i] for name, errs in open_loop[key].items()}, step=h)
         save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), root / PLOT)
         run.log_artifact(root / PLOT)
         for key in model.image_keys:  # real (top) vs imagined (bottom) frames, for people to look at
@@ -121,14 +123,16 @@ def _open_loop_plot(open_loop: dict[str, dict[str, list[float]]], horizons: Sequ
 
     fig, axes = plt.subplots(1, len(open_loop), figsize=(4.5 * len(open_loop), 3.4), squeeze=False)
     for ax, (key, errs) in zip(axes[0], open_loop.items()):
-        ax.plot(horizons, errs["model_error"], "o-", label="world model (open loop)")
+        ax.plot(horizons, errs["model_error"], "o-", label="world model: mean of sampled futures")
+        ax.plot(horizons, errs["sample_error"], "^-", alpha=0.7, label="world model: one sampled future")
+        ax.plot(horizons, errs["mode_error"], "v:", alpha=0.7, label="world model: prior modes")
         ax.plot(horizons, errs["copy_last_error"], "s--", label="copy last observation")
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         ax.set_xlabel("horizon (env steps)")
         ax.set_ylabel("MSE (per-dim std units)" if not key.startswith("rgb_") else "pixel MSE")
         ax.set_title(f"held-out play: {key}")
-        ax.legend()
+        ax.legend(fontsize=7, loc="lower right")
     return fig
 
 

@@ -8,7 +8,7 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
-from diwa.world_model.evaluate import open_loop_errors
+from diwa.world_model.evaluate import open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
                                     model_checkpoint)
@@ -111,6 +111,24 @@ def test_open_loop_reports_model_and_copy_last_errors() -> None:
     assert errors["scene"]["copy_last_error"] == [0.0, 0.0, 0.0]  # the scene never changes
     assert all(e > 0 for e in errors["proprio"]["copy_last_error"])  # the point moves
     assert len(errors["proprio"]["model_error"]) == 3
+    assert set(errors["proprio"]) == {"model_error", "sample_error", "mode_error", "copy_last_error"}
+
+
+def test_open_loop_point_forecast_is_the_mean_of_sampled_futures() -> None:
+    episodes = _episodes(n=2, length=40)
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, episodes)
+    picks = [(0, 3), (1, 10)]
+    kwargs = {"context": 4, "horizon": 5, "device": torch.device("cpu")}
+    torch.manual_seed(0)
+    _, mean3 = predict_open_loop(model, episodes, picks, samples=3, **kwargs)
+    torch.manual_seed(0)  # the same draws, one future at a time: (samples*N) rows are sample-major
+    obs, one = predict_open_loop(model, episodes, picks * 3, samples=1, **kwargs)
+    torch.testing.assert_close(mean3["proprio"], one["proprio"].view(3, 2, 5, 2).mean(0), atol=1e-5, rtol=1e-5)
+    _, mode_a = predict_open_loop(model, episodes, picks, samples=0, **kwargs)
+    _, mode_b = predict_open_loop(model, episodes, picks, samples=0, **kwargs)
+    torch.testing.assert_close(mode_a["scene"], mode_b["scene"])  # the modes are deterministic
+    assert mean3["scene"].shape == mode_a["scene"].shape == (2, 5, 3) and obs["scene"].shape == (6, 9, 3)
 
 
 def test_vision_variant_trains_and_featurizes() -> None:

@@ -119,6 +119,7 @@ class WorldModelConfig(_Section):
     eval_horizons: list[Annotated[int, Field(ge=1)]] = Field(
         [1, 2, 4, 8, 16, 32], min_length=1, description="Open-loop horizons reported.")
     eval_windows: int = Field(128, ge=1, description="Held-out windows for open-loop errors.")
+    eval_samples: int = Field(8, ge=1, description="Sampled futures averaged into the open-loop point forecast.")
 
 
 class ClassifierConfig(_Section):

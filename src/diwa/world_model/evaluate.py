@@ -20,9 +20,14 @@ def _windows(episodes: list[Episode], length: int, count: int, rng: np.random.Ge
 
 @torch.inference_mode()
 def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
-                      horizon: int, device: torch.device) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+                      horizon: int, device: torch.device,
+                      samples: int = 0) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Real frames (N, context + horizon, ...) of windows `picks` and the model's open-loop predictions
-    (N, horizon, ...) of the frames after the context, from the recorded actions."""
+    (N, horizon, ...) of the frames after the context, from the recorded actions.
+
+    samples 0: one rollout through the prior's modes; samples n: the mean of n decoded rollouts that
+    sample the prior's latents (the model's point forecast; n = 1 is one imagined future).
+    """
     obs = {k: torch.from_numpy(np.stack([episodes[i].obs[k][s: s + context + horizon] for i, s in picks])).to(device)
            for k in model.obs_shapes}
     obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
@@ -31,44 +36,58 @@ def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tu
     is_first[:, 0] = True
     context_obs = {k: v[:, :context] for k, v in obs.items()}
     post, _ = model.rssm.observe(model.embed(context_obs), actions[:, :context], is_first[:, :context], sample=False)
-    last = State(post.h[:, -1], post.z[:, -1])
     # Frame context-1+k follows action context-2+k: imagine with actions from the last context frame on.
-    imagined = model.rssm.imagine(last, actions[:, context - 1: context - 1 + horizon], sample=False)
-    return obs, model.decode(imagined.features())
+    future = actions[:, context - 1: context - 1 + horizon]  # (N, H, A)
+    if samples == 0:
+        imagined = model.rssm.imagine(State(post.h[:, -1], post.z[:, -1]), future, sample=False)
+        return obs, model.decode(imagined.features())
+    n = len(picks)
+    last = State(post.h[:, -1].repeat(samples, 1), post.z[:, -1].repeat(samples, 1))  # (samples*N, ...)
+    imagined = model.rssm.imagine(last, future.repeat(samples, 1, 1), sample=True)
+    decoded = model.decode(imagined.features())  # (samples*N, H, ...)
+    return obs, {k: v.view(samples, n, *v.shape[1:]).mean(0) for k, v in decoded.items()}
+
+
+def _errors(model: WorldModel, key: str, predicted: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """(N, H) squared error: per-dim std units for vectors, pixels in [0, 1] for images."""
+    if key in model.normalizers:
+        return (((predicted - real) / model.normalizers[key].std) ** 2).mean(-1)
+    return ((predicted - real) / 255.0).pow(2).mean((-3, -2, -1))
 
 
 def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int, horizons: Sequence[int],
-                     windows: int, rng: np.random.Generator, device: torch.device) -> dict[str, dict[str, list[float]]]:
+                     windows: int, rng: np.random.Generator, device: torch.device,
+                     samples: int = 8) -> dict[str, dict[str, list[float]]]:
     """Filter `context` real frames, imagine ahead with the recorded actions, compare to the real frames.
 
     Vector keys: mean squared error in units of the dataset std per dimension; images: mean squared
-    error of pixels in [0, 1]. Returns {key: {"model_error": [...], "copy_last_error": [...]}} per horizon.
+    error of pixels in [0, 1]. Per key and horizon: `model_error` of the model's point forecast (the
+    mean of `samples` sampled futures), `sample_error` of one sampled future (what imagination
+    sees), `mode_error` of the rollout through the prior's modes, and `copy_last_error`.
     """
     horizon = max(horizons)
     picks = _windows(episodes, context + horizon, windows, rng)
-    obs, predicted = predict_open_loop(model, episodes, picks, context=context, horizon=horizon, device=device)
+    predictions = {}
+    for name, n in (("model_error", samples), ("sample_error", 1), ("mode_error", 0)):
+        obs, predictions[name] = predict_open_loop(model, episodes, picks, context=context, horizon=horizon,
+                                                   device=device, samples=n)
     results: dict[str, dict[str, list[float]]] = {}
     for key in model.obs_shapes:
         real = obs[key][:, context: context + horizon].float()
         copy = obs[key][:, context - 1: context].float().expand_as(real)
-        if key in model.normalizers:
-            scale = model.normalizers[key].std
-            err_model = (((predicted[key] - real) / scale) ** 2).mean(-1)  # (N, H)
-            err_copy = (((copy - real) / scale) ** 2).mean(-1)
-        else:
-            err_model = ((predicted[key] - real) / 255.0).pow(2).mean((-3, -2, -1))
-            err_copy = ((copy - real) / 255.0).pow(2).mean((-3, -2, -1))
-        results[key] = {"model_error": [float(err_model[:, h - 1].mean()) for h in horizons],
-                        "copy_last_error": [float(err_copy[:, h - 1].mean()) for h in horizons]}
+        errors = {name: _errors(model, key, pred[key], real) for name, pred in predictions.items()}
+        errors["copy_last_error"] = _errors(model, key, copy, real)
+        results[key] = {name: [float(err[:, h - 1].mean()) for h in horizons] for name, err in errors.items()}
     return results
 
 
 def image_strip(model: WorldModel, episodes: list[Episode], *, key: str, context: int, horizons: Sequence[int],
                 rng: np.random.Generator, device: torch.device) -> np.ndarray:
-    """One held-out window as an image: real frames (top row) over imagined ones (bottom) at `horizons`."""
+    """One held-out window as an image: real frames (top row) over one imagined future (bottom) at `horizons`."""
     horizon = max(horizons)
     picks = _windows(episodes, context + horizon, 1, rng)
-    obs, predicted = predict_open_loop(model, episodes, picks, context=context, horizon=horizon, device=device)
+    obs, predicted = predict_open_loop(model, episodes, picks, context=context, horizon=horizon, device=device,
+                                       samples=1)
     real = [obs[key][0, context - 1 + h].cpu().numpy() for h in horizons]
     imagined = [predicted[key][0, h - 1].round().clamp(0, 255).to(torch.uint8).cpu().numpy() for h in horizons]
     return np.concatenate([np.concatenate(real, 1), np.concatenate(imagined, 1)], 0)  # (2H, len*W, 3)
