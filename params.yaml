@@ -126,9 +126,10 @@ finetune:
   critic_warmup_iters: 2
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
-  sample_latents: true    # sample the prior (as DreamerV3 imagines): mode rollouts drift (world_model.json: mode_error vs sample_error)
+  sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
+                          # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
-                  turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1.5 min/skill here); [] to skip
+                  turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1 min/skill here); [] to skip
   online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps
   online_envs: 10
 

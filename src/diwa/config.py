@@ -214,7 +214,7 @@ class FinetuneConfig(_Section):
     play_starts: int = Field(500, ge=0, description="Most play frames meeting the skill's precondition used as starts.")
     success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
                                      description="Classifier probability above which an imagined chunk succeeds.")
-    sample_latents: bool = Field(True, description="Sample the prior's latents in imagination (false: their modes).")
+    sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
     online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
     online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
     online_envs: int = Field(10, ge=1, description="Real envs stepped in parallel by the online baseline.")
