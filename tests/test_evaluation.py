@@ -153,6 +153,7 @@ def test_same_seeds_same_starts_and_results(featurizer: Featurizer) -> None:
     (res_a, act_a), (res_b, act_b) = run(_random(0)), run(_random(0))
     (res_zero, act_zero) = run(_zeros)
     assert res_a == res_b
+    np.testing.assert_array_equal(np.stack(res_a.start_features), np.stack(res_zero.start_features))  # same starts
     assert len(act_a.conds) == len(act_b.conds) == 4
     for ca, cb in zip(act_a.conds, act_b.conds):
         np.testing.assert_array_equal(ca, cb)  # identical closed loops, step by step

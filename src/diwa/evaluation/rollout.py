@@ -28,7 +28,7 @@ class EvalResult:
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
-    start_features: list[np.ndarray] = field(default_factory=list)  # each episode's filtered first frame (D,)
+    start_features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered first frame (D,)
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
