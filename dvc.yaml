@@ -188,6 +188,7 @@ stages:
       - evaluate
       - finetune.success_threshold
       - finetune.sample_latents
+      - finetune.success_frames
     metrics:
       - data/metrics/eval/${item.skill}/seed${item.seed}.json:
           cache: false

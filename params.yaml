@@ -126,6 +126,7 @@ finetune:
   critic_warmup_iters: 2
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
+  success_frames: 1    # the classifier must fire on the last N imagined frames of a chunk (<= policy.execute)
   sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
                           # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,

@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     torch.from_numpy(np.stack(result.start_features)).to(device), repeats=cfg.imagined_repeats,
                     max_episode_steps=cfg.max_steps, execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
                     success_threshold=params.finetune.success_threshold,
-                    sample_latents=params.finetune.sample_latents)
+                    sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
                 run.log_metrics({f"{name}/imagination/{k}": v for k, v in summary["imagination"].items()
                                  if isinstance(v, float)})

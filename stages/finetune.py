@@ -86,6 +86,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     env = DreamEnv(world_model, classifier.probability, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
                    max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
                    success_threshold=cfg.success_threshold, sample_latents=cfg.sample_latents,
+                   success_frames=cfg.success_frames,
                    generator=torch.Generator().manual_seed(params.seed))
     ppo = DiffusionPPO(policy, cfg, device)
     section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), **start_counts}

@@ -238,6 +238,24 @@ def test_dream_env_terminates_truncates_and_resets() -> None:
         DreamEnv(model, lambda f: probs, torch.zeros(0, dim), num_envs=3, max_episode_steps=4)
 
 
+def test_success_must_hold_on_the_last_success_frames_of_a_chunk() -> None:
+    model = _world_model()
+    starts = torch.zeros(2, model.rssm.feat_dim)
+    shown = []
+
+    def reward_fn(feats: torch.Tensor) -> torch.Tensor:  # (B*k, D), env-major: env 0's frames, then env 1's
+        shown.append(len(feats))
+        return torch.tensor([0.9, 0.9, 0.2, 0.9])  # env 0 succeeds on both frames, env 1 only on the last
+
+    env = DreamEnv(model, reward_fn, starts, num_envs=2, max_episode_steps=8, success_frames=2)
+    env.reset()
+    out = env.step(torch.zeros(2, 4, ACTION_DIM))
+    assert shown == [4] and out.terminated.tolist() == [True, False]
+    torch.testing.assert_close(out.success_prob, torch.tensor([0.9, 0.2]))
+    with pytest.raises(ValueError, match="success_frames"):
+        DreamEnv(model, reward_fn, starts, num_envs=2, max_episode_steps=8, success_frames=0)
+
+
 def test_imagined_episodes_start_where_told_and_end_at_first_success_or_the_limit() -> None:
     model = _world_model()
     dim = model.rssm.feat_dim

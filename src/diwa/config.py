@@ -214,6 +214,8 @@ class FinetuneConfig(_Section):
     play_starts: int = Field(500, ge=0, description="Most play frames meeting the skill's precondition used as starts.")
     success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
                                      description="Classifier probability above which an imagined chunk succeeds.")
+    success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
+                                "successful for the reward (1: the chunk's last frame only).")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
     online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
     online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
@@ -276,6 +278,9 @@ class Params(_Section):
 
     @model_validator(mode="after")
     def _check(self) -> Params:
+        if self.finetune.success_frames > self.policy.execute:
+            raise ValueError(f"finetune.success_frames ({self.finetune.success_frames}) must be <= policy.execute "
+                             f"({self.policy.execute}): only the executed frames of a chunk are imagined")
         if self.finetune.ft_denoising_steps > self.policy.denoising_steps:
             raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "
                              f"policy.denoising_steps ({self.policy.denoising_steps})")

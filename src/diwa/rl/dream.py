@@ -33,14 +33,17 @@ class DreamEnv:
 
     def __init__(self, model: WorldModel, reward_fn: RewardFn, start_feats: torch.Tensor, *, num_envs: int,
                  max_episode_steps: int, obs_horizon: int = 1, success_threshold: float = 0.5,
-                 sample_latents: bool = False,
+                 sample_latents: bool = False, success_frames: int = 1,
                  generator: torch.Generator | None = None) -> None:
         if start_feats.ndim != 2 or len(start_feats) == 0:
             raise ValueError(f"start_feats must be (N, D) with N >= 1, got shape {tuple(start_feats.shape)}")
         self.model, self.reward_fn = model.eval(), reward_fn
         self.start_feats = start_feats
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
+        if success_frames < 1:
+            raise ValueError(f"success_frames must be >= 1, got {success_frames}")
         self.success_threshold, self.sample_latents = success_threshold, sample_latents
+        self.success_frames = success_frames  # success must hold on the last this-many imagined frames of a chunk
         self.generator = generator
         self.device = start_feats.device
         self.obs_horizon = obs_horizon
@@ -70,9 +73,10 @@ class DreamEnv:
         for j in range(chunk.shape[1]):
             state = rssm.img_step(state, chunk[:, j], self.sample_latents)
             visited.append(state.features())
-        final = visited[-1]  # (B, D)
         self.elapsed += chunk.shape[1]
-        prob = self.reward_fn(final)
+        # P(success) on the last `success_frames` frames (B, k); the weakest of them decides (k = 1: the chunk's end)
+        last = torch.stack(visited[-self.success_frames:], 1)  # (B, k, D)
+        prob = self.reward_fn(last.flatten(0, 1)).view(last.shape[:2]).min(1).values
         terminated = prob > self.success_threshold
         truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
         ends = terminated | truncated
@@ -111,10 +115,11 @@ def imagine_episodes(env: DreamEnv, act: ChunkFn, starts: torch.Tensor, execute:
 @torch.no_grad()
 def imagined_successes(model: WorldModel, reward_fn: RewardFn, act: ChunkFn, starts: torch.Tensor, *, repeats: int,
                        max_episode_steps: int, execute: int, obs_horizon: int = 1, success_threshold: float = 0.5,
-                       sample_latents: bool = False) -> torch.Tensor:
+                       sample_latents: bool = False, success_frames: int = 1) -> torch.Tensor:
     """Imagined outcomes (repeats, N) of `act` from each of N start features (N, D), every start `repeats` times."""
     tiled = starts.repeat(repeats, 1)  # (R*N, D), start i at rows i, N+i, ...
     env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
-                   obs_horizon=obs_horizon, success_threshold=success_threshold, sample_latents=sample_latents)
+                   obs_horizon=obs_horizon, success_threshold=success_threshold, sample_latents=sample_latents,
+                   success_frames=success_frames)
     success, _ = imagine_episodes(env, act, tiled, execute)
     return success.view(repeats, len(starts))
