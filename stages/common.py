@@ -95,6 +95,11 @@ def run_key(skill: str, seed: int) -> str:
     return f"{skill}/seed{seed}"
 
 
+def online_metrics_path(skill: str, seed: int) -> str:
+    """The online DPPO baseline's metrics: beside the offline ones, inside report's data/metrics/finetune dependency."""
+    return f"data/metrics/finetune/{skill}/online-seed{seed}.json"
+
+
 def skill_spec(env_name: str, skill: str) -> Any:
     """The registered env's spec, after checking that it defines `skill` (a one-line error otherwise)."""
     from diwa.envs import check_skills, get_env_spec

@@ -23,8 +23,8 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_key, run_main,
-                           save_torch, seeded_params, skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, make_env, online_metrics_path, parse_args, progress, repo_root, run_key,
+                           run_main, save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
 MATCH_WINDOW = 3  # iterations whose training episodes are pooled before comparing with the target
 
@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         tuned = ppo.policy.eval()
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
                    root / f"data/policy/{key}/online.pt")
-        write_json(root / f"data/metrics/finetune/{skill}/online-seed{params.seed}.json", metrics)
+        write_json(root / online_metrics_path(skill, params.seed), metrics)
         run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1})
 
 

@@ -18,7 +18,8 @@ import numpy as np
 from diwa.config import load_stage_params
 from diwa.evaluation import difference_interval, wilson_interval
 from diwa.tracking import stage_run
-from stages.common import parse_args, repo_root, run_key, run_main, save_figure, write_json, write_text
+from stages.common import (online_metrics_path, parse_args, repo_root, run_key, run_main, save_figure, write_json,
+                           write_text)
 
 SUCCESS_PLOT = "data/plots/report_success.png"
 IMAGINED_PLOT = "data/plots/report_imagined_vs_real.png"
@@ -64,9 +65,9 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
         if len(diffs) > 1:
             row["difference"]["seed_sd"] = float(np.std(diffs, ddof=1))
     for name in ("base", "finetuned"):  # imagination from the evaluation starts (evaluate.imagined_repeats)
-        imagined = [e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations]
-        if _mean_of(imagined) is not None:
-            row.setdefault("imagined_at_eval", {})[name] = _mean_of(imagined)
+        imagined = _mean_of([e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations])
+        if imagined is not None:
+            row.setdefault("imagined_at_eval", {})[name] = imagined
     row["by_seed"] = by_seed
     finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
     if all(f is not None for f in finetunes):
@@ -76,7 +77,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     classifier = _read(root / f"data/metrics/classifier/{skill}.json")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
-    onlines = [_read(root / f"data/metrics/finetune/{skill}/online-seed{seed}.json") for seed in seeds]
+    onlines = [_read(root / online_metrics_path(skill, seed)) for seed in seeds]
     if any(o is not None for o in onlines):
         row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
         row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]

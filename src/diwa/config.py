@@ -34,6 +34,15 @@ Unique = AfterValidator(_unique)
 Layers = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
 
 
+def _check_seed_list(seeds: list[int]) -> list[int]:
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"must be distinct non-negative integers, got {seeds}")
+    return seeds
+
+
+SeedList = Annotated[list[int], AfterValidator(_check_seed_list)]  # shared by Params and every stage's view
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -241,17 +250,11 @@ class EvaluateConfig(_Section):
                                   "imagination predicts real success (0: skip).")
 
 
-def _check_seed_list(seeds: list[int]) -> list[int]:
-    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
-        raise ValueError(f"must be distinct non-negative integers, got {seeds}")
-    return seeds
-
-
 class Params(_Section):
     """The whole params.yaml."""
 
     seed: int = Field(ge=0, description="The seed of the data and world-model stages (and the default elsewhere).")
-    seeds: list[int] = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
+    seeds: SeedList = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
                              "evaluate, finetune_online) fans out over, per skill; the report averages over them.")
     device: str = Field(description="Torch device: cpu, auto, cuda, cuda:N or mps.")
     env: EnvConfig = Field(description="Environment.")
@@ -270,11 +273,6 @@ class Params(_Section):
         if not _DEVICE.match(v):
             raise ValueError(f"must be one of 'cpu', 'auto', 'cuda', 'cuda:N', 'mps', got {v!r}")
         return v
-
-    @field_validator("seeds")
-    @classmethod
-    def _check_seeds(cls, v: list[int]) -> list[int]:
-        return _check_seed_list(v)
 
     @model_validator(mode="after")
     def _check(self) -> Params:
@@ -481,11 +479,10 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {', '.join(sorted(SECTIONS))})")
     model = create_model(
         "StageParams", __config__=ConfigDict(extra="ignore"),
-        seed=(int, Params.model_fields["seed"]), seeds=(list[int], Params.model_fields["seeds"]),
+        seed=(int, Params.model_fields["seed"]), seeds=(SeedList, Params.model_fields["seeds"]),
         device=(str, Params.model_fields["device"]),
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
-        __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v)),
-                        "check_seeds": field_validator("seeds")(lambda cls, v: _check_seed_list(v))},
+        __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
     )
     return _load(path, model, overrides)
 

@@ -158,7 +158,10 @@ class StageRun:
 @contextmanager
 def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mapping[str, Any],
               skill: str | None = None, seed: int | None = None, params_hash: str = "") -> Iterator[StageRun]:
-    """Run a stage in an MLflow run named as DVC names it ('stage', 'stage@skill', 'stage@skill-seed'); FAILED if the body raises."""
+    """Run a stage in an MLflow run named as DVC names it ('stage', 'stage@skill', 'stage@skill-seed').
+
+    The run ends FAILED if the body raises.
+    """
     import mlflow
 
     experiment_id = ensure_experiment(cfg.experiment, repo_root, cfg.tracking_uri)
@@ -176,7 +179,10 @@ def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mappi
     parent = os.environ.get("DIWA_PARENT_RUN_ID")
     if parent:
         tags["mlflow.parentRunId"] = parent
-    run = client.create_run(experiment_id, tags=tags, run_name=stage + (f"@{skill}" if skill else "") + (f"-{seed}" if seed is not None else ""))
+    run_name = f"{stage}@{skill}" if skill else stage
+    if seed is not None:
+        run_name += f"-{seed}"
+    run = client.create_run(experiment_id, tags=tags, run_name=run_name)
     handle = StageRun(client, run.info.run_id)
     # Also make it this thread's active run, so mlflow.log_* / mlflow.pytorch work inside the stage.
     activated = mlflow.active_run() is None

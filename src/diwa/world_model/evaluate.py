@@ -19,15 +19,10 @@ def _windows(episodes: list[Episode], length: int, count: int, rng: np.random.Ge
 
 
 @torch.inference_mode()
-def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
-                      horizon: int, device: torch.device,
-                      samples: int = 0) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """Real frames (N, context + horizon, ...) of windows `picks` and the model's open-loop predictions
-    (N, horizon, ...) of the frames after the context, from the recorded actions.
-
-    samples 0: one rollout through the prior's modes; samples n: the mean of n decoded rollouts that
-    sample the prior's latents (the model's point forecast; n = 1 is one imagined future).
-    """
+def _filter_context(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
+                    horizon: int, device: torch.device) -> tuple[dict[str, torch.Tensor], State, torch.Tensor]:
+    """Real frames (N, context + horizon, ...) of windows `picks`, the posterior at the last context frame,
+    and the recorded actions (N, horizon, A) that follow it."""
     obs = {k: torch.from_numpy(np.stack([episodes[i].obs[k][s: s + context + horizon] for i, s in picks])).to(device)
            for k in model.obs_shapes}
     obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
@@ -37,15 +32,31 @@ def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tu
     context_obs = {k: v[:, :context] for k, v in obs.items()}
     post, _ = model.rssm.observe(model.embed(context_obs), actions[:, :context], is_first[:, :context], sample=False)
     # Frame context-1+k follows action context-2+k: imagine with actions from the last context frame on.
-    future = actions[:, context - 1: context - 1 + horizon]  # (N, H, A)
+    return obs, State(post.h[:, -1], post.z[:, -1]), actions[:, context - 1: context - 1 + horizon]
+
+
+@torch.inference_mode()
+def _forecast(model: WorldModel, last: State, future: torch.Tensor, samples: int) -> dict[str, torch.Tensor]:
+    """Decoded open-loop predictions (N, H, ...) from `last` with actions `future` (N, H, A); see predict_open_loop."""
     if samples == 0:
-        imagined = model.rssm.imagine(State(post.h[:, -1], post.z[:, -1]), future, sample=False)
-        return obs, model.decode(imagined.features())
-    n = len(picks)
-    last = State(post.h[:, -1].repeat(samples, 1), post.z[:, -1].repeat(samples, 1))  # (samples*N, ...)
-    imagined = model.rssm.imagine(last, future.repeat(samples, 1, 1), sample=True)
-    decoded = model.decode(imagined.features())  # (samples*N, H, ...)
-    return obs, {k: v.view(samples, n, *v.shape[1:]).mean(0) for k, v in decoded.items()}
+        return model.decode(model.rssm.imagine(last, future, sample=False).features())
+    n = len(future)
+    tiled = State(last.h.repeat(samples, 1), last.z.repeat(samples, 1))  # (samples*N, ...)
+    decoded = model.decode(model.rssm.imagine(tiled, future.repeat(samples, 1, 1), sample=True).features())
+    return {k: v.view(samples, n, *v.shape[1:]).mean(0) for k, v in decoded.items()}
+
+
+def predict_open_loop(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
+                      horizon: int, device: torch.device,
+                      samples: int = 0) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Real frames (N, context + horizon, ...) of windows `picks` and the model's open-loop predictions
+    (N, horizon, ...) of the frames after the context, from the recorded actions.
+
+    samples 0: one rollout through the prior's modes; samples n: the mean of n decoded rollouts that
+    sample the prior's latents (the model's point forecast; n = 1 is one imagined future).
+    """
+    obs, last, future = _filter_context(model, episodes, picks, context=context, horizon=horizon, device=device)
+    return obs, _forecast(model, last, future, samples)
 
 
 def _errors(model: WorldModel, key: str, predicted: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
@@ -67,10 +78,9 @@ def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int
     """
     horizon = max(horizons)
     picks = _windows(episodes, context + horizon, windows, rng)
-    predictions = {}
-    for name, n in (("model_error", samples), ("sample_error", 1), ("mode_error", 0)):
-        obs, predictions[name] = predict_open_loop(model, episodes, picks, context=context, horizon=horizon,
-                                                   device=device, samples=n)
+    obs, last, future = _filter_context(model, episodes, picks, context=context, horizon=horizon, device=device)
+    predictions = {name: _forecast(model, last, future, n)  # one filter of the context, three forecasts from it
+                   for name, n in (("model_error", samples), ("sample_error", 1), ("mode_error", 0))}
     results: dict[str, dict[str, list[float]]] = {}
     for key in model.obs_shapes:
         real = obs[key][:, context: context + horizon].float()
