@@ -11,6 +11,7 @@ from typing import Any, Callable, Sequence
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from diwa.atomic_files import remove_stale_temporaries, temporary_sibling
 from diwa.errors import DiwaError
 
 WORLD_MODEL = "data/world_model.pt"  # the frozen world model every downstream stage reads
@@ -62,7 +63,8 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
 def write_text(path: Path, text: str) -> None:
     """Write a text file atomically (temporary file, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    remove_stale_temporaries(path)
+    tmp = temporary_sibling(path)
     tmp.write_text(text)
     os.replace(tmp, path)
 
@@ -114,8 +116,9 @@ def save_figure(fig: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    remove_stale_temporaries(path)
+    tmp = temporary_sibling(path)
+    fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
     os.replace(tmp, path)
 
@@ -163,6 +166,7 @@ def save_torch(obj: Any, path: Path) -> None:
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    remove_stale_temporaries(path)
+    tmp = temporary_sibling(path)
     torch.save(obj, tmp)
     os.replace(tmp, path)

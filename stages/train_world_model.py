@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from diwa.atomic_files import remove_stale_temporaries
 from diwa.config import load_stage_params, params_hash, resolve_device, section_hash
 from diwa.errors import ConfigError
 from diwa.data.hdf5 import EpisodeReader, file_digest
@@ -60,6 +61,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     resume_key = (f"{params.seed}:"
                   f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
     checkpoint = root / CHECKPOINT
+    remove_stale_temporaries(checkpoint)  # a run killed mid-save leaves <checkpoint>.tmp-<pid>
     if checkpoint.exists():
         state = torch.load(checkpoint, map_location=device, weights_only=True)
         if state.get("resume_key") == resume_key:
@@ -113,6 +115,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                 rng=np.random.default_rng(params.seed + 3), device=device)
             run.log_image(strip, f"open_loop_{key}.png")
         checkpoint.unlink(missing_ok=True)
+        remove_stale_temporaries(checkpoint)
 
 
 def _open_loop_plot(open_loop: dict[str, dict[str, list[float]]], horizons: Sequence[int]):

@@ -111,6 +111,21 @@ def test_exception_leaves_no_file(tmp_path: Path, episodes: list[Episode]) -> No
     assert os.listdir(tmp_path) == []
 
 
+def test_writer_sweeps_temporaries_of_killed_writers(tmp_path: Path, episodes: list[Episode]) -> None:
+    """A writer killed by SIGKILL leaves <name>.tmp-<pid>; the next writer of that path removes it."""
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f"demos.hdf5.tmp-{int(dead.stdout)}"  # that process has exited
+    live = tmp_path / f"demos.hdf5.tmp-{os.getppid()}"  # a running process: maybe still writing, kept
+    other = tmp_path / f"other.hdf5.tmp-{int(dead.stdout)}"  # another file's temporary, not ours to touch
+    for p in (stale, live, other):
+        p.write_bytes(b"partial")
+    write(tmp_path / "demos.hdf5", episodes)
+    assert sorted(os.listdir(tmp_path)) == sorted(["demos.hdf5", live.name, other.name])
+
+
 def test_exception_preserves_existing_file(tmp_path: Path, episodes: list[Episode]) -> None:
     path = write(tmp_path / "demos.hdf5", episodes)
     before = file_digest(path)

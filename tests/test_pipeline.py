@@ -66,11 +66,13 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     os.killpg(killed.pid, signal.SIGKILL)
     killed.wait()
     assert not (work / "data/world_model.pt").exists()
-    assert not list((work / "data").rglob("*.tmp-*")), "a partial file was left behind"
+    torch.load(checkpoint, weights_only=True)  # the checkpoint itself is whole: written aside, then renamed
+    # SIGKILL may land inside a save and leave its <name>.tmp-<pid>; the next run sweeps such files away.
 
     resumed = _sh(["dvc", "repro"], work, env)
     assert "resuming from data/checkpoints/world_model.pt at step" in resumed.stdout + resumed.stderr
     assert not checkpoint.exists()  # removed once the model is written
+    assert not list((work / "data").rglob("*.tmp-*")), "a partial file was left behind"
     play = json.loads((work / "data/metrics/play.json").read_text())
     assert play["frames"] == 180 and play["episodes"] == 3 and "drawer" in play["object_motion_fraction"]
     wm = json.loads((work / "data/metrics/world_model.json").read_text())

@@ -12,6 +12,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from diwa.atomic_files import remove_stale_temporaries, temporary_sibling
 from diwa.errors import DataError
 
 SCHEMA_VERSION = 1
@@ -93,7 +94,7 @@ class EpisodeWriter:
         if clash:
             raise DataError(f"{path}: extra attrs may not override reserved attrs {clash}")
         self.path = Path(path)
-        self.tmp_path = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self.tmp_path = temporary_sibling(self.path)
         self.kind = kind
         self._attrs: dict[str, Any] = {
             "schema_version": SCHEMA_VERSION, "env_name": env_name, "skill": skill,
@@ -107,6 +108,7 @@ class EpisodeWriter:
 
     def __enter__(self) -> EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(self.path)
         self._file = h5py.File(self.tmp_path, "w", track_order=True)
         for key, value in self._attrs.items():
             self._file.attrs[key] = value

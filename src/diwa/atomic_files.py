@@ -1,0 +1,40 @@
+"""Temporary siblings for atomic writes (write `<name>.tmp-<pid>`, then rename), and the sweep of stale ones.
+
+A process killed by SIGKILL between creating its temporary file and renaming it cannot clean up after itself.
+The next writer of the same path removes the temporaries whose writing process is gone, so a killed run leaves
+no partial file behind once its stage runs again.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+_MARK = ".tmp-"
+
+
+def temporary_sibling(path: Path) -> Path:
+    """The temporary file this process writes before renaming it to `path`: `<name>.tmp-<pid>`."""
+    return path.with_name(f"{path.name}{_MARK}{os.getpid()}")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """Delete `path`'s temporary siblings left by processes that no longer run; returns what was removed."""
+    removed = []
+    for candidate in path.parent.glob(f"{path.name}{_MARK}*"):
+        pid_text = candidate.name[len(path.name) + len(_MARK):]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid() or _process_alive(int(pid_text)):
+            continue
+        candidate.unlink(missing_ok=True)
+        removed.append(candidate)
+    return removed
