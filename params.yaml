@@ -76,6 +76,10 @@ classifier:
   weight_decay: 1.0e-4
   val_fraction: 0.2    # demo (and play) episodes held out, split by episode, never by frame
   play_negatives: 20000  # most play frames labelled failure kept as negatives (null: all)
+  imagined_stride: 18  # also train on training play replayed open loop in imagination, a window (demos.max_steps)
+                       # every 18 frames, and on the training demos replayed whole; imagined frame t gets real
+                       # frame t's label (null: posterior features only, as in the paper)
+  imagined_latents: [modes, samples]  # imagine those windows through the prior's modes and through sampled latents
 
 # diffusion policy pretraining on demonstrations (paper: MLP [512, 512, 512])
 policy:

@@ -148,6 +148,11 @@ class ClassifierConfig(_Section):
     val_fraction: float = Field(0.2, ge=0.0, lt=1.0, description="Share of demo (and play) episodes held out.")
     play_negatives: int | None = Field(
         20000, ge=0, description="Most play frames labelled failure that are kept (null: all).")
+    imagined_stride: int | None = Field(
+        18, ge=1, description="Also train on open-loop imagined windows of training play starting every N frames, "
+                              "and on imagined training demos, labelled by the real frames (null: posterior only).")
+    imagined_latents: Annotated[list[Literal["modes", "samples"]], Unique] = Field(
+        ["modes", "samples"], min_length=1, description="How those windows are imagined: prior modes, sampled latents.")
 
     @model_validator(mode="after")
     def _check(self) -> ClassifierConfig:

@@ -23,6 +23,11 @@ class LabelledFeatures:
     labels: torch.Tensor  # (N,) bool, True: success
     episode: torch.Tensor  # (N,) int64, index of the episode within its source
     from_play: torch.Tensor  # (N,) bool, True: a play frame, False: a demo frame
+    imagined: torch.Tensor | None = None  # (N,) bool, True: an open-loop imagined frame; None: none are
+
+    def __post_init__(self) -> None:
+        if self.imagined is None:
+            self.imagined = torch.zeros(len(self.labels), dtype=torch.bool)
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -42,7 +47,19 @@ class LabelledFeatures:
         play = self.from_play
         return {"frames": len(self), "positives": self.positives, "negatives": self.negatives,
                 "demo_frames": int((~play).sum()), "play_frames": int(play.sum()),
-                "play_positives": int((play & self.labels).sum())}
+                "play_positives": int((play & self.labels).sum()), "imagined_frames": int(self.imagined.sum()),
+                "imagined_positives": int((self.imagined & self.labels).sum())}
+
+    def with_imagined(self, feats: Sequence[ArrayLike], labels: Sequence[ArrayLike], episodes: Sequence[int],
+                      from_play: bool) -> LabelledFeatures:
+        """These frames plus imagined windows (each (L, D) with labels (L,)) from episodes of one source."""
+        f, y, _, _ = _flatten(feats, labels, "imagined", self.feats.shape[1])
+        ep = torch.cat([torch.full((len(x),), int(e), dtype=torch.int64) for x, e in zip(feats, episodes)]) \
+            if len(feats) else torch.zeros(0, dtype=torch.int64)
+        n = len(y)
+        return LabelledFeatures(torch.cat([self.feats, f]), torch.cat([self.labels, y]), torch.cat([self.episode, ep]),
+                                torch.cat([self.from_play, torch.full((n,), from_play, dtype=torch.bool)]),
+                                torch.cat([self.imagined, torch.ones(n, dtype=torch.bool)]))
 
 
 def _as_feats(x: ArrayLike) -> torch.Tensor:
