@@ -8,7 +8,11 @@ is the oracle's; rates come with 95% Wilson intervals.
 With evaluate.imagined_repeats > 0 each policy is also run in imagination (the world model's prior,
 rewarded by the skill's classifier, as fine-tuning sees it) from the filtered first frame of every
 real episode: the imagined success rate beside the real one, and whether imagination succeeds on
-the starts that succeed for real, measure how far the fine-tuning signal can be trusted.
+the starts that succeed for real, measure how far the fine-tuning signal can be trusted. `replay`
+separates the world model from the policy's sampling noise: each real episode's executed actions are
+replayed open loop in imagination from its start, so P(imagined success | real success) against
+P(imagined success | real failure) says whether the reward in imagination tells the two apart for
+the very same actions.
 """
 from __future__ import annotations
 
@@ -23,7 +27,7 @@ from diwa.evaluation import evaluate_policy, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
 from diwa.policy import load_policy
 from diwa.reward import load_classifier
-from diwa.rl.dream import imagined_successes
+from diwa.rl.dream import imagined_successes, replayed_successes
 from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
@@ -84,8 +88,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                     success_threshold=params.finetune.success_threshold,
                     sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
-                run.log_metrics({f"{name}/imagination/{k}": v for k, v in summary["imagination"].items()
-                                 if isinstance(v, float)})
+                torch.manual_seed(params.seed)
+                replayed = replayed_successes(
+                    model, classifier.probability, torch.from_numpy(np.stack(result.start_features)).to(device),
+                    [torch.from_numpy(a) for a in result.actions], repeats=cfg.imagined_repeats,
+                    max_episode_steps=cfg.max_steps, execute=policy.cfg.execute,
+                    success_threshold=params.finetune.success_threshold,
+                    sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
+                summary["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
+                for block in ("imagination", "replay"):
+                    run.log_metrics({f"{name}/{block}/{k}": v for k, v in summary[block].items()
+                                     if isinstance(v, float)})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
             for i, frames in enumerate(result.frames):

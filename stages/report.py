@@ -68,6 +68,11 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
         imagined = _mean_of([e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations])
         if imagined is not None:
             row.setdefault("imagined_at_eval", {})[name] = imagined
+    # the base policy's real episodes replayed in imagination: does the reward tell success from failure?
+    replay = {k: _mean_of([e["base"].get("replay", {}).get(k) for e in evaluations])
+              for k in ("given_real_success", "given_real_failure")}
+    if any(v is not None for v in replay.values()):
+        row["replay"] = replay
     row["by_seed"] = by_seed
     finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
     if all(f is not None for f in finetunes):
@@ -114,9 +119,10 @@ def markdown(summary: dict[str, Any]) -> str:
     seeds = next(iter(summary["skills"].values()))["seeds"]
     lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
              "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
-             "| imagined success from the evaluation starts (base → fine-tuned) | env steps "
+             "| imagined success from the evaluation starts (base → fine-tuned) "
+             "| base's real actions replayed in imagination: imagined success if real success / failure | env steps "
              "| online DPPO: env steps to match |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
         b = r["base"]
         base = f"{_pct(b['success_rate'])} [{_pct(b['ci_low'])}, {_pct(b['ci_high'])}]"
@@ -133,12 +139,16 @@ def markdown(summary: dict[str, Any]) -> str:
             imagined = f"{_pct(i['first'])} → {_pct(i['last'])}"
         if "imagined_at_eval" in r:
             at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned") if k in r["imagined_at_eval"])
+        replay = "—"
+        if "replay" in r:
+            replay = " / ".join("—" if r["replay"][k] is None else _pct(r["replay"][k])
+                                for k in ("given_real_success", "given_real_failure"))
         online = "—"
         if "online_steps_to_match" in r:
             online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
             if "online_env_steps" in r:
                 online += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
-        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {r.get('env_steps', '—')} "
+        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {r.get('env_steps', '—')} "
                      f"| {online} |")
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
     if "mean_finetuned" in summary:
@@ -146,9 +156,9 @@ def markdown(summary: dict[str, Any]) -> str:
         mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
                  f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
                  + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-                    if "mean_difference_seed_sd" in summary else "") + " | | | | |")
+                    if "mean_difference_seed_sd" in summary else "") + " | | | | | |")
     else:
-        mean += " — | — | | | | |"
+        mean += " — | — | | | | | |"
     return "\n".join(lines + [mean]) + "\n"
 
 

@@ -139,6 +139,7 @@ def test_batches_seeds_calls_and_condition_shapes(featurizer: Featurizer) -> Non
     np.testing.assert_array_equal(first[:, 0], first[:, 1])  # the start is padded by repetition
     np.testing.assert_array_equal(np.stack(result.start_features[:2]), first[:, 0])  # kept for imagination
     assert len(result.start_features) == 3
+    assert [a.shape for a in result.actions] == [(7, ACTION_DIM)] * 3  # what each episode executed, for replay
     assert not np.array_equal(act.conds[1][:, 0], act.conds[1][:, 1])  # then the horizon slides
     with pytest.raises(ValueError, match="at least one env"):
         evaluate_policy([], act, featurizer, skill=SKILL, start_seeds=seeds, max_steps=7, execute=3)

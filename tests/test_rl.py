@@ -9,7 +9,7 @@ import torch
 from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.dream import DreamEnv, imagine_episodes, imagined_successes
+from diwa.rl.dream import DreamEnv, imagine_episodes, imagined_successes, replayed_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.world_model.train import build_world_model
@@ -291,6 +291,32 @@ def test_imagined_successes_tile_every_start_repeats_times() -> None:
     out = imagined_successes(model, lambda f: (first[0] > 0).float(), act, starts, repeats=3, max_episode_steps=2,
                              execute=1)
     assert out.shape == (3, 2) and out.tolist() == [[False, True]] * 3
+
+
+def test_replay_rolls_the_prior_with_each_episodes_own_actions_then_holds_still() -> None:
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    gen = torch.Generator().manual_seed(3)
+    starts = torch.randn(2, dim, generator=gen)
+    actions = [torch.rand(3, ACTION_DIM, generator=gen) * 2 - 1, torch.rand(1, ACTION_DIM, generator=gen) * 2 - 1]
+    padded = torch.zeros(2, 4, ACTION_DIM)
+    padded[0, :3], padded[1, :1] = actions[0], actions[1]
+    expected = model.rssm.imagine(model.rssm.split_features(starts), padded, sample=False).features()  # (2, 4, D)
+    shown = []
+
+    def never(feats: torch.Tensor) -> torch.Tensor:
+        shown.append(feats.clone())
+        return torch.zeros(len(feats))
+
+    out = replayed_successes(model, never, starts, actions, repeats=2, max_episode_steps=4, execute=2)
+    assert out.shape == (2, 2) and not out.any()
+    torch.testing.assert_close(shown[0], expected[:, 1].repeat(2, 1))  # the chunk ends, at steps 2 and 4
+    torch.testing.assert_close(shown[1], expected[:, 3].repeat(2, 1))
+    second_succeeds = replayed_successes(model, lambda f: torch.tensor([0.0, 0.9, 0.0, 0.9]), starts, actions,
+                                         repeats=2, max_episode_steps=4, execute=2)
+    assert second_succeeds.tolist() == [[False, True]] * 2
+    with pytest.raises(ValueError, match="action sequences"):
+        replayed_successes(model, never, starts, actions[:1], repeats=1, max_episode_steps=4, execute=2)
 
 
 def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> None:

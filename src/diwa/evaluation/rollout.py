@@ -29,6 +29,7 @@ class EvalResult:
     lengths: list[int] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
     start_features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered first frame (D,)
+    actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
@@ -41,8 +42,9 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], np.ndarray]:
-    """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, start features."""
+               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], np.ndarray, list[np.ndarray]]:
+    """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, start features
+    and the actions each episode executed."""
     n = len(seeds)
     envs = envs[:n]
     keys = list(featurizer.model.obs_shapes)
@@ -58,6 +60,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
     lengths = np.full(n, max_steps)
     frames: list[list[np.ndarray]] = [[env.unwrapped.render_camera(camera)] if r else []
                                       for env, r in zip(envs, render)]
+    executed: list[list[np.ndarray]] = [[] for _ in range(n)]
     steps = 0
     while steps < max_steps and not done.all():
         chunk = act(np.stack(history[-obs_horizon:], 1))  # (n, Ta, A)
@@ -69,6 +72,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
                 if done[i]:
                     continue  # finished envs keep their last observation; their features are ignored
                 obs[i], _, _, _, info = env.step(actions[i])
+                executed[i].append(actions[i])
                 if render[i]:
                     frames[i].append(env.unwrapped.render_camera(camera))
                 if info.get("success", False):
@@ -76,7 +80,8 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             steps += 1
             state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
             history.append(feats)
-    return success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f], start_features
+    return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f], start_features,
+            [np.stack(a) for a in executed])
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
@@ -90,7 +95,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])
         render = [lo + i < render_episodes for i in range(len(seeds))]
-        successes, lengths, frames, starts = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
+        successes, lengths, frames, starts, executed = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
                                                 execute=execute, obs_horizon=obs_horizon, render=render,
                                                 camera=camera)
         result.seeds += seeds
@@ -98,6 +103,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         result.lengths += lengths
         result.frames += frames
         result.start_features += list(starts)
+        result.actions += executed
         if on_batch is not None:
             on_batch(len(seeds))
     return result

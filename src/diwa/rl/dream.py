@@ -123,3 +123,37 @@ def imagined_successes(model: WorldModel, reward_fn: RewardFn, act: ChunkFn, sta
                    success_frames=success_frames)
     success, _ = imagine_episodes(env, act, tiled, execute)
     return success.view(repeats, len(starts))
+
+
+@torch.no_grad()
+def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Tensor, actions: list[torch.Tensor], *,
+                       repeats: int, max_episode_steps: int, execute: int, success_threshold: float = 0.5,
+                       sample_latents: bool = False, success_frames: int = 1) -> torch.Tensor:
+    """Imagined outcomes (repeats, N) of replaying each real episode's executed actions (L_i, A) from its start (N, D).
+
+    The same success rule as fine-tuning (the classifier at chunk ends); after a real episode's last
+    action the replay holds still (zero actions) until the step limit, as a finished real episode would.
+    """
+    if len(actions) != len(starts):
+        raise ValueError(f"{len(starts)} starts but {len(actions)} action sequences")
+    action_dim = actions[0].shape[-1]
+    padded = torch.zeros(len(actions), max_episode_steps, action_dim, device=starts.device)  # (N, L, A)
+    for i, a in enumerate(actions):
+        padded[i, : len(a)] = a[:max_episode_steps].to(starts.device)
+    tiled_actions = padded.repeat(repeats, 1, 1)  # (R*N, L, A)
+    tiled = starts.repeat(repeats, 1)
+    env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
+                   success_threshold=success_threshold, sample_latents=sample_latents, success_frames=success_frames)
+    position = {"step": 0}
+
+    def replay(_: torch.Tensor) -> torch.Tensor:
+        # one shared clock: an env that ended is auto-reset by DreamEnv, and imagine_episodes ignores it after
+        lo = position["step"]
+        position["step"] += execute
+        chunk = tiled_actions[:, lo: lo + execute]
+        if chunk.shape[1] < execute:
+            chunk = torch.cat([chunk, chunk.new_zeros(len(chunk), execute - chunk.shape[1], action_dim)], 1)
+        return chunk
+
+    success, _ = imagine_episodes(env, replay, tiled, execute)
+    return success.view(repeats, len(starts))
