@@ -15,6 +15,8 @@ play:
   episodes: 240        # 36k frames: collection is cheap (~20 s), and more play shrinks the WM's val gap
   steps_per_episode: 150
   noise: 0.1           # std of Gaussian noise on the play agent's actions
+  agent_options:       # the play agent's own settings (see diwa/envs/play.py)
+    fumble_prob: 0.3   # share of skill attempts aimed 2-6 cm off target: near misses the world model must learn
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,

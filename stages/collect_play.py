@@ -33,7 +33,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 progress() as bar:
             task = bar.add_task("play episodes", total=params.play.episodes)
             episodes = play_episodes(spec, env, episodes=params.play.episodes, steps=params.play.steps_per_episode,
-                                     seed=params.seed, noise=params.play.noise)
+                                     seed=params.seed, noise=params.play.noise,
+                                     agent_options=params.play.agent_options)
             for i, episode in enumerate(episodes):
                 writer.add(episode)
                 tracked_obs.append({k: v for k, v in episode.obs.items() if k in tracked_keys})

@@ -64,3 +64,32 @@ def test_motion_fraction_counts_moving_frames() -> None:
     scene[2:, 0] = [0.01, 0.02, 0.02]  # moves on transitions 1->2 and 2->3 of 4
     motion = motion_fraction([{"scene": scene}], {"a": ("scene", slice(0, 1)), "b": ("scene", slice(1, 2))})
     assert motion == {"a": 0.5, "b": 0.0}
+
+
+def test_fumbled_attempts_aim_off_target_and_fail_more_often() -> None:
+    """A fumble shifts every waypoint of the attempt by one vector of 2-6 cm; some such attempts miss."""
+    from diwa.envs.play import PlayAgent, _offset_phases
+
+    env = PlayTableEnv()
+    env.reset(seed=5, options={"skill": "turn_on_led"})
+    expert = make_expert("turn_on_led", env, np.random.default_rng(0), 0.0)
+    shifted = _offset_phases(expert.phases, np.random.default_rng(1), (0.02, 0.06))
+    shifts = np.stack([s.target - p.target for s, p in zip(shifted, expert.phases)])
+    np.testing.assert_allclose(shifts, np.repeat(shifts[:1], len(shifts), 0))  # one vector for the attempt
+    assert 0.02 <= np.linalg.norm(shifts[0]) <= 0.06
+    outcomes = []
+    for i in range(10):
+        env.reset(seed=100 + i, options={"skill": "turn_on_led"})
+        rng = np.random.default_rng(i)
+        attempt = make_expert("turn_on_led", env, rng, 0.1)
+        attempt.phases = _offset_phases(attempt.phases, rng, (0.02, 0.06))
+        outcomes.append(any(env.step(attempt.act(env))[4].get("success", False) for _ in range(90)))
+    assert 0 < sum(outcomes) < 10  # near misses and lucky hits
+    agent = PlayAgent(np.random.default_rng(0), fumble_prob=1.0)
+    env.reset(seed=0)
+    for _ in range(300):
+        env.step(agent.act(env))
+    skills = [s for s in agent.segments if s not in ("block", "free") and "abandoned" not in s]
+    assert skills and all(s.endswith("(fumbled)") for s in skills)
+    with pytest.raises(ValueError, match="fumble_prob"):
+        PlayAgent(np.random.default_rng(0), fumble_prob=1.5)

@@ -73,6 +73,9 @@ class PlayConfig(_Section):
     episodes: int = Field(24, ge=1, description="Number of play episodes.")
     steps_per_episode: int = Field(500, ge=10, description="Env steps per play episode.")
     noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to the play agent's actions.")
+    agent_options: dict[str, float | int | bool | list[float]] = Field(
+        {}, description="Keyword settings of the env's play agent (playtable: abandon_prob, fumble_prob, "
+                        "fumble_offset).")
 
 
 

@@ -63,7 +63,7 @@ def record_episode(
 
 
 def play_episodes(spec: EnvSpec, env: gym.Env, *, episodes: int, steps: int, seed: int,
-                  noise: float = 0.1) -> Iterator[Episode]:
+                  noise: float = 0.1, agent_options: Mapping[str, Any] | None = None) -> Iterator[Episode]:
     """Long task-agnostic episodes from the env's play agent (no success labels).
 
     An agent with `begin_episode(rng)` is kept across episodes (so it can balance what it plays
@@ -75,7 +75,7 @@ def play_episodes(spec: EnvSpec, env: gym.Env, *, episodes: int, steps: int, see
         if agent is not None and hasattr(agent, "begin_episode"):
             agent.begin_episode(rng)
         else:
-            agent = spec.make_play_agent(rng, noise)
+            agent = spec.make_play_agent(rng, noise, **(agent_options or {}))
         episode, _ = record_episode(env, lambda e: agent, seed=reset_seed, max_steps=steps)
         episode.success = None
         yield episode

@@ -1,5 +1,7 @@
-"""A task-agnostic play agent: random chains of skills, abandoned attempts, block play, free motion."""
+"""A task-agnostic play agent: random chains of skills, abandoned and fumbled attempts, block play, free motion."""
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -54,11 +56,24 @@ def _free_expert(env: PlayTableEnv, rng: np.random.Generator, noise: float) -> W
     return WaypointExpert(phases, yaw=rng.uniform(-0.6, 0.6), speed=rng.uniform(0.3, 1.0), noise=noise, rng=rng)
 
 
+def _offset_phases(phases: list[Phase], rng: np.random.Generator, offset: tuple[float, float]) -> list[Phase]:
+    """The same phases with every target moved by one random vector of length in `offset` (m)."""
+    direction = rng.standard_normal(3)
+    shift = direction / np.linalg.norm(direction) * rng.uniform(*offset)
+    return [dataclasses.replace(p, target=p.target + shift) for p in phases]
+
+
 class PlayAgent:
     """Chains segments (skill attempts, some abandoned midway; block play; free motion) forever."""
 
-    def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2):
+    def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2,
+                 fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06)):
+        if not 0.0 <= fumble_prob <= 1.0 or not 0.0 <= abandon_prob <= 1.0:
+            raise ValueError(f"abandon_prob and fumble_prob must be in [0, 1], got {abandon_prob}, {fumble_prob}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
+        # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
+        # shallow presses. The world model learns from them that getting close is not the same as succeeding.
+        self.fumble_prob, self.fumble_offset = fumble_prob, tuple(fumble_offset)
         self.current: WaypointExpert | None = None
         self.budget = 0
         self.segments: list[str] = []
@@ -85,9 +100,12 @@ class PlayAgent:
             skill = skill_for(obj, env.scene_state())
             self.current = make_expert(skill, env, rng, self.noise, CONTACT_SPEED, APPROACH_SPEED)
             abandoned = rng.random() < self.abandon_prob
-            self._finished_object = None if abandoned else obj
+            fumbled = not abandoned and rng.random() < self.fumble_prob
+            if fumbled:
+                self.current.phases = _offset_phases(self.current.phases, rng, self.fumble_offset)
+            self._finished_object = None if abandoned or fumbled else obj
             self.budget = int(rng.integers(5, 25)) if abandoned else 90
-            self.segments.append(skill + (" (abandoned)" if abandoned else ""))
+            self.segments.append(skill + (" (abandoned)" if abandoned else " (fumbled)" if fumbled else ""))
         elif kind == "block":
             self.current, self.budget = _block_expert(env, rng, self.noise), 80
             self.segments.append("block")

@@ -32,14 +32,15 @@ class EnvSpec:
     `make_env(obs_keys, image_size, frame_skip, **kw)` returns a gymnasium env whose `reset` accepts
     `options={"skill": name}` (meet the precondition) and whose `info["success"]` is the oracle when a
     skill is set; the env also offers `get_state()` / `set_state(state)` for exact replay.
-    `make_expert(skill, env, rng, noise)` and `make_play_agent(rng, noise)` return `Agent`s.
+    `make_expert(skill, env, rng, noise)` and `make_play_agent(rng, noise, **options)` return `Agent`s
+    (`options`: params play.agent_options, the agent's own keyword settings).
     """
 
     name: str
     make_env: Callable[..., gym.Env]
     skills: Mapping[str, SkillSpec]
     make_expert: Callable[[str, gym.Env, np.random.Generator, float], Agent]
-    make_play_agent: Callable[[np.random.Generator, float], Agent]
+    make_play_agent: Callable[..., Agent]
     obs_keys: tuple[str, ...]
     tracked_objects: Mapping[str, tuple[str, slice]] = field(default_factory=dict)  # name -> (obs key, slice)
 
@@ -63,7 +64,7 @@ def _playtable() -> EnvSpec:
         make_env=playtable.PlayTableEnv,
         skills=skills.SKILLS,
         make_expert=lambda skill, env, rng, noise: experts.make_expert(skill, env.unwrapped, rng, noise),
-        make_play_agent=lambda rng, noise: play.PlayAgent(rng, noise),
+        make_play_agent=lambda rng, noise, **options: play.PlayAgent(rng, noise, **options),
         obs_keys=playtable.OBS_KEYS,
         tracked_objects=tracked,
     )
