@@ -59,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     cadence = {"val_every", "val_batches", "checkpoint_every", "eval_context", "eval_horizons", "eval_windows",
                "eval_samples"}
     resume_key = (f"{params.seed}:"
-                  f"{section_hash(cfg.model_copy(update={k: 0 for k in cadence}))}:{file_digest(root / PLAY)}")
+                  f"{section_hash(cfg, exclude=cadence)}:{file_digest(root / PLAY)}")
     checkpoint = root / CHECKPOINT
     remove_stale_temporaries(checkpoint)  # a run killed mid-save leaves <checkpoint>.tmp-<pid>
     if checkpoint.exists():

@@ -132,6 +132,7 @@ def test_section_hash_stable_and_sensitive() -> None:
     c = load_params(REPO_PARAMS, ["policy.lr=2e-4"])
     assert section_hash(c.policy) != section_hash(a.policy)
     assert section_hash(c.demos) == section_hash(a.demos)
+    assert section_hash(c.policy, exclude=["lr"]) == section_hash(a.policy, exclude=["lr"])  # e.g. a resume key
     assert section_hash(PolicyConfig()) == section_hash(PolicyConfig())
 
 

@@ -521,9 +521,9 @@ def _hash(obj: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def section_hash(model: BaseModel) -> str:
-    """First 12 hex digits of the sha256 of the model's canonical JSON."""
-    return _hash(model.model_dump(mode="json"))
+def section_hash(model: BaseModel, exclude: Sequence[str] = ()) -> str:
+    """First 12 hex digits of the sha256 of the model's canonical JSON, without the `exclude` fields."""
+    return _hash(model.model_dump(mode="json", exclude=set(exclude)))
 
 
 def params_hash(params: BaseModel, sections: Sequence[str]) -> str:
