@@ -100,7 +100,7 @@ class PlayAgent:
             skill = skill_for(obj, env.scene_state())
             self.current = make_expert(skill, env, rng, self.noise, CONTACT_SPEED, APPROACH_SPEED)
             abandoned = rng.random() < self.abandon_prob
-            fumbled = not abandoned and rng.random() < self.fumble_prob
+            fumbled = not abandoned and self.fumble_prob > 0 and rng.random() < self.fumble_prob  # no draw at 0
             if fumbled:
                 self.current.phases = _offset_phases(self.current.phases, rng, self.fumble_offset)
             self._finished_object = None if abandoned or fumbled else obj
