@@ -11,7 +11,7 @@ from typing import Any, Callable, Sequence
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from diwa.atomic_files import remove_stale_temporaries, temporary_sibling
+from diwa.atomic_files import replaced_atomically
 from diwa.errors import DiwaError
 
 WORLD_MODEL = "data/world_model.pt"  # the frozen world model every downstream stage reads
@@ -62,11 +62,8 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
 
 def write_text(path: Path, text: str) -> None:
     """Write a text file atomically (temporary file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path)
-    tmp = temporary_sibling(path)
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    with replaced_atomically(path) as tmp:
+        tmp.write_text(text)
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -115,12 +112,9 @@ def save_figure(fig: Any, path: Path) -> None:
     """Save a matplotlib figure atomically as PNG and close it."""
     import matplotlib.pyplot as plt
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path)
-    tmp = temporary_sibling(path)
-    fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
+    with replaced_atomically(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 class _LineProgress:
@@ -165,8 +159,5 @@ def save_torch(obj: Any, path: Path) -> None:
     """torch.save atomically (temporary file, then rename)."""
     import torch
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path)
-    tmp = temporary_sibling(path)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with replaced_atomically(path) as tmp:
+        torch.save(obj, tmp)

@@ -80,21 +80,18 @@ def main(argv: Sequence[str] | None = None) -> None:
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
             if classifier is not None:
+                starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
+                rule = dict(repeats=cfg.imagined_repeats, max_episode_steps=cfg.max_steps,
+                            execute=policy.cfg.execute, success_threshold=params.finetune.success_threshold,
+                            sample_latents=params.finetune.sample_latents,
+                            success_frames=params.finetune.success_frames)  # fine-tuning's success rule
                 torch.manual_seed(params.seed)
-                imagined = imagined_successes(
-                    model, classifier.probability, policy.act_batch,
-                    torch.from_numpy(np.stack(result.start_features)).to(device), repeats=cfg.imagined_repeats,
-                    max_episode_steps=cfg.max_steps, execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
-                    success_threshold=params.finetune.success_threshold,
-                    sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
+                imagined = imagined_successes(model, classifier.probability, policy.act_batch, starts,
+                                              obs_horizon=policy.cfg.obs_horizon, **rule)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
                 torch.manual_seed(params.seed)
-                replayed = replayed_successes(
-                    model, classifier.probability, torch.from_numpy(np.stack(result.start_features)).to(device),
-                    [torch.from_numpy(a) for a in result.actions], repeats=cfg.imagined_repeats,
-                    max_episode_steps=cfg.max_steps, execute=policy.cfg.execute,
-                    success_threshold=params.finetune.success_threshold,
-                    sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
+                replayed = replayed_successes(model, classifier.probability, starts,
+                                              [torch.from_numpy(a) for a in result.actions], **rule)
                 summary["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
                 for block in ("imagination", "replay"):
                     run.log_metrics({f"{name}/{block}/{k}": v for k, v in summary[block].items()

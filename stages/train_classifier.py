@@ -92,8 +92,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     val_demos = sorted({int(e) for e, p in zip(val.episode, val.from_play) if not p})
     val_play = sorted({int(e) for e, p in zip(val.episode, val.from_play) if p})
     window = params.demos.max_steps
-    train_demos = [i for i in range(len(demos)) if i not in set(val_demos)]
-    train_play = [i for i in range(len(play)) if i not in set(val_play)]
+    train_demos = sorted(set(range(len(demos))) - set(val_demos))
+    train_play = sorted(set(range(len(play))) - set(val_play))
     if cfg.imagined_stride is not None:  # the reward's own input in fine-tuning: imagined states
         train = _with_imagined(train, featurizer, demos, play, play_labels, train_demos, train_play, window,
                                cfg.imagined_stride, cfg.imagined_latents)

@@ -8,6 +8,8 @@ no partial file behind once its stage runs again.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 _MARK = ".tmp-"
@@ -38,3 +40,13 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
         candidate.unlink(missing_ok=True)
         removed.append(candidate)
     return removed
+
+
+@contextmanager
+def replaced_atomically(path: Path) -> Iterator[Path]:
+    """Yield the temporary file to write; on leaving, rename it to `path` (stale temporaries swept first)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
+    tmp = temporary_sibling(path)
+    yield tmp
+    os.replace(tmp, path)
