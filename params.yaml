@@ -43,6 +43,8 @@ world_model:
   kl_scale: 0.6        # paper 0.3; DreamerV3's dyn 0.5 / rep 0.1 ≈ 0.6 here. Measured: 0.1 reconstructs sharper but imagines
                        # base-policy success 40 points above real; 0.6 is within 6 points (4 skills)
   free_nats: 1.0
+  recon_scale: 100.0   # reconstruction weight = a decoder std of 0.1 per-dim std. Measured on base-policy episodes (validation
+                       # starts): open-loop EE error from step 8, modes h32 18 -> 9 cm; at 1.0 the state is ~4 cm coarse
   lr: 1.0e-3           # 3e-4 in the paper (bigger model, longer training)
   lr_final: 1.0e-4     # cosine decay to this at the last step
   eps: 1.0e-5
@@ -54,6 +56,7 @@ world_model:
   steps: 3500
   obs_keys: [proprio, scene]  # what the world model (and so the policy) sees, a subset of env.obs_keys
   unimix: 0.01         # uniform mix into the latent categoricals
+  embed_initial: true  # an episode's first h from its first observation (not zeros): first-frame EE error 8.7 -> 0.9 cm
   cnn_depth: 16        # first conv channels (only with rgb_* obs keys)
   val_fraction: 0.1    # play episodes held out
   val_every: 250

@@ -19,7 +19,7 @@ from diwa.errors import ConfigError
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.sequences import SequenceSampler, split_episodes
 from diwa.tracking import stage_run
-from diwa.world_model.evaluate import image_strip, open_loop_errors
+from diwa.world_model.evaluate import filtering_errors, image_strip, open_loop_errors
 from diwa.world_model.train import WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
@@ -95,6 +95,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         open_loop = open_loop_errors(model, val_eps, context=cfg.eval_context, horizons=cfg.eval_horizons,
                                      windows=cfg.eval_windows, rng=np.random.default_rng(params.seed + 2),
                                      device=device, samples=cfg.eval_samples)
+        filtering = filtering_errors(model, val_eps, device=device)
         save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / OUT)
         key = "scene" if "scene" in open_loop else next(iter(open_loop))
         metrics = {
@@ -103,9 +104,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             "sequence_steps_per_s": (trainer.step - start_step) * cfg.batch * cfg.seq_len / max(train_seconds, 1e-9),
             "open_loop": {"key": key, "horizons": list(cfg.eval_horizons), **open_loop[key],
                           "by_key": open_loop},
+            "filtering": filtering,  # posterior reconstruction error, first frame vs later frames, per key
         }
         write_json(root / METRICS, metrics)
-        run.log_metrics({k: v for k, v in metrics.items() if k != "open_loop"})
+        run.log_metrics({k: v for k, v in metrics.items() if k != "open_loop"})  # filtering flattens to filtering/<key>/...
         for i, h in enumerate(cfg.eval_horizons):
             run.log_metrics({f"open_loop/{name}": errs[i] for name, errs in open_loop[key].items()}, step=h)
         save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), root / PLOT)

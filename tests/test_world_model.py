@@ -8,7 +8,7 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
-from diwa.world_model.evaluate import open_loop_errors, predict_open_loop
+from diwa.world_model.evaluate import filtering_errors, open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
                                     model_checkpoint)
@@ -79,11 +79,13 @@ def test_training_reduces_loss_and_resumes_from_state_dict() -> None:
     assert resumed.step == trainer.step == 160
 
 
-def test_featurizer_stepwise_filtering_equals_batch_encoding(tmp_path) -> None:
+@pytest.mark.parametrize("embed_initial", [False, True])
+def test_featurizer_stepwise_filtering_equals_batch_encoding(tmp_path, embed_initial: bool) -> None:
     episodes = _episodes(n=2)
-    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    cfg = TINY.model_copy(update={"embed_initial": embed_initial})
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, cfg)
     fit_normalizers(model, episodes)
-    torch.save(model_checkpoint(model, TINY, 2), tmp_path / "wm.pt")
+    torch.save(model_checkpoint(model, cfg, 2), tmp_path / "wm.pt")
     loaded, _ = load_world_model(str(tmp_path / "wm.pt"))
     featurizer = Featurizer(loaded)
     demo = episodes[1]
@@ -99,6 +101,44 @@ def test_featurizer_stepwise_filtering_equals_batch_encoding(tmp_path) -> None:
     np.testing.assert_allclose(both[1], batch_feats, atol=1e-5)
     future = featurizer.imagine(batch_feats[:3], np.zeros((3, 4, 2), np.float32))
     assert future.shape == (3, 4, featurizer.feat_dim)
+
+
+def test_embed_initial_first_state_depends_on_the_first_observation() -> None:
+    obs = {"proprio": torch.randn(2, 1, 2), "scene": torch.randn(2, 1, 3)}  # two different first frames
+    first = torch.ones(2, 1, dtype=torch.bool)
+    for embed_initial in (False, True):
+        model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY.model_copy(update={"embed_initial": embed_initial}))
+        post, prior = model.rssm.observe(model.embed(obs), torch.zeros(2, 1, 2), first, sample=False)
+        same_h = torch.allclose(post.h[0, 0], post.h[1, 0])
+        assert same_h != embed_initial  # zeros: one h for every first frame; embed: h carries the frame
+    with pytest.raises(RuntimeError):  # a zeros-start checkpoint has no initial_net weights to load into
+        build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY.model_copy(update={"embed_initial": True})
+                          ).load_state_dict(build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY).state_dict())
+
+
+def test_recon_scale_weights_the_reconstruction_terms() -> None:
+    episodes = _episodes(n=2)
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, episodes)
+    batch = SequenceSampler(episodes, 8, np.random.default_rng(0)).sample(4)
+    obs = {k: torch.from_numpy(v) for k, v in batch.obs.items()}
+    args = (obs, torch.from_numpy(batch.actions), torch.from_numpy(batch.is_first))
+    losses = []
+    for scale in (1.0, 10.0):
+        torch.manual_seed(0)  # the same latent draws
+        loss, terms, _ = model.loss(*args, kl_balance=0.8, kl_scale=0.5, free_nats=0.0, recon_scale=scale)
+        losses.append((loss, terms["recon_proprio"] + terms["recon_scene"]))
+    (loss1, recon), (loss10, _) = losses
+    torch.testing.assert_close(loss10 - loss1, 9.0 * recon)
+
+
+def test_filtering_errors_split_first_frame_from_later_frames() -> None:
+    episodes = _episodes(n=2, length=20)
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, episodes)
+    errors = filtering_errors(model, episodes, device=torch.device("cpu"))
+    assert set(errors) == {"proprio", "scene"}
+    assert all(set(e) == {"first_frame", "later_frames"} and min(e.values()) > 0 for e in errors.values())
 
 
 def test_open_loop_reports_model_and_copy_last_errors() -> None:

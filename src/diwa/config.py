@@ -110,6 +110,9 @@ class WorldModelConfig(_Section):
     kl_balance: float = Field(0.8, ge=0.0, le=1.0, description="Weight of the prior side of the KL loss.")
     kl_scale: float = Field(1.0, gt=0.0, description="Scale of the KL loss.")
     free_nats: float = Field(1.0, ge=0.0, description="KL below this many nats is not penalised.")
+    recon_scale: float = Field(1.0, gt=0.0, description=(
+        "Weight of the reconstruction terms (MSE in per-dimension std units): 1 is a unit-variance Gaussian decoder; "
+        "k is a decoder std of 1/sqrt(k), so the state keeps detail finer than 1/sqrt(k) std."))
     lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
     lr_final: float = Field(1e-4, gt=0.0, description="Learning rate reached by the cosine decay at the last step.")
     eps: float = Field(1e-5, gt=0.0, description="AdamW epsilon.")
@@ -122,6 +125,8 @@ class WorldModelConfig(_Section):
     obs_keys: Annotated[list[ObsKey], Unique] = Field(
         ["proprio", "scene"], min_length=1, description="Recorded observation keys the world model sees.")
     unimix: float = Field(0.01, ge=0.0, lt=1.0, description="Uniform mix into the latent categoricals.")
+    embed_initial: bool = Field(False, description=(
+        "An episode's first deterministic state from its first observation's embedding, not zeros."))
     cnn_depth: int = Field(16, ge=1, description="Channels of the first image-encoder conv (images only).")
     val_fraction: float = Field(0.1, gt=0.0, lt=1.0, description="Share of play episodes held out.")
     val_every: int = Field(250, ge=1, description="Validate every N steps.")

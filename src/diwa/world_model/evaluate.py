@@ -91,6 +91,33 @@ def open_loop_errors(model: WorldModel, episodes: list[Episode], *, context: int
     return results
 
 
+@torch.inference_mode()
+def filtering_errors(model: WorldModel, episodes: list[Episode], *,
+                     device: torch.device) -> dict[str, dict[str, float]]:
+    """Posterior reconstruction error per key on whole episodes: at the first frame, and over the later frames.
+
+    Imagination starts from the filtered first frame of a demo or an evaluation episode, so its
+    detail bounds what imagination can know about the start (units as in open_loop_errors).
+    """
+    sums: dict[str, list[float]] = {k: [0.0, 0.0] for k in model.obs_shapes}
+    later_frames = 0
+    for episode in episodes:
+        obs = {k: torch.from_numpy(episode.obs[k][None]).to(device) for k in model.obs_shapes}  # (1, T, ...)
+        obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
+        actions = torch.from_numpy(episode.actions[None]).float().to(device)  # (1, T, A)
+        is_first = torch.zeros(actions.shape[:2], dtype=torch.bool, device=device)
+        is_first[:, 0] = True
+        post, _ = model.rssm.observe(model.embed(obs), actions, is_first, sample=False)
+        decoded = model.decode(post.features())
+        for key in model.obs_shapes:
+            err = _errors(model, key, decoded[key].float(), obs[key].float())[0]  # (T,)
+            sums[key][0] += float(err[0])
+            sums[key][1] += float(err[1:].sum())
+        later_frames += episode.length - 1
+    return {k: {"first_frame": first / len(episodes), "later_frames": later / max(later_frames, 1)}
+            for k, (first, later) in sums.items()}
+
+
 def image_strip(model: WorldModel, episodes: list[Episode], *, key: str, context: int, horizons: Sequence[int],
                 rng: np.random.Generator, device: torch.device) -> np.ndarray:
     """One held-out window as an image: real frames (top row) over one imagined future (bottom) at `horizons`."""

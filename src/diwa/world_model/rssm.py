@@ -39,9 +39,12 @@ class RSSM(nn.Module):
     """Recurrent state-space model with categorical latents and straight-through gradients."""
 
     def __init__(self, embed_dim: int, action_dim: int, deter: int, stoch: int, classes: int, hidden: int,
-                 unimix: float = 0.01) -> None:
+                 unimix: float = 0.01, embed_initial: bool = False) -> None:
         super().__init__()
         self.deter, self.stoch, self.classes, self.unimix = deter, stoch, classes, unimix
+        # An episode's first deterministic state from its first embedding (else zeros): the categorical z alone
+        # encodes a first frame only coarsely, h carries continuous detail
+        self.initial_net = nn.Linear(embed_dim, deter) if embed_initial else None
         self.img_in = nn.Sequential(nn.Linear(stoch * classes + action_dim, hidden), nn.LayerNorm(hidden), nn.SiLU())
         self.gru = nn.GRUCell(hidden, deter)
         self.prior_net = mlp(deter, hidden, stoch * classes, layers=1)
@@ -84,7 +87,10 @@ class RSSM(nn.Module):
                  sample: bool = True) -> tuple[State, State]:
         """One filtering step: reset where `is_first`, then prior and posterior; returns (post, prior)."""
         keep = (~is_first).to(embed.dtype)[:, None]  # (B, 1)
-        state = State(state.h * keep, state.z * keep)
+        h = state.h * keep
+        if self.initial_net is not None:
+            h = h + (1 - keep) * torch.tanh(self.initial_net(embed))
+        state = State(h, state.z * keep)
         prior = self.img_step(state, prev_action * keep, sample)
         logits = self._logits(self.post_net(torch.cat([prior.h, embed], -1)))
         return State(prior.h, self._draw(logits, sample), logits), prior
@@ -120,7 +126,8 @@ class WorldModel(nn.Module):
     """Encoders per modality fused into one embedding, the RSSM, and decoders per modality."""
 
     def __init__(self, obs_shapes: Mapping[str, tuple[int, ...]], action_dim: int, *, deter: int, stoch: int,
-                 classes: int, hidden: int, cnn_depth: int = 16, unimix: float = 0.01) -> None:
+                 classes: int, hidden: int, cnn_depth: int = 16, unimix: float = 0.01,
+                 embed_initial: bool = False) -> None:
         super().__init__()
         self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
         self.vector_keys = sorted(k for k, s in self.obs_shapes.items() if len(s) == 1)
@@ -131,7 +138,7 @@ class WorldModel(nn.Module):
         self.image_encoders = nn.ModuleDict(
             {k: ImageEncoder(cnn_depth, self.obs_shapes[k][0]) for k in self.image_keys})
         embed_dim = (hidden if self.vector_keys else 0) + sum(e.out_dim for e in self.image_encoders.values())
-        self.rssm = RSSM(embed_dim, action_dim, deter, stoch, classes, hidden, unimix)
+        self.rssm = RSSM(embed_dim, action_dim, deter, stoch, classes, hidden, unimix, embed_initial)
         feat = self.rssm.feat_dim
         self.vector_decoders = nn.ModuleDict(
             {k: mlp(feat, hidden, self.obs_shapes[k][0]) for k in self.vector_keys})
@@ -153,7 +160,8 @@ class WorldModel(nn.Module):
         return out
 
     def loss(self, obs: Mapping[str, torch.Tensor], actions: torch.Tensor, is_first: torch.Tensor, *,
-             kl_balance: float, kl_scale: float, free_nats: float) -> tuple[torch.Tensor, dict[str, torch.Tensor], State]:
+             kl_balance: float, kl_scale: float, free_nats: float,
+             recon_scale: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor], State]:
         """World-model loss on a batch of sequences; returns (loss, terms, posterior states)."""
         post, prior = self.rssm.observe(self.embed(obs), actions, is_first)
         feat = post.features()
@@ -168,6 +176,6 @@ class WorldModel(nn.Module):
         terms["kl_dyn"] = dyn.mean()
         terms["kl_rep"] = rep.mean()
         kl = kl_balance * dyn.clamp_min(free_nats).mean() + (1 - kl_balance) * rep.clamp_min(free_nats).mean()
-        loss = sum(v for k, v in terms.items() if k.startswith("recon_")) + kl_scale * kl
+        loss = recon_scale * sum(v for k, v in terms.items() if k.startswith("recon_")) + kl_scale * kl
         terms["loss"] = loss
         return loss, terms, post

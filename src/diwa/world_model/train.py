@@ -15,7 +15,8 @@ from diwa.world_model.rssm import WorldModel
 def build_world_model(obs_shapes: Mapping[str, tuple[int, ...]], action_dim: int, cfg: WorldModelConfig) -> WorldModel:
     """A WorldModel sized by `cfg`."""
     return WorldModel(obs_shapes, action_dim, deter=cfg.deter, stoch=cfg.stoch, classes=cfg.classes,
-                      hidden=cfg.hidden, cnn_depth=cfg.cnn_depth, unimix=cfg.unimix)
+                      hidden=cfg.hidden, cnn_depth=cfg.cnn_depth, unimix=cfg.unimix,
+                      embed_initial=cfg.embed_initial)
 
 
 def fit_normalizers(model: WorldModel, episodes: list[Episode]) -> None:
@@ -46,7 +47,7 @@ class WorldModelTrainer:
     def _loss(self, batch: SequenceBatch):
         obs, actions, is_first = batch_to_torch(batch, self.device)
         return self.model.loss(obs, actions, is_first, kl_balance=self.cfg.kl_balance, kl_scale=self.cfg.kl_scale,
-                               free_nats=self.cfg.free_nats)
+                               free_nats=self.cfg.free_nats, recon_scale=self.cfg.recon_scale)
 
     def train_step(self, batch: SequenceBatch) -> dict[str, float]:
         """One gradient step; returns the loss terms and the gradient norm."""
