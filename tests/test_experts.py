@@ -93,3 +93,30 @@ def test_fumbled_attempts_aim_off_target_and_fail_more_often() -> None:
     assert skills and all(s.endswith("(fumbled)") for s in skills)
     with pytest.raises(ValueError, match="fumble_prob"):
         PlayAgent(np.random.default_rng(0), fumble_prob=1.5)
+
+
+def test_tilted_play_segments_hold_the_palm_off_level() -> None:
+    """tilt_prob 1: every segment holds a random roll and pitch; tilt_prob 0 makes no random draw for it."""
+    from diwa.envs.play import PlayAgent
+
+    env = PlayTableEnv()
+    rolls = {}
+    for prob in (0.0, 1.0):
+        agent = PlayAgent(np.random.default_rng(0), tilt_prob=prob, tilt_max=0.5)
+        env.reset(seed=0)
+        rpy = []
+        for _ in range(200):
+            env.step(agent.act(env))
+            rpy.append(env.proprio()[3:5])
+        rolls[prob] = np.abs(np.array(rpy)).max(0)
+        assert all(s.endswith("(tilted)") for s in agent.segments) == (prob == 1.0)
+    assert rolls[0.0].max() < 0.1 and rolls[1.0].max() > 0.2 and rolls[1.0].max() <= 0.55
+    reference = PlayAgent(np.random.default_rng(3))
+    untilted = PlayAgent(np.random.default_rng(3), tilt_prob=0.0)
+    env.reset(seed=1)
+    for _ in range(50):
+        action = reference.act(env)
+        np.testing.assert_array_equal(action, untilted.act(env))
+        env.step(action)
+    with pytest.raises(ValueError, match="tilt_prob"):
+        PlayAgent(np.random.default_rng(0), tilt_prob=-0.1)

@@ -35,8 +35,10 @@ class WaypointExpert:
     """Follows a list of phases with a proportional controller, speed cap and action noise."""
 
     def __init__(self, phases: list[Phase], yaw: float, speed: float, noise: float, rng: np.random.Generator,
-                 contact_speed: float | None = None, strategy: str = "waypoints"):
+                 contact_speed: float | None = None, strategy: str = "waypoints",
+                 tilt: tuple[float, float] = (0.0, 0.0)):
         self.phases, self.yaw, self.speed, self.noise, self.rng = phases, yaw, speed, noise, rng
+        self.tilt = tilt  # (roll, pitch) the palm is held at (rad); experts keep it level
         self.strategy = strategy
         self.contact_speed = speed if contact_speed is None else contact_speed
         self.index, self.steps_in_phase = 0, 0
@@ -67,7 +69,7 @@ class WaypointExpert:
         if largest > speed:
             move *= speed / largest
         rpy = quat_to_euler(env.data.xquat[env._ids["gripper_body"]])
-        turn = np.array([-rpy[0], -rpy[1], self.yaw - rpy[2]]) / MAX_ROTATION
+        turn = np.array([self.tilt[0] - rpy[0], self.tilt[1] - rpy[1], self.yaw - rpy[2]]) / MAX_ROTATION
         action[:3] = move + self.noise * self.rng.standard_normal(3)
         action[3:6] = np.clip(turn, -1, 1) + 0.3 * self.noise * self.rng.standard_normal(3)
         action[6] = phase.gripper

@@ -67,13 +67,18 @@ class PlayAgent:
     """Chains segments (skill attempts, some abandoned midway; block play; free motion) forever."""
 
     def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2,
-                 fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06)):
-        if not 0.0 <= fumble_prob <= 1.0 or not 0.0 <= abandon_prob <= 1.0:
-            raise ValueError(f"abandon_prob and fumble_prob must be in [0, 1], got {abandon_prob}, {fumble_prob}")
+                 fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06),
+                 tilt_prob: float = 0.0, tilt_max: float = 0.6):
+        if not all(0.0 <= p <= 1.0 for p in (abandon_prob, fumble_prob, tilt_prob)):
+            raise ValueError(f"abandon_prob, fumble_prob and tilt_prob must be in [0, 1], "
+                             f"got {abandon_prob}, {fumble_prob}, {tilt_prob}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
         # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
         # shallow presses. The world model learns from them that getting close is not the same as succeeding.
         self.fumble_prob, self.fumble_offset = fumble_prob, tuple(fumble_offset)
+        # A tilted segment holds the palm at a random roll and pitch (up to tilt_max rad) instead of level: play
+        # then covers the tilted grippers a learned policy drifts into, and what they do to grasps and presses.
+        self.tilt_prob, self.tilt_max = tilt_prob, tilt_max
         self.current: WaypointExpert | None = None
         self.budget = 0
         self.segments: list[str] = []
@@ -112,6 +117,9 @@ class PlayAgent:
         else:
             self.current, self.budget = _free_expert(env, rng, self.noise), 60
             self.segments.append("free")
+        if self.tilt_prob > 0 and rng.random() < self.tilt_prob:  # no draw at 0: the same play as without tilts
+            self.current.tilt = tuple(rng.uniform(-self.tilt_max, self.tilt_max, 2))
+            self.segments[-1] += " (tilted)"
 
     def act(self, env: PlayTableEnv) -> np.ndarray:
         """Next action; starts a new segment when the current one is done or out of budget."""
