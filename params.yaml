@@ -16,8 +16,9 @@ play:
   steps_per_episode: 150
   noise: 0.1           # std of Gaussian noise on the play agent's actions
   agent_options:       # the play agent's own settings (see diwa/envs/play.py)
-    fumble_prob: 0.0   # share of skill attempts aimed 2-6 cm off target (near misses). 0.3 was measured: no better
-                       # replay discrimination, open-loop h=1 error above copy-last, fine-tuning no better (see issue 5)
+    fumble_prob: 0.3   # share of skill attempts aimed 2-6 cm off target (near misses; expert attempts fumbled so succeed
+                       # 30-70%). With recon_scale 1 it did not help; with recon_scale 100 and no fumbles imagination called
+                       # ~all base episodes successes, as play showed no approach that failed (see issue 5)
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
