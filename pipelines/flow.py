@@ -20,10 +20,6 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-# The ephemeral server's telemetry heartbeat tries the network and logs an ERROR on an offline machine;
-# set PREFECT_SERVER_ANALYTICS_ENABLED=true to send it
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-
 from prefect import Flow, flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture

@@ -105,12 +105,10 @@ def prefect_api(root: Path, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                             "if a Prefect server is already running there")
     log_path = root / SERVER_LOG
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PREFECT_SERVER_ANALYTICS_ENABLED=os.environ.get("PREFECT_SERVER_ANALYTICS_ENABLED",
-                                                                           "false"))
     with log_path.open("ab") as log:
         proc = subprocess.Popen([str(Path(sys.executable).parent / "prefect"), "server", "start", "--host", host,
                                  "--port", str(port)], stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                                stdin=subprocess.DEVNULL, start_new_session=True)  # telemetry off: pipelines/__init__
     pid_path = root / SERVER_PID
     pid_path.write_text(f"{proc.pid}\n")
     try:

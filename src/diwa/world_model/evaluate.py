@@ -18,19 +18,31 @@ def _windows(episodes: list[Episode], length: int, count: int, rng: np.random.Ge
     return [(int(i), int(rng.integers(0, episodes[i].length - length + 1))) for i in picks]
 
 
+def _window_tensors(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], length: int,
+                    device: torch.device) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Frames {key: (N, length, ...)} and actions (N, length, A) of windows `picks` (episode, start frame)."""
+    obs = {k: torch.from_numpy(np.stack([episodes[i].obs[k][s: s + length] for i, s in picks])).to(device)
+           for k in model.obs_shapes}
+    obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
+    actions = torch.from_numpy(np.stack([episodes[i].actions[s: s + length] for i, s in picks])).float().to(device)
+    return obs, actions
+
+
+def _filter_from_reset(model: WorldModel, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> State:
+    """Posterior states (N, T, ...) of windows filtered from their first frame, a reset (modes, no sampling)."""
+    is_first = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+    is_first[:, 0] = True
+    post, _ = model.rssm.observe(model.embed(obs), actions, is_first, sample=False)
+    return post
+
+
 @torch.inference_mode()
 def _filter_context(model: WorldModel, episodes: list[Episode], picks: list[tuple[int, int]], *, context: int,
                     horizon: int, device: torch.device) -> tuple[dict[str, torch.Tensor], State, torch.Tensor]:
     """Real frames (N, context + horizon, ...) of windows `picks`, the posterior at the last context frame,
     and the recorded actions (N, horizon, A) that follow it."""
-    obs = {k: torch.from_numpy(np.stack([episodes[i].obs[k][s: s + context + horizon] for i, s in picks])).to(device)
-           for k in model.obs_shapes}
-    obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
-    actions = torch.from_numpy(np.stack([episodes[i].actions[s: s + context + horizon] for i, s in picks])).float().to(device)
-    is_first = torch.zeros(actions.shape[:2], dtype=torch.bool, device=device)
-    is_first[:, 0] = True
-    context_obs = {k: v[:, :context] for k, v in obs.items()}
-    post, _ = model.rssm.observe(model.embed(context_obs), actions[:, :context], is_first[:, :context], sample=False)
+    obs, actions = _window_tensors(model, episodes, picks, context + horizon, device)
+    post = _filter_from_reset(model, {k: v[:, :context] for k, v in obs.items()}, actions[:, :context])
     # Frame context-1+k follows action context-2+k: imagine with actions from the last context frame on.
     return obs, State(post.h[:, -1], post.z[:, -1]), actions[:, context - 1: context - 1 + horizon]
 
@@ -101,14 +113,9 @@ def filtering_errors(model: WorldModel, episodes: list[Episode], *,
     """
     sums: dict[str, list[float]] = {k: [0.0, 0.0] for k in model.obs_shapes}
     later_frames = 0
-    for episode in episodes:
-        obs = {k: torch.from_numpy(episode.obs[k][None]).to(device) for k in model.obs_shapes}  # (1, T, ...)
-        obs = {k: v if v.dtype == torch.uint8 else v.float() for k, v in obs.items()}
-        actions = torch.from_numpy(episode.actions[None]).float().to(device)  # (1, T, A)
-        is_first = torch.zeros(actions.shape[:2], dtype=torch.bool, device=device)
-        is_first[:, 0] = True
-        post, _ = model.rssm.observe(model.embed(obs), actions, is_first, sample=False)
-        decoded = model.decode(post.features())
+    for episode in episodes:  # whole episodes, one at a time (lengths may differ)
+        obs, actions = _window_tensors(model, [episode], [(0, 0)], episode.length, device)  # (1, T, ...)
+        decoded = model.decode(_filter_from_reset(model, obs, actions).features())
         for key in model.obs_shapes:
             err = _errors(model, key, decoded[key].float(), obs[key].float())[0]  # (T,)
             sums[key][0] += float(err[0])
