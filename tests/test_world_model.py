@@ -10,6 +10,7 @@ from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
 from diwa.world_model.evaluate import filtering_errors, open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.rssm import WorldModel
 from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
                                     model_checkpoint)
 
@@ -116,13 +117,18 @@ def test_embed_initial_first_state_depends_on_the_first_observation() -> None:
                           ).load_state_dict(build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY).state_dict())
 
 
-def test_recon_scale_weights_the_reconstruction_terms() -> None:
+def _model_and_batch() -> tuple[WorldModel, tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]]:
+    """A tiny model with fitted normalisers and one batch of 4 sequences of 8 frames: (obs, actions, is_first)."""
     episodes = _episodes(n=2)
     model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
     fit_normalizers(model, episodes)
     batch = SequenceSampler(episodes, 8, np.random.default_rng(0)).sample(4)
     obs = {k: torch.from_numpy(v) for k, v in batch.obs.items()}
-    args = (obs, torch.from_numpy(batch.actions), torch.from_numpy(batch.is_first))
+    return model, (obs, torch.from_numpy(batch.actions), torch.from_numpy(batch.is_first))
+
+
+def test_recon_scale_weights_the_reconstruction_terms() -> None:
+    model, args = _model_and_batch()
     losses = []
     for scale in (1.0, 10.0):
         torch.manual_seed(0)  # the same latent draws
@@ -185,3 +191,40 @@ def test_vision_variant_trains_and_featurizes() -> None:
     assert feats.shape == (30, 48)
     decoded = Featurizer(model).decode(feats[:2])
     assert decoded["rgb_static"].shape == (2, 32, 32, 3)
+
+
+def test_overshooting_scores_open_loop_frames_inside_one_episode_only() -> None:
+    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
+    fit_normalizers(model, _episodes(n=2))
+    torch.manual_seed(1)
+    obs = {"proprio": torch.randn(2, 8, 2), "scene": torch.randn(2, 8, 3)}
+    actions, first = torch.randn(2, 8, 2), torch.zeros(2, 8, dtype=torch.bool)
+    first[:, 0] = first[:, 3] = True  # a new episode at frame 3: from start 0, frames 1 and 2 are scored
+
+    def terms(obs: dict[str, torch.Tensor], horizon: int) -> dict[str, torch.Tensor]:
+        torch.manual_seed(0)  # the same latent draws
+        return model.loss(obs, actions, first, kl_balance=0.8, kl_scale=0.5, free_nats=0.0, overshoot_horizon=horizon,
+                          overshoot_stride=4)[1]
+
+    base = terms(obs, 4)  # starts 0 only (8 - 4 frames, stride 4), imagining frames 1..4
+    assert base["overshoot_proprio"] > 0 and "overshoot_proprio" not in terms(obs, 0)
+    after = {k: v.clone() for k, v in obs.items()}
+    after["proprio"][:, 3:] += 100.0  # the next episode's frames
+    torch.testing.assert_close(terms(after, 4)["overshoot_proprio"], base["overshoot_proprio"])
+    inside = {k: v.clone() for k, v in obs.items()}
+    inside["proprio"][:, 2] += 100.0  # an imagined frame of the start's own episode
+    assert terms(inside, 4)["overshoot_proprio"] > 5 * base["overshoot_proprio"]
+
+
+def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> None:
+    model, args = _model_and_batch()
+    losses = {}
+    for scale in (0.0, 2.0):
+        torch.manual_seed(0)
+        losses[scale] = model.loss(*args, kl_balance=0.8, kl_scale=0.5, free_nats=0.0, recon_scale=3.0,
+                                   overshoot_horizon=4, overshoot_scale=scale)
+    open_loop = losses[2.0][1]["overshoot_proprio"] + losses[2.0][1]["overshoot_scene"]
+    torch.testing.assert_close(losses[2.0][0] - losses[0.0][0], 3.0 * 2.0 * open_loop)
+    open_loop.backward()
+    grad = model.rssm.prior_net[-1].weight.grad
+    assert grad is not None and grad.abs().sum() > 0  # one-step KL is no longer the prior's only teacher

@@ -113,6 +113,11 @@ class WorldModelConfig(_Section):
     recon_scale: float = Field(1.0, gt=0.0, description=(
         "Weight of the reconstruction terms (MSE in per-dimension std units): 1 is a unit-variance Gaussian decoder; "
         "k is a decoder std of 1/sqrt(k), so the state keeps detail finer than 1/sqrt(k) std."))
+    overshoot_horizon: int = Field(0, ge=0, description=(
+        "Open-loop reconstruction ('overshooting'): roll the prior this many steps from posterior states with the "
+        "real actions and score its decoded frames too; 0: off (one-step KL only trains the prior)."))
+    overshoot_stride: int = Field(4, ge=1, description="Frames between overshooting starts in a training sequence.")
+    overshoot_scale: float = Field(1.0, ge=0.0, description="Weight of the open-loop terms relative to reconstruction.")
     lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
     lr_final: float = Field(1e-4, gt=0.0, description="Learning rate reached by the cosine decay at the last step.")
     eps: float = Field(1e-5, gt=0.0, description="AdamW epsilon.")
