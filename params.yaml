@@ -19,6 +19,9 @@ play:
     fumble_prob: 0.3   # share of skill attempts aimed 2-6 cm off target (near misses; expert attempts fumbled so succeed
                        # 30-70%). With recon_scale 1 it did not help; with recon_scale 100 and no fumbles imagination called
                        # ~all base episodes successes, as play showed no approach that failed (see issue 5)
+    tilt_prob: 0.3     # share of segments holding the palm at a random roll/pitch up to tilt_max (0.6 rad): base policies
+                       # tilt their palm, and on a level-palm world model the posterior lost the gripper there (EE error
+                       # along failed base episodes 6.9 cm, successes 2.8; with tilted play 2.2 / 1.6)
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
