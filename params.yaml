@@ -157,3 +157,5 @@ evaluate:
   render_episodes: 2   # episodes per policy rendered (static camera) and logged to MLflow as image strips
   register_policy: true  # register the fine-tuned policy (diwa-<skill>), alias "champion" when it beats the current one
   imagined_repeats: 4    # also imagine each policy from each real start (world model + classifier): imagined vs real
+  sensitivity_noise: [0.3]  # also evaluate the base policy with N(0, 0.3) on every action, real and imagined: does
+                           # imagination see that it got worse? ([] to skip; ~10 s per skill)

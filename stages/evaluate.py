@@ -12,7 +12,8 @@ the starts that succeed for real, measure how far the fine-tuning signal can be 
 separates the world model from the policy's sampling noise: each real episode's executed actions are
 replayed open loop in imagination from its start, so P(imagined success | real success) against
 P(imagined success | real failure) says whether the reward in imagination tells the two apart for
-the very same actions.
+the very same actions. With evaluate.sensitivity_noise, the base policy with Gaussian noise on every
+action is evaluated both ways too: how much of its real success drop imagination sees.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import torch
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.evaluation import evaluate_policy, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
+from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
 from diwa.policy import load_policy
 from diwa.reward import load_classifier
 from diwa.rl.dream import imagined_successes, replayed_successes
@@ -100,6 +102,12 @@ def main(argv: Sequence[str] | None = None) -> None:
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
             for i, frames in enumerate(result.frames):
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
+        if cfg.sensitivity_noise and classifier is not None:
+            metrics["sensitivity"] = _sensitivity(cfg, params, skill, envs, featurizer, model, classifier, seeds,
+                                                  metrics["base"], bar, device)
+            for level in metrics["sensitivity"]:
+                run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
+                                 if isinstance(v, float)})
         if "base" in metrics and "finetuned" in metrics:
             metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
             run.log_metrics({"difference": metrics["difference"]})
@@ -112,6 +120,33 @@ def main(argv: Sequence[str] | None = None) -> None:
             metrics["registered"] = {"name": version.name, "version": version.version, "champion": version.champion}
             print(f"registered {version.name} v{version.version}" + (" (champion)" if version.champion else ""))
         write_json(root / f"data/metrics/eval/{key}.json", metrics)
+
+
+def _sensitivity(cfg, params, skill: str, envs: list, featurizer: Featurizer, model, classifier, seeds: list[int],
+                 base_summary: dict, bar, device: torch.device) -> list[dict]:
+    """The base policy with action noise, real and imagined, against the base (evaluate.sensitivity_noise)."""
+    key = run_key(skill, params.seed)
+    policy = load_policy(str(repo_root() / f"data/policy/{key}/base.pt"), device)
+    space = envs[0].action_space
+    rule = dict(repeats=cfg.imagined_repeats, max_episode_steps=cfg.max_steps, execute=policy.cfg.execute,
+                obs_horizon=policy.cfg.obs_horizon, success_threshold=params.finetune.success_threshold,
+                sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
+    levels = []
+    for noise in cfg.sensitivity_noise:
+        task = bar.add_task(f"evaluate {key} base + action noise {noise}", total=cfg.episodes)
+        torch.manual_seed(params.seed)
+        noisy = with_action_noise(policy.act_batch, noise, space.low, space.high)
+        result = evaluate_policy(envs, lambda c: noisy(torch.as_tensor(c, dtype=torch.float32, device=device)).cpu().numpy(),
+                                 featurizer, skill=skill, start_seeds=seeds, max_steps=cfg.max_steps,
+                                 execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
+                                 on_batch=lambda n, t=task: bar.advance(t, n))
+        starts = torch.from_numpy(np.stack(result.start_features)).to(device)
+        torch.manual_seed(params.seed)
+        imagined = imagined_successes(model, classifier.probability, noisy, starts, **rule)
+        levels.append({"noise": noise, **sensitivity_summary(
+            base_summary["success_rate"], base_summary["imagination"]["imagined_success_rate"],
+            float(np.mean(result.successes)), float(imagined.float().mean()))})
+    return levels
 
 
 if __name__ == "__main__":

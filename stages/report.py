@@ -73,6 +73,12 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
               for k in ("given_real_success", "given_real_failure")}
     if any(v is not None for v in replay.values()):
         row["replay"] = replay
+    # the base policy with action noise: how much of its real success drop imagination sees
+    levels = [e.get("sensitivity") for e in evaluations]
+    if all(levels):
+        row["sensitivity"] = [{"noise": group[0]["noise"],
+                               **{k: _mean_of([g[k] for g in group]) for k in ("real_drop", "imagined_drop")}}
+                              for group in zip(*levels)]
     row["by_seed"] = by_seed
     finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
     if all(f is not None for f in finetunes):
@@ -120,9 +126,9 @@ def markdown(summary: dict[str, Any]) -> str:
     lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
              "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
              "| imagined success from the evaluation starts (base → fine-tuned) "
-             "| base's real actions replayed in imagination: imagined success if real success / failure | env steps "
-             "| online DPPO: env steps to match |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| base's real actions replayed in imagination: imagined success if real success / failure "
+             "| base + action noise σ: success drop real / imagined | env steps | online DPPO: env steps to match |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
         b = r["base"]
         base = f"{_pct(b['success_rate'])} [{_pct(b['ci_low'])}, {_pct(b['ci_high'])}]"
@@ -143,12 +149,16 @@ def markdown(summary: dict[str, Any]) -> str:
         if "replay" in r:
             replay = " / ".join("—" if r["replay"][k] is None else _pct(r["replay"][k])
                                 for k in ("given_real_success", "given_real_failure"))
+        noisy = "—"
+        if "sensitivity" in r:
+            noisy = ", ".join(f"σ {lv['noise']:g}: {100 * lv['real_drop']:.0f} / {100 * lv['imagined_drop']:.0f} pts"
+                              for lv in r["sensitivity"])
         online = "—"
         if "online_steps_to_match" in r:
             online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
             if "online_env_steps" in r:
                 online += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
-        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {r.get('env_steps', '—')} "
+        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {noisy} | {r.get('env_steps', '—')} "
                      f"| {online} |")
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
     if "mean_finetuned" in summary:
@@ -156,10 +166,19 @@ def markdown(summary: dict[str, Any]) -> str:
         mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
                  f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
                  + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-                    if "mean_difference_seed_sd" in summary else "") + " | | | | | |")
+                    if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | | |")
     else:
-        mean += " — | — | | | | | |"
+        mean += f" — | — | | | | {_mean_sensitivity(summary)} | | |"
     return "\n".join(lines + [mean]) + "\n"
+
+
+def _mean_sensitivity(summary: dict[str, Any]) -> str:
+    """Mean real / imagined success drop per action-noise level over the skills that measured it."""
+    rows = [r["sensitivity"] for r in summary["skills"].values() if "sensitivity" in r]
+    if not rows:
+        return ""
+    return ", ".join(f"σ {group[0]['noise']:g}: {100 * np.mean([g['real_drop'] for g in group]):.0f} / "
+                     f"{100 * np.mean([g['imagined_drop'] for g in group]):.0f} pts" for group in zip(*rows))
 
 
 def _success_plot(summary: dict[str, Any]):

@@ -11,6 +11,7 @@ from diwa.config import WorldModelConfig
 from diwa.envs.playtable import SCENE_INDEX, PlayTableEnv
 from diwa.evaluation import EvalResult, evaluate_policy, imagination_calibration, success_summary, wilson_interval
 from diwa.evaluation.rollout import rollout_strip
+from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import build_world_model
 
@@ -229,3 +230,20 @@ def test_each_backbone_trains_then_acts_in_the_simulator(backbone: str) -> None:
     result = evaluate_policy(envs, policy.act, featurizer, skill="open_drawer", start_seeds=[0, 1, 2], max_steps=6,
                              execute=cfg.execute)
     assert result.seeds == [0, 1, 2] and len(result.successes) == 3 and all(1 <= n <= 6 for n in result.lengths)
+
+
+def test_action_noise_perturbs_every_action_within_the_bounds() -> None:
+    base = lambda cond: torch.zeros(len(cond), 4, 3)  # noqa: E731
+    noisy = with_action_noise(base, 0.2, low=-0.5, high=np.array([0.5, 0.5, 0.1]))
+    torch.manual_seed(0)
+    chunk = noisy(torch.zeros(2000, 1, 5))
+    assert chunk.shape == (2000, 4, 3)
+    assert chunk.std((0, 1))[:2].tolist() == pytest.approx([0.2, 0.2], rel=0.05)  # unclipped dims keep the noise
+    assert chunk.min() >= -0.5 and chunk[..., 2].max() <= 0.1  # clipped to the action bounds
+
+
+def test_sensitivity_compares_imagined_drop_with_real_drop() -> None:
+    seen = sensitivity_summary(base_real=0.8, base_imagined=0.9, real=0.4, imagined=0.8)
+    assert seen["real_drop"] == pytest.approx(0.4) and seen["imagined_drop"] == pytest.approx(0.1)
+    assert seen["drop_ratio"] == pytest.approx(0.25)  # imagination saw a quarter of the real loss
+    assert sensitivity_summary(0.5, 0.9, 0.6, 0.9)["drop_ratio"] is None  # no real drop: no ratio

@@ -27,7 +27,7 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
                      "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1,
                      "play_starts": 10, "online_skills": ["turn_on_led"], "online_iterations": 3, "online_envs": 2},
-        "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1}}
+        "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1, "sensitivity_noise": [0.5]}}
 
 
 def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -102,6 +102,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
                 e = evaluation[name]
                 assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
                 assert 0 <= e["imagination"]["imagined_success_rate"] <= 1 and e["imagination"]["repeats"] == 4
+            (noisy,) = evaluation["sensitivity"]  # the base with action noise 0.5, real and imagined
+            assert noisy["noise"] == 0.5 and noisy["real_drop"] == evaluation["base"]["success_rate"] - noisy["real_success_rate"]
             assert (work / f"data/policy/{key}/finetuned.pt").exists()
         base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
         base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
@@ -112,6 +114,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     for skill, row in summary["skills"].items():
         assert row["seeds"] == [0, 1] and row["base"]["episodes"] == 6  # 3 episodes x 2 seeds, pooled
         assert set(row["by_seed"]) == {"0", "1"} and "seed_sd" in row["difference"]
+        assert [level["noise"] for level in row["sensitivity"]] == [0.5]
     online = summary["skills"]["turn_on_led"]
     assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()

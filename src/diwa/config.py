@@ -266,6 +266,10 @@ class EvaluateConfig(_Section):
     register_policy: bool = Field(True, description="Register the fine-tuned policy in the MLflow model registry.")
     imagined_repeats: int = Field(4, ge=0, description="Imagined episodes per real start, to measure how well "
                                   "imagination predicts real success (0: skip).")
+    sensitivity_noise: list[Annotated[float, Field(gt=0.0)]] = Field([], description=(
+        "Std of Gaussian noise added to every action of the base policy (data units, clipped to the action bounds): "
+        "each level is evaluated for real and in imagination, to see whether imagination ranks a worse policy "
+        "below the base (needs imagined_repeats > 0; empty: skip)."))
 
 
 class Params(_Section):

@@ -1,0 +1,33 @@
+"""Does imagination rank a worse policy below the base? The base policy with Gaussian action noise.
+
+Fine-tuning can only improve what its reward can see. Adding noise to every action of the base
+policy makes a policy that is worse for real by a known amount; if the imagined success rate of
+that policy hardly drops, the imagined reward cannot tell better chunks from worse ones either.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> action chunk (B, Ta, A)
+
+
+def with_action_noise(act_batch: ChunkFn, noise: float, low: np.ndarray | float, high: np.ndarray | float,
+                      generator: torch.Generator | None = None) -> ChunkFn:
+    """`act_batch` with N(0, noise²) added to every action (data units), clipped to [low, high]."""
+    def noisy(cond: torch.Tensor) -> torch.Tensor:
+        chunk = act_batch(cond)  # (B, Ta, A)
+        eps = torch.randn(chunk.shape, generator=generator, device="cpu" if generator is None else generator.device)
+        lo = torch.as_tensor(low, dtype=chunk.dtype, device=chunk.device)
+        hi = torch.as_tensor(high, dtype=chunk.dtype, device=chunk.device)
+        return torch.maximum(torch.minimum(chunk + noise * eps.to(chunk.device), hi), lo)
+    return noisy
+
+
+def sensitivity_summary(base_real: float, base_imagined: float, real: float, imagined: float) -> dict[str, float | None]:
+    """Success drops from the base under the perturbation, and imagined drop / real drop (1: imagination sees it all)."""
+    real_drop, imagined_drop = base_real - real, base_imagined - imagined
+    return {"real_success_rate": real, "imagined_success_rate": imagined, "real_drop": real_drop,
+            "imagined_drop": imagined_drop, "drop_ratio": imagined_drop / real_drop if real_drop > 0 else None}
