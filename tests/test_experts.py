@@ -95,6 +95,30 @@ def test_fumbled_attempts_aim_off_target_and_fail_more_often() -> None:
         PlayAgent(np.random.default_rng(0), fumble_prob=1.5)
 
 
+def _play(agent, env: PlayTableEnv, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run a play agent from a seeded reset: its actions (T, 7) and the palm roll and pitch after each (T, 2)."""
+    env.reset(seed=seed)
+    actions, rpy = [], []
+    for _ in range(steps):
+        actions.append(agent.act(env))
+        env.step(actions[-1])
+        rpy.append(env.proprio()[3:5])
+    return np.array(actions), np.array(rpy)
+
+
+def _assert_off_draws_nothing(**off: float) -> None:
+    """An option at 0 makes no random draw: the agent acts exactly like one built without it."""
+    from diwa.envs.play import PlayAgent
+
+    env = PlayTableEnv()
+    reference, same = PlayAgent(np.random.default_rng(3)), PlayAgent(np.random.default_rng(3), **off)
+    env.reset(seed=1)
+    for _ in range(50):
+        action = reference.act(env)
+        np.testing.assert_array_equal(action, same.act(env))
+        env.step(action)
+
+
 def test_tilted_play_segments_hold_the_palm_off_level() -> None:
     """tilt_prob 1: every segment holds a random roll and pitch; tilt_prob 0 makes no random draw for it."""
     from diwa.envs.play import PlayAgent
@@ -103,20 +127,27 @@ def test_tilted_play_segments_hold_the_palm_off_level() -> None:
     rolls = {}
     for prob in (0.0, 1.0):
         agent = PlayAgent(np.random.default_rng(0), tilt_prob=prob, tilt_max=0.5)
-        env.reset(seed=0)
-        rpy = []
-        for _ in range(200):
-            env.step(agent.act(env))
-            rpy.append(env.proprio()[3:5])
-        rolls[prob] = np.abs(np.array(rpy)).max(0)
+        rolls[prob] = np.abs(_play(agent, env, seed=0, steps=200)[1]).max(0)
         assert all(s.endswith("(tilted)") for s in agent.segments) == (prob == 1.0)
     assert rolls[0.0].max() < 0.1 and rolls[1.0].max() > 0.2 and rolls[1.0].max() <= 0.55
-    reference = PlayAgent(np.random.default_rng(3))
-    untilted = PlayAgent(np.random.default_rng(3), tilt_prob=0.0)
-    env.reset(seed=1)
-    for _ in range(50):
-        action = reference.act(env)
-        np.testing.assert_array_equal(action, untilted.act(env))
-        env.step(action)
+    _assert_off_draws_nothing(tilt_prob=0.0)
     with pytest.raises(ValueError, match="tilt_prob"):
         PlayAgent(np.random.default_rng(0), tilt_prob=-0.1)
+
+
+def test_jittered_play_segments_shake_every_action_dimension() -> None:
+    """jitter_prob 1: every action gets N(0, jitter_std^2) on all dims (clipped); jitter_prob 0 draws nothing for it."""
+    from diwa.envs.play import PlayAgent
+
+    env = PlayTableEnv()
+    grippers = {}
+    for prob in (0.0, 1.0):
+        agent = PlayAgent(np.random.default_rng(5), jitter_prob=prob, jitter_std=0.4)
+        actions, _ = _play(agent, env, seed=2, steps=60)
+        assert np.abs(actions).max() <= 1.0
+        grippers[prob] = len(np.unique(actions[:, 6]))
+        assert all(s.endswith("(jittered)") for s in agent.segments) == (prob == 1.0)
+    assert grippers[0.0] <= 3 < 30 < grippers[1.0]  # the scripted gripper command takes a few values; jitter shakes it
+    _assert_off_draws_nothing(jitter_prob=0.0)
+    with pytest.raises(ValueError, match="jitter_std"):
+        PlayAgent(np.random.default_rng(0), jitter_std=-1.0)

@@ -75,7 +75,7 @@ class PlayConfig(_Section):
     noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to the play agent's actions.")
     agent_options: dict[str, float | int | bool | list[float]] = Field(
         {}, description="Keyword settings of the env's play agent (playtable: abandon_prob, fumble_prob, "
-                        "fumble_offset).")
+                        "fumble_offset, tilt_prob, tilt_max, jitter_prob, jitter_std).")
 
 
 

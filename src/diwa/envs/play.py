@@ -68,10 +68,12 @@ class PlayAgent:
 
     def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2,
                  fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06),
-                 tilt_prob: float = 0.0, tilt_max: float = 0.6):
-        if not all(0.0 <= p <= 1.0 for p in (abandon_prob, fumble_prob, tilt_prob)):
-            raise ValueError(f"abandon_prob, fumble_prob and tilt_prob must be in [0, 1], "
-                             f"got {abandon_prob}, {fumble_prob}, {tilt_prob}")
+                 tilt_prob: float = 0.0, tilt_max: float = 0.6, jitter_prob: float = 0.0, jitter_std: float = 0.3):
+        if not all(0.0 <= p <= 1.0 for p in (abandon_prob, fumble_prob, tilt_prob, jitter_prob)):
+            raise ValueError(f"abandon_prob, fumble_prob, tilt_prob and jitter_prob must be in [0, 1], "
+                             f"got {abandon_prob}, {fumble_prob}, {tilt_prob}, {jitter_prob}")
+        if jitter_std < 0:
+            raise ValueError(f"jitter_std must be >= 0, got {jitter_std}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
         # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
         # shallow presses. The world model learns from them that getting close is not the same as succeeding.
@@ -79,6 +81,9 @@ class PlayAgent:
         # A tilted segment holds the palm at a random roll and pitch (up to tilt_max rad) instead of level: play
         # then covers the tilted grippers a learned policy drifts into, and what they do to grasps and presses.
         self.tilt_prob, self.tilt_max = tilt_prob, tilt_max
+        # A jittered segment adds N(0, jitter_std^2) to every action dimension, rotation and gripper included:
+        # the shaky, half-released attempts a noisy learned policy makes, and what they do to the task.
+        self.jitter_prob, self.jitter_std, self.jitter = jitter_prob, jitter_std, 0.0
         self.current: WaypointExpert | None = None
         self.budget = 0
         self.segments: list[str] = []
@@ -120,6 +125,10 @@ class PlayAgent:
         if self.tilt_prob > 0 and rng.random() < self.tilt_prob:  # no draw at 0: the same play as without tilts
             self.current.tilt = tuple(rng.uniform(-self.tilt_max, self.tilt_max, 2))
             self.segments[-1] += " (tilted)"
+        self.jitter = 0.0
+        if self.jitter_prob > 0 and rng.random() < self.jitter_prob:  # no draw at 0
+            self.jitter = self.jitter_std
+            self.segments[-1] += " (jittered)"
 
     def act(self, env: PlayTableEnv) -> np.ndarray:
         """Next action; starts a new segment when the current one is done or out of budget."""
@@ -132,4 +141,7 @@ class PlayAgent:
         if self.current is None or self.current.done or self.budget <= 0:
             self._next_segment(env)
         self.budget -= 1
-        return self.current.act(env)
+        action = self.current.act(env)
+        if self.jitter > 0:
+            action = np.clip(action + self.jitter * self.rng.standard_normal(action.shape), -1.0, 1.0)
+        return action
