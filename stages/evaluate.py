@@ -69,8 +69,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
+        loaded = {}
         for name in present:
-            policy = load_policy(str(root / f"data/policy/{key}/{name}.pt"), device)
+            policy = loaded[name] = load_policy(str(root / f"data/policy/{key}/{name}.pt"), device)
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
             torch.manual_seed(params.seed)  # the same sampling noise for every policy compared
             start = time.perf_counter()
@@ -83,10 +84,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                        "per_episode_success": [bool(s) for s in result.successes]}
             if classifier is not None:
                 starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
-                rule = dict(repeats=cfg.imagined_repeats, max_episode_steps=cfg.max_steps,
-                            execute=policy.cfg.execute, success_threshold=params.finetune.success_threshold,
-                            sample_latents=params.finetune.sample_latents,
-                            success_frames=params.finetune.success_frames)  # fine-tuning's success rule
+                rule = _imagination_rule(cfg, params, policy)
                 torch.manual_seed(params.seed)
                 imagined = imagined_successes(model, classifier.probability, policy.act_batch, starts,
                                               obs_horizon=policy.cfg.obs_horizon, **rule)
@@ -103,8 +101,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             for i, frames in enumerate(result.frames):
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
         if cfg.sensitivity_noise and classifier is not None:
-            metrics["sensitivity"] = _sensitivity(cfg, params, skill, envs, featurizer, model, classifier, seeds,
-                                                  metrics["base"], bar, device)
+            metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer, model,
+                                                  classifier, seeds, metrics["base"], bar)
             for level in metrics["sensitivity"]:
                 run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
                                  if isinstance(v, float)})
@@ -122,27 +120,30 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_json(root / f"data/metrics/eval/{key}.json", metrics)
 
 
-def _sensitivity(cfg, params, skill: str, envs: list, featurizer: Featurizer, model, classifier, seeds: list[int],
-                 base_summary: dict, bar, device: torch.device) -> list[dict]:
+def _imagination_rule(cfg, params, policy) -> dict:
+    """Keyword settings of imagined and replayed episodes: the evaluation's length, fine-tuning's success rule."""
+    return dict(repeats=cfg.imagined_repeats, max_episode_steps=cfg.max_steps, execute=policy.cfg.execute,
+                success_threshold=params.finetune.success_threshold, sample_latents=params.finetune.sample_latents,
+                success_frames=params.finetune.success_frames)
+
+
+def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featurizer, model, classifier,
+                 seeds: list[int], base_summary: dict, bar) -> list[dict]:
     """The base policy with action noise, real and imagined, against the base (evaluate.sensitivity_noise)."""
-    key = run_key(skill, params.seed)
-    policy = load_policy(str(repo_root() / f"data/policy/{key}/base.pt"), device)
     space = envs[0].action_space
-    rule = dict(repeats=cfg.imagined_repeats, max_episode_steps=cfg.max_steps, execute=policy.cfg.execute,
-                obs_horizon=policy.cfg.obs_horizon, success_threshold=params.finetune.success_threshold,
-                sample_latents=params.finetune.sample_latents, success_frames=params.finetune.success_frames)
     levels = []
     for noise in cfg.sensitivity_noise:
-        task = bar.add_task(f"evaluate {key} base + action noise {noise}", total=cfg.episodes)
+        task = bar.add_task(f"evaluate {skill} base + action noise {noise}", total=cfg.episodes)
         torch.manual_seed(params.seed)
         noisy = with_action_noise(policy.act_batch, noise, space.low, space.high)
-        result = evaluate_policy(envs, lambda c: noisy(torch.as_tensor(c, dtype=torch.float32, device=device)).cpu().numpy(),
+        result = evaluate_policy(envs, lambda c: noisy(torch.as_tensor(c, dtype=torch.float32, device=policy.device)).cpu().numpy(),
                                  featurizer, skill=skill, start_seeds=seeds, max_steps=cfg.max_steps,
                                  execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
                                  on_batch=lambda n, t=task: bar.advance(t, n))
-        starts = torch.from_numpy(np.stack(result.start_features)).to(device)
+        starts = torch.from_numpy(np.stack(result.start_features)).to(policy.device)
         torch.manual_seed(params.seed)
-        imagined = imagined_successes(model, classifier.probability, noisy, starts, **rule)
+        imagined = imagined_successes(model, classifier.probability, noisy, starts, obs_horizon=policy.cfg.obs_horizon,
+                                      **_imagination_rule(cfg, params, policy))
         levels.append({"noise": noise, **sensitivity_summary(
             base_summary["success_rate"], base_summary["imagination"]["imagined_success_rate"],
             float(np.mean(result.successes)), float(imagined.float().mean()))})

@@ -41,6 +41,12 @@ def _mean_of(values: list[Any]) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
+def _mean_levels(runs: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Per action-noise level, the mean real and imagined success drops over several runs' sensitivity blocks."""
+    return [{"noise": group[0]["noise"], **{k: _mean_of([g[k] for g in group]) for k in ("real_drop", "imagined_drop")}}
+            for group in zip(*runs)]
+
+
 def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, Any]:
     """The report's numbers for one skill: every seed's metrics files, pooled over seeds."""
     evaluations = []
@@ -76,9 +82,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     # the base policy with action noise: how much of its real success drop imagination sees
     levels = [e.get("sensitivity") for e in evaluations]
     if all(levels):
-        row["sensitivity"] = [{"noise": group[0]["noise"],
-                               **{k: _mean_of([g[k] for g in group]) for k in ("real_drop", "imagined_drop")}}
-                              for group in zip(*levels)]
+        row["sensitivity"] = _mean_levels(levels)
     row["by_seed"] = by_seed
     finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
     if all(f is not None for f in finetunes):
@@ -149,10 +153,7 @@ def markdown(summary: dict[str, Any]) -> str:
         if "replay" in r:
             replay = " / ".join("—" if r["replay"][k] is None else _pct(r["replay"][k])
                                 for k in ("given_real_success", "given_real_failure"))
-        noisy = "—"
-        if "sensitivity" in r:
-            noisy = ", ".join(f"σ {lv['noise']:g}: {100 * lv['real_drop']:.0f} / {100 * lv['imagined_drop']:.0f} pts"
-                              for lv in r["sensitivity"])
+        noisy = _sensitivity_cell(r["sensitivity"]) if "sensitivity" in r else "—"
         online = "—"
         if "online_steps_to_match" in r:
             online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
@@ -172,13 +173,15 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines + [mean]) + "\n"
 
 
+def _sensitivity_cell(levels: list[dict[str, Any]]) -> str:
+    """'σ 0.3: 34 / 5 pts' (real / imagined success drop) per action-noise level."""
+    return ", ".join(f"σ {lv['noise']:g}: {100 * lv['real_drop']:.0f} / {100 * lv['imagined_drop']:.0f} pts"
+                     for lv in levels)
+
+
 def _mean_sensitivity(summary: dict[str, Any]) -> str:
-    """Mean real / imagined success drop per action-noise level over the skills that measured it."""
-    rows = [r["sensitivity"] for r in summary["skills"].values() if "sensitivity" in r]
-    if not rows:
-        return ""
-    return ", ".join(f"σ {group[0]['noise']:g}: {100 * np.mean([g['real_drop'] for g in group]):.0f} / "
-                     f"{100 * np.mean([g['imagined_drop'] for g in group]):.0f} pts" for group in zip(*rows))
+    """The sensitivity cell of the mean row: drops averaged over the skills that measured them."""
+    return _sensitivity_cell(_mean_levels([r["sensitivity"] for r in summary["skills"].values() if "sensitivity" in r]))
 
 
 def _success_plot(summary: dict[str, Any]):

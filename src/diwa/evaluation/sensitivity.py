@@ -14,15 +14,15 @@ import torch
 ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> action chunk (B, Ta, A)
 
 
-def with_action_noise(act_batch: ChunkFn, noise: float, low: np.ndarray | float, high: np.ndarray | float,
-                      generator: torch.Generator | None = None) -> ChunkFn:
-    """`act_batch` with N(0, noise²) added to every action (data units), clipped to [low, high]."""
+def with_action_noise(act_batch: ChunkFn, noise: float, low: np.ndarray | float,
+                      high: np.ndarray | float) -> ChunkFn:
+    """`act_batch` with N(0, noise²) added to every action (data units, drawn by torch's CPU RNG), clipped to [low, high]."""
+    bounds = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+
     def noisy(cond: torch.Tensor) -> torch.Tensor:
         chunk = act_batch(cond)  # (B, Ta, A)
-        eps = torch.randn(chunk.shape, generator=generator, device="cpu" if generator is None else generator.device)
-        lo = torch.as_tensor(low, dtype=chunk.dtype, device=chunk.device)
-        hi = torch.as_tensor(high, dtype=chunk.dtype, device=chunk.device)
-        return torch.maximum(torch.minimum(chunk + noise * eps.to(chunk.device), hi), lo)
+        lo, hi = (b.to(chunk) for b in bounds)
+        return torch.clamp(chunk + noise * torch.randn(chunk.shape).to(chunk), lo, hi)
     return noisy
 
 

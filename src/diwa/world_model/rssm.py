@@ -175,18 +175,17 @@ class WorldModel(nn.Module):
         terms: dict[str, torch.Tensor] = {}
         for k, err in self._recon_errors(feat, targets).items():
             terms[f"recon_{k}"] = err.mean()
-        if overshoot_horizon > 0:
-            for k, err in self._overshoot_errors(post, targets, actions, is_first, overshoot_horizon,
-                                                 overshoot_stride).items():
-                terms[f"overshoot_{k}"] = err
+        overshoot = (self._overshoot_errors(post, targets, actions, is_first, overshoot_horizon, overshoot_stride)
+                     if overshoot_horizon > 0 else {})
+        terms.update({f"overshoot_{k}": err for k, err in overshoot.items()})
         dyn = categorical_kl(post.logits.detach(), prior.logits)  # trains the prior
         rep = categorical_kl(post.logits, prior.logits.detach())  # keeps the posterior predictable
         terms["kl_dyn"] = dyn.mean()
         terms["kl_rep"] = rep.mean()
         kl = kl_balance * dyn.clamp_min(free_nats).mean() + (1 - kl_balance) * rep.clamp_min(free_nats).mean()
         recon = sum(v for k, v in terms.items() if k.startswith("recon_"))
-        if overshoot_horizon > 0:
-            recon = recon + overshoot_scale * sum(v for k, v in terms.items() if k.startswith("overshoot_"))
+        if overshoot:
+            recon = recon + overshoot_scale * sum(overshoot.values())
         loss = recon_scale * recon + kl_scale * kl
         terms["loss"] = loss
         return loss, terms, post
