@@ -154,7 +154,9 @@ stages:
       - data/latents/play.hdf5
       - src/diwa/rl
       - src/diwa/policy
+      - src/diwa/reward
       - stages/finetune.py
+      - stages/common.py
     params:
       - device
       - finetune
@@ -181,7 +183,9 @@ stages:
       - src/diwa/evaluation
       - src/diwa/policy
       - src/diwa/rl/dream.py
+      - src/diwa/reward
       - stages/evaluate.py
+      - stages/common.py
     params:
       - device
       - env
@@ -189,6 +193,7 @@ stages:
       - finetune.success_threshold
       - finetune.sample_latents
       - finetune.success_frames
+      - finetune.reward
     metrics:
       - data/metrics/eval/${item.skill}/seed${item.seed}.json:
           cache: false

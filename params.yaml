@@ -22,6 +22,8 @@ play:
     tilt_prob: 0.3     # share of segments holding the palm at a random roll/pitch up to tilt_max (0.6 rad): base policies
                        # tilt their palm, and on a level-palm world model the posterior lost the gripper there (EE error
                        # along failed base episodes 6.9 cm, successes 2.8; with tilted play 2.2 / 1.6)
+    jitter_prob: 0.3   # share of segments with extra N(0, jitter_std^2) on every action dim: the shaky, half-released
+    jitter_std: 0.3    # attempts a noisy policy makes. Validation starts 5000+, 8 skills x 50: base 74.7% -> 81.2%
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
@@ -90,6 +92,9 @@ classifier:
                        # every 18 frames, and on the training demos replayed whole; imagined frame t gets real
                        # frame t's label (null: posterior features only, as in the paper)
   imagined_latents: [modes, samples]  # imagine those windows through the prior's modes and through sampled latents
+  condition_on_start: false  # also read the episode's start feature (the oracles judge against the start). Measured on
+                       # the sliders: imagined base success 99.5% either way, still fires on the real failures' own frames
+  decoded_keys: null   # e.g. [scene]: read the world model's decoded scene, not its latent (see issue 5's note)
 
 # diffusion policy pretraining on demonstrations (paper: MLP [512, 512, 512])
 policy:
@@ -141,6 +146,8 @@ finetune:
   play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
   success_frames: 1    # the classifier must fire on the last N imagined frames of a chunk (<= policy.execute)
+  reward: classifier   # decoded_oracle: the skill's oracle on the decoded imagined scene, a privileged ablation. Measured
+                       # (validation starts, 8 x 50): fine-tuned - base +3.0 pts with it, +3.0 with the classifier
   sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
                           # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,

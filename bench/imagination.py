@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
 from diwa.policy import build_policy
-from diwa.reward.classifier import build_classifier
+from diwa.reward.classifier import build_classifier, classifier_reward
 from diwa.rl.dream import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 from diwa.world_model.train import build_world_model
@@ -113,8 +113,13 @@ def main() -> None:
         states = model.rssm.imagine(state, torch.rand(256, 8, ACTION_DIM, device=device) * 2 - 1,
                                     sample=True)
         feats = states.features().reshape(-1, feat_dim).clone()
-    classifier = build_classifier(feat_dim, params.classifier).to(device).eval().requires_grad_(False)
-    classifier.fit_normalizer(feats)
+    keys = params.classifier.decoded_keys
+    seen_dim = feat_dim if keys is None else sum(model.obs_shapes[k][0] for k in keys)
+    classifier = build_classifier(seen_dim, params.classifier).to(device).eval().requires_grad_(False)
+    with torch.inference_mode():
+        seen = classifier.view(model, feats)
+    classifier.fit_normalizer(classifier.inputs(seen, seen))
+    reward_fn = classifier_reward(classifier, model)
     policy = build_policy(pol_cfg, feat_dim, ACTION_DIM, seed=params.seed).to(device)
     cond = feats[torch.randperm(len(feats))[:, None].expand(-1, pol_cfg.obs_horizon)]  # (N, To, D)
     policy.fit_normalizers(cond, torch.rand(len(feats), pol_cfg.chunk, ACTION_DIM, device=device) * 2 - 1)
@@ -135,7 +140,7 @@ def main() -> None:
     peak = _mm_gflops(1024, 1024, 1024, device)
     rows, checks = [], []
     for envs in args.envs:
-        env = DreamEnv(model, classifier.probability, feats, num_envs=envs,
+        env = DreamEnv(model, reward_fn, feats, num_envs=envs,
                        max_episode_steps=ft_cfg.max_episode_steps, obs_horizon=pol_cfg.obs_horizon,
                        success_threshold=ft_cfg.success_threshold, sample_latents=ft_cfg.sample_latents,
                        generator=torch.Generator().manual_seed(params.seed))

@@ -20,7 +20,7 @@ import torch
 from diwa.config import load_stage_params, resolve_device
 from diwa.evaluation import evaluate_policy, imagination_calibration
 from diwa.policy import load_policy
-from diwa.reward import load_classifier
+from diwa.reward import classifier_reward, load_classifier
 from diwa.rl.dream import imagined_successes
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
@@ -70,7 +70,7 @@ def main() -> None:
             starts = torch.from_numpy(np.stack(result.start_features)).to(device)
             rates = {}
             for sample in (False, True):
-                imagined = imagined_successes(model, classifier.probability, policy.act_batch, starts,
+                imagined = imagined_successes(model, classifier_reward(classifier, model), policy.act_batch, starts,
                                               repeats=args.repeats, max_episode_steps=params.evaluate.max_steps,
                                               execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
                                               success_threshold=params.finetune.success_threshold,

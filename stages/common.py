@@ -108,6 +108,18 @@ def skill_spec(env_name: str, skill: str) -> Any:
     return spec
 
 
+def reward_function(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, device: Any) -> Callable:
+    """Fine-tuning's reward on imagined states (features, starts) -> P: the skill's classifier, or finetune.reward's oracle."""
+    if finetune_cfg.reward == "decoded_oracle":
+        from diwa.reward.oracle import DecodedSceneOracle
+
+        return DecodedSceneOracle(world_model, spec.skills[skill].success).probability
+    from diwa.reward import classifier_reward, load_classifier
+
+    classifier, _ = load_classifier(str(repo_root() / f"data/reward/{skill}.pt"), device)
+    return classifier_reward(classifier.requires_grad_(False), world_model)
+
+
 def save_figure(fig: Any, path: Path) -> None:
     """Save a matplotlib figure atomically as PNG and close it."""
     import matplotlib.pyplot as plt

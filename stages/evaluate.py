@@ -6,13 +6,15 @@ of the real observations, samples a chunk, executes `policy.execute` actions and
 is the oracle's; rates come with 95% Wilson intervals.
 
 With evaluate.imagined_repeats > 0 each policy is also run in imagination (the world model's prior,
-rewarded by the skill's classifier, as fine-tuning sees it) from the filtered first frame of every
+rewarded as fine-tuning is: the skill's classifier, or finetune.reward's oracle) from the filtered first frame of every
 real episode: the imagined success rate beside the real one, and whether imagination succeeds on
 the starts that succeed for real, measure how far the fine-tuning signal can be trusted. `replay`
 separates the world model from the policy's sampling noise: each real episode's executed actions are
 replayed open loop in imagination from its start, so P(imagined success | real success) against
 P(imagined success | real failure) says whether the reward in imagination tells the two apart for
-the very same actions. With evaluate.sensitivity_noise, the base policy with Gaussian noise on every
+the very same actions. `filtered` takes the world model's dynamics out too: fine-tuning's success rule
+on the real episode's own filtered frames, so P(fires | real failure) is the reward's false-alarm rate
+on the policy's real states. With evaluate.sensitivity_noise, the base policy with Gaussian noise on every
 action is evaluated both ways too: how much of its real success drop imagination sees.
 """
 from __future__ import annotations
@@ -28,14 +30,13 @@ from diwa.evaluation import evaluate_policy, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
 from diwa.policy import load_policy
-from diwa.reward import load_classifier
-from diwa.rl.dream import imagined_successes, replayed_successes
+from diwa.rl.dream import filtered_successes, imagined_successes, replayed_successes
 from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, run_key, run_main,
-                           seeded_params, skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, reward_function, run_key,
+                           run_main, seeded_params, skill_argument, skill_spec, write_json)
 
 POLICIES = ("base", "finetuned")
 
@@ -62,9 +63,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     present = [name for name in POLICIES if (root / f"data/policy/{key}/{name}.pt").exists()]
     if "base" not in present:
         raise FileNotFoundError(f"data/policy/{key}/base.pt: no base policy to evaluate (run pretrain_policy)")
-    classifier = None
-    if cfg.imagined_repeats > 0:
-        classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
+    reward_fn = reward_function(params.finetune, skill, spec, model, device) if cfg.imagined_repeats > 0 else None
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
@@ -82,27 +81,31 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      on_batch=lambda n, t=task: bar.advance(t, n))
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
-            if classifier is not None:
+            if reward_fn is not None:
                 starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
                 rule = _imagination_rule(cfg, params, policy)
                 torch.manual_seed(params.seed)
-                imagined = imagined_successes(model, classifier.probability, policy.act_batch, starts,
+                imagined = imagined_successes(model, reward_fn, policy.act_batch, starts,
                                               obs_horizon=policy.cfg.obs_horizon, **rule)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
                 torch.manual_seed(params.seed)
-                replayed = replayed_successes(model, classifier.probability, starts,
+                replayed = replayed_successes(model, reward_fn, starts,
                                               [torch.from_numpy(a) for a in result.actions], **rule)
                 summary["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
-                for block in ("imagination", "replay"):
+                filtered = filtered_successes(reward_fn, [torch.from_numpy(f).to(device) for f in result.features],
+                                              execute=policy.cfg.execute, success_threshold=rule["success_threshold"],
+                                              success_frames=rule["success_frames"])
+                summary["filtered"] = imagination_calibration(result.successes, filtered.cpu().numpy()[None])
+                for block in ("imagination", "replay", "filtered"):
                     run.log_metrics({f"{name}/{block}/{k}": v for k, v in summary[block].items()
                                      if isinstance(v, float)})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
             for i, frames in enumerate(result.frames):
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
-        if cfg.sensitivity_noise and classifier is not None:
+        if cfg.sensitivity_noise and reward_fn is not None:
             metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer, model,
-                                                  classifier, seeds, metrics["base"], bar)
+                                                  reward_fn, seeds, metrics["base"], bar)
             for level in metrics["sensitivity"]:
                 run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
                                  if isinstance(v, float)})
@@ -127,7 +130,7 @@ def _imagination_rule(cfg, params, policy) -> dict:
                 success_frames=params.finetune.success_frames)
 
 
-def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featurizer, model, classifier,
+def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featurizer, model, reward_fn,
                  seeds: list[int], base_summary: dict, bar) -> list[dict]:
     """The base policy with action noise, real and imagined, against the base (evaluate.sensitivity_noise)."""
     space = envs[0].action_space
@@ -142,7 +145,7 @@ def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featur
                                  on_batch=lambda n, t=task: bar.advance(t, n))
         starts = torch.from_numpy(np.stack(result.start_features)).to(policy.device)
         torch.manual_seed(params.seed)
-        imagined = imagined_successes(model, classifier.probability, noisy, starts, obs_horizon=policy.cfg.obs_horizon,
+        imagined = imagined_successes(model, reward_fn, noisy, starts, obs_horizon=policy.cfg.obs_horizon,
                                       **_imagination_rule(cfg, params, policy))
         levels.append({"noise": noise, **sensitivity_summary(
             base_summary["success_rate"], base_summary["imagination"]["imagined_success_rate"],

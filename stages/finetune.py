@@ -2,7 +2,8 @@
 
 No simulator is built or stepped: start states are features of real frames from the datasets
 (every demo's first frame, and play frames where the skill's precondition holds), chunks run in the
-world model's prior, and the reward is the latent success classifier at each chunk's end.
+world model's prior, and the reward is the latent success classifier at each chunk's end
+(`finetune.reward: decoded_oracle` swaps in the skill's oracle on the decoded scene, an ablation).
 """
 from __future__ import annotations
 
@@ -16,14 +17,13 @@ from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.data.labels import precondition_mask
 from diwa.policy import load_policy, policy_checkpoint
-from diwa.reward import load_classifier
 from diwa.rl.dream import DreamEnv
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_key, run_main, save_figure,
-                           save_torch, seeded_params, skill_argument, skill_spec, write_json)
+from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, reward_function, run_key, run_main,
+                           save_figure, save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
 PLAY_LATENTS = "data/latents/play.hdf5"
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
@@ -79,11 +79,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     rng = np.random.default_rng(params.seed)
     world_model, _ = load_world_model(str(root / WORLD_MODEL), device)
     world_model.requires_grad_(False)
-    classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
-    classifier.requires_grad_(False)
+    reward_fn = reward_function(cfg, skill, spec, world_model, device)
     policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
     starts, start_counts = start_features(skill, spec, root, cfg.play_starts, rng)
-    env = DreamEnv(world_model, classifier.probability, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
+    env = DreamEnv(world_model, reward_fn, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
                    max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
                    success_threshold=cfg.success_threshold, sample_latents=cfg.sample_latents,
                    success_frames=cfg.success_frames,

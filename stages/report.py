@@ -74,11 +74,13 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
         imagined = _mean_of([e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations])
         if imagined is not None:
             row.setdefault("imagined_at_eval", {})[name] = imagined
-    # the base policy's real episodes replayed in imagination: does the reward tell success from failure?
-    replay = {k: _mean_of([e["base"].get("replay", {}).get(k) for e in evaluations])
-              for k in ("given_real_success", "given_real_failure")}
-    if any(v is not None for v in replay.values()):
-        row["replay"] = replay
+    # the base policy's real episodes, replayed in imagination and on their own filtered frames: does the
+    # reward tell success from failure?
+    for block in ("replay", "filtered"):
+        rates = {k: _mean_of([e["base"].get(block, {}).get(k) for e in evaluations])
+                 for k in ("given_real_success", "given_real_failure")}
+        if any(v is not None for v in rates.values()):
+            row[block] = rates
     # the base policy with action noise: how much of its real success drop imagination sees
     levels = [e.get("sensitivity") for e in evaluations]
     if all(levels):
@@ -130,7 +132,8 @@ def markdown(summary: dict[str, Any]) -> str:
     lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
              "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
              "| imagined success from the evaluation starts (base → fine-tuned) "
-             "| base's real actions replayed in imagination: imagined success if real success / failure "
+             "| the reward on the base's real episodes, success if real success / failure: actions replayed in "
+             "imagination · on the real filtered frames "
              "| base + action noise σ: success drop real / imagined | env steps | online DPPO: env steps to match |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
@@ -149,10 +152,9 @@ def markdown(summary: dict[str, Any]) -> str:
             imagined = f"{_pct(i['first'])} → {_pct(i['last'])}"
         if "imagined_at_eval" in r:
             at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned") if k in r["imagined_at_eval"])
-        replay = "—"
-        if "replay" in r:
-            replay = " / ".join("—" if r["replay"][k] is None else _pct(r["replay"][k])
-                                for k in ("given_real_success", "given_real_failure"))
+        replay = " · ".join(" / ".join("—" if r[block][k] is None else _pct(r[block][k])
+                                       for k in ("given_real_success", "given_real_failure"))
+                            for block in ("replay", "filtered") if block in r) or "—"
         noisy = _sensitivity_cell(r["sensitivity"]) if "sensitivity" in r else "—"
         online = "—"
         if "online_steps_to_match" in r:

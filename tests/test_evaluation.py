@@ -196,6 +196,9 @@ def test_success_is_detected_and_ends_the_episode(featurizer: Featurizer) -> Non
         assert env.scene_state()[SCENE_INDEX["led"]] == 1.0
     assert result.summary()["success_rate"] == 1.0
     assert result.summary()["mean_success_length"] == sum(result.lengths) / 2
+    for feats, actions, start, length in zip(result.features, result.actions, result.start_features, result.lengths):
+        assert feats.shape == (length + 1, featurizer.feat_dim) and len(actions) == length  # start + every frame
+        np.testing.assert_array_equal(feats[0], start)
 
 
 def test_rollout_strip_shape() -> None:

@@ -14,7 +14,8 @@ def _eval(root: Path, skill: str, seed: int, base: int, tuned: int, n: int = 50)
     path.parent.mkdir(parents=True, exist_ok=True)
     row = lambda k: {"success_rate": k / n, "successes": k, "episodes": n, "ci_low": 0.0, "ci_high": 1.0,  # noqa: E731
                      "imagination": {"imagined_success_rate": 0.9},
-                     "replay": {"given_real_success": 0.5 + seed / 10, "given_real_failure": 0.7}}
+                     "replay": {"given_real_success": 0.5 + seed / 10, "given_real_failure": 0.7},
+                     "filtered": {"given_real_success": 0.9, "given_real_failure": 0.2}}
     sensitivity = [{"noise": 0.3, "real_drop": 0.4, "imagined_drop": 0.02 * (seed + 1)}]
     path.write_text(json.dumps({"base": row(base), "finetuned": row(tuned), "sensitivity": sensitivity}))
 
@@ -33,11 +34,12 @@ def test_two_seeds_are_pooled_per_skill_with_their_spread(tmp_path: Path) -> Non
     assert a["by_seed"]["1"] == {"base": 0.4, "finetuned": 0.4, "difference": 0.0}
     assert a["imagined_at_eval"] == {"base": 0.9, "finetuned": 0.9}
     assert a["replay"] == pytest.approx({"given_real_success": 0.55, "given_real_failure": 0.7})  # mean over seeds
+    assert a["filtered"] == pytest.approx({"given_real_success": 0.9, "given_real_failure": 0.2})
     summary = summarise(rows)
     assert summary["mean_difference_by_seed"] == pytest.approx({"0": 0.15, "1": 0.15})
     assert summary["mean_difference_seed_sd"] == pytest.approx(0.0)
     table = markdown(summary)
-    assert "Seeds [0, 1]" in table and "sd over seeds 14" in table and "90% → 90%" in table and "| 55% / 70% |" in table
+    assert "Seeds [0, 1]" in table and "sd over seeds 14" in table and "90% → 90%" in table and "| 55% / 70% · 90% / 20% |" in table
     assert a["sensitivity"] == [pytest.approx({"noise": 0.3, "real_drop": 0.4, "imagined_drop": 0.03})]
     assert table.count("σ 0.3: 40 / 3 pts") == 3  # skills a and b, and their mean
 

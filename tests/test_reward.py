@@ -199,3 +199,78 @@ def test_checkpoint_round_trip(tmp_path) -> None:
 def test_config_rejects_no_loss() -> None:
     with pytest.raises(ValueError, match="both be 0"):
         ClassifierConfig(ce_weight=0.0, contrastive_weight=0.0)
+
+
+def _moves(n: int, seed: int) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:
+    """Episodes that move a 1-D position from a random start; success: it moved 0.3 from there (feats, starts, labels)."""
+    g = torch.Generator().manual_seed(seed)
+    feats, starts, labels = [], [], []
+    for _ in range(n):
+        start, speed = torch.rand(1, generator=g), 0.02 * torch.rand(1, generator=g)
+        pos = start + speed * torch.arange(40.0)  # (T,)
+        f = torch.stack([pos, 0.1 * torch.randn(40, generator=g)], 1)  # (T, 2)
+        feats.append(f)
+        starts.append(f[:1].expand_as(f))
+        labels.append(pos - start >= 0.3)
+    return feats, starts, labels
+
+
+def test_start_conditioned_classifier_learns_success_relative_to_the_start() -> None:
+    feats, starts, labels = _moves(60, seed=0)
+    scores = {}
+    for conditioned in (False, True):
+        cfg = TINY.model_copy(update={"condition_on_start": conditioned, "steps": 300})
+        model = build_classifier(2, cfg)
+        inputs = [model.inputs(f, s) for f, s in zip(feats, starts)]
+        assert inputs[0].shape == (40, 4 if conditioned else 2)
+        train, val = build_dataset(inputs[:40], labels[:40], inputs[40:], labels[40:], np.random.default_rng(0),
+                                   val_fraction=0.25)
+        torch.manual_seed(0)
+        train_classifier(model, train, cfg, seed=0)
+        scores[conditioned] = classification_metrics(predict_probabilities(model, val.feats), val.labels)["auroc"]
+        probe = model.probability(torch.tensor([[0.7, 0.0]]), torch.tensor([[0.2, 0.0]]) if conditioned else None)
+        if conditioned:
+            assert probe.shape == (1,) and probe.item() > 0.5  # moved 0.5 from its start
+            with pytest.raises(ValueError, match="start"):
+                model.probability(torch.tensor([[0.7, 0.0]]))
+    # the position alone cannot say how far it moved; with the start beside it the rule is a line
+    assert scores[True] > 0.97 and scores[True] > scores[False] + 0.1, scores
+
+
+
+def test_decoded_scene_oracle_judges_the_decoded_scene_against_the_decoded_start() -> None:
+    from diwa.config import WorldModelConfig
+    from diwa.reward.oracle import DecodedSceneOracle
+    from diwa.world_model.train import build_world_model
+
+    cfg = WorldModelConfig(deter=16, stoch=4, classes=4, hidden=16)
+    torch.manual_seed(0)
+    model = build_world_model({"proprio": (3,), "scene": (6,)}, 7, cfg).eval()
+    feats, starts = torch.randn(5, model.rssm.feat_dim), torch.randn(5, model.rssm.feat_dim)
+    oracle = DecodedSceneOracle(model, lambda start, now: now[1] > start[1])  # "the slider moved right"
+    with torch.no_grad():
+        moved = model.decode(feats)["scene"][:, 1] > model.decode(starts)["scene"][:, 1]
+    assert torch.equal(oracle.probability(feats, starts), moved.float())
+    assert 0 < int(moved.sum()) < 5  # both verdicts occur
+    with pytest.raises(ValueError, match="scene"):
+        DecodedSceneOracle(build_world_model({"proprio": (3,)}, 7, cfg), lambda start, now: True)
+
+
+def test_a_decoded_scene_classifier_reads_the_world_models_decoded_scene() -> None:
+    from diwa.config import WorldModelConfig
+    from diwa.reward import classifier_reward
+    from diwa.world_model.train import build_world_model
+
+    torch.manual_seed(0)
+    model = build_world_model({"proprio": (3,), "scene": (6,)}, 7, WorldModelConfig(deter=16, stoch=4, classes=4,
+                                                                                     hidden=16)).eval()
+    cfg = TINY.model_copy(update={"decoded_keys": ["scene"], "condition_on_start": True})
+    classifier = build_classifier(6, cfg)
+    feats, starts = torch.randn(5, model.rssm.feat_dim), torch.randn(5, model.rssm.feat_dim)
+    with torch.no_grad():
+        seen = classifier.view(model, feats)
+        assert torch.equal(seen, model.decode(feats)["scene"])  # (5, 6), the decoded scene, not the latent
+        expected = classifier.probability(seen, model.decode(starts)["scene"])
+    torch.testing.assert_close(classifier_reward(classifier, model)(feats, starts), expected)
+    plain = build_classifier(model.rssm.feat_dim, TINY)
+    assert torch.equal(plain.view(model, feats), feats)

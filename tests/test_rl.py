@@ -9,7 +9,7 @@ import torch
 from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.dream import DreamEnv, imagine_episodes, imagined_successes, replayed_successes
+from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.world_model.train import build_world_model
@@ -199,7 +199,7 @@ def test_dream_env_terminates_truncates_and_resets() -> None:
     dim = model.rssm.feat_dim
     starts = 10.0 + torch.arange(5.0)[:, None].repeat(1, dim)  # recognisable start features, row i all 10 + i
     probs = torch.tensor([0.9, 0.1, 0.6])  # envs 0 and 2 succeed whenever they step, env 1 never
-    env = DreamEnv(model, lambda feats: probs.clone(), starts, num_envs=3, max_episode_steps=4, obs_horizon=2,
+    env = DreamEnv(model, lambda feats, starts: probs.clone(), starts, num_envs=3, max_episode_steps=4, obs_horizon=2,
                    generator=torch.Generator().manual_seed(0))
 
     def is_start(obs: torch.Tensor) -> bool:  # (To, D): one start row, repeated over the horizon
@@ -235,7 +235,7 @@ def test_dream_env_terminates_truncates_and_resets() -> None:
     torch.testing.assert_close(out.obs[:, 1], model.rssm.img_step(model.rssm.split_features(prev[:, 1]),
                                                                    chunk[:, 0], False).features())
     with pytest.raises(ValueError, match="start_feats"):
-        DreamEnv(model, lambda f: probs, torch.zeros(0, dim), num_envs=3, max_episode_steps=4)
+        DreamEnv(model, lambda f, s: probs, torch.zeros(0, dim), num_envs=3, max_episode_steps=4)
 
 
 def test_success_must_hold_on_the_last_success_frames_of_a_chunk() -> None:
@@ -243,7 +243,8 @@ def test_success_must_hold_on_the_last_success_frames_of_a_chunk() -> None:
     starts = torch.zeros(2, model.rssm.feat_dim)
     shown = []
 
-    def reward_fn(feats: torch.Tensor) -> torch.Tensor:  # (B*k, D), env-major: env 0's frames, then env 1's
+    def reward_fn(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        # (B*k, D), env-major: env 0's frames, then env 1's
         shown.append(len(feats))
         return torch.tensor([0.9, 0.9, 0.2, 0.9])  # env 0 succeeds on both frames, env 1 only on the last
 
@@ -254,6 +255,25 @@ def test_success_must_hold_on_the_last_success_frames_of_a_chunk() -> None:
     torch.testing.assert_close(out.success_prob, torch.tensor([0.9, 0.2]))
     with pytest.raises(ValueError, match="success_frames"):
         DreamEnv(model, reward_fn, starts, num_envs=2, max_episode_steps=8, success_frames=0)
+
+
+def test_reward_sees_each_envs_own_episode_start_and_a_reset_env_its_new_one() -> None:
+    model = _world_model()
+    dim = model.rssm.feat_dim
+    pool = torch.randn(4, dim, generator=torch.Generator().manual_seed(3))
+    seen: list[torch.Tensor] = []
+
+    def reward_fn(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        seen.append(starts.clone())
+        return torch.tensor([0.9, 0.1])  # env 0 succeeds (and restarts) every chunk, env 1 never
+
+    env = DreamEnv(model, reward_fn, pool, num_envs=2, max_episode_steps=40, generator=torch.Generator().manual_seed(0))
+    env.reset(pool[:2])
+    first = env.step(torch.zeros(2, 4, ACTION_DIM))
+    env.step(torch.zeros(2, 4, ACTION_DIM))
+    torch.testing.assert_close(seen[0], pool[:2])  # the starts it was reset to
+    torch.testing.assert_close(seen[1][0], first.obs[0, -1])  # env 0 restarted: its new start is its new condition
+    torch.testing.assert_close(seen[1][1], pool[1])  # env 1 still in its first episode
 
 
 def test_imagined_episodes_start_where_told_and_end_at_first_success_or_the_limit() -> None:
@@ -267,7 +287,7 @@ def test_imagined_episodes_start_where_told_and_end_at_first_success_or_the_limi
         return torch.zeros(len(obs), 2, ACTION_DIM)
 
     calls = iter([torch.tensor([0.0, 0.9, 0.0]), torch.tensor([0.0, 0.0, 0.7]), torch.tensor([0.9, 0.9, 0.9])])
-    env = DreamEnv(model, lambda f: next(calls), starts[:1], num_envs=3, max_episode_steps=4)
+    env = DreamEnv(model, lambda f, s: next(calls), starts[:1], num_envs=3, max_episode_steps=4)
     success, length = imagine_episodes(env, act, starts, execute=2)
     torch.testing.assert_close(seen[0][:, 0], starts)  # each env starts from its own given start, not a random one
     # env 1 succeeds after 2 steps, env 2 after 4; env 0 hits the 4-step limit (its later success is a new episode)
@@ -288,7 +308,7 @@ def test_imagined_successes_tile_every_start_repeats_times() -> None:
         return torch.zeros(len(obs), 1, ACTION_DIM)
 
     # success exactly for the envs that started from the second start (the reward reads the sign of the start)
-    out = imagined_successes(model, lambda f: (first[0] > 0).float(), act, starts, repeats=3, max_episode_steps=2,
+    out = imagined_successes(model, lambda f, s: (first[0] > 0).float(), act, starts, repeats=3, max_episode_steps=2,
                              execute=1)
     assert out.shape == (3, 2) and out.tolist() == [[False, True]] * 3
 
@@ -304,7 +324,7 @@ def test_replay_rolls_the_prior_with_each_episodes_own_actions_then_holds_still(
     expected = model.rssm.imagine(model.rssm.split_features(starts), padded, sample=False).features()  # (2, 4, D)
     shown = []
 
-    def never(feats: torch.Tensor) -> torch.Tensor:
+    def never(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         shown.append(feats.clone())
         return torch.zeros(len(feats))
 
@@ -312,7 +332,7 @@ def test_replay_rolls_the_prior_with_each_episodes_own_actions_then_holds_still(
     assert out.shape == (2, 2) and not out.any()
     torch.testing.assert_close(shown[0], expected[:, 1].repeat(2, 1))  # the chunk ends, at steps 2 and 4
     torch.testing.assert_close(shown[1], expected[:, 3].repeat(2, 1))
-    second_succeeds = replayed_successes(model, lambda f: torch.tensor([0.0, 0.9, 0.0, 0.9]), starts, actions,
+    second_succeeds = replayed_successes(model, lambda f, s: torch.tensor([0.0, 0.9, 0.0, 0.9]), starts, actions,
                                          repeats=2, max_episode_steps=4, execute=2)
     assert second_succeeds.tolist() == [[False, True]] * 2
     with pytest.raises(ValueError, match="action sequences"):
@@ -336,7 +356,7 @@ def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> N
     gen = torch.Generator().manual_seed(0)
     starts = torch.randn(20, dim, generator=gen)
 
-    def reward_fn(feats: torch.Tensor) -> torch.Tensor:  # success for about half of the imagined states
+    def reward_fn(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:  # success for about half of the imagined states
         return torch.sigmoid(20 * feats[:, 0])
 
     cfg = _ft(envs=4, steps_per_iter=3, max_episode_steps=4, iterations=2, critic_warmup_iters=1, minibatch=16)
@@ -383,3 +403,24 @@ def test_online_env_batch_counts_real_steps_and_resets_without_touching_other_en
     assert batch.env_steps == 12 and out.truncated.all() and (batch.elapsed == 0).all()
     assert not torch.equal(batch.state.h, h_before)  # new episodes were filtered from their first frame
     assert not torch.equal(out.obs, out.final_obs)
+
+
+def test_filtered_successes_apply_the_success_rule_at_chunk_ends_and_the_last_frame() -> None:
+    # feature 0 of a frame is its P(success); feature 1 records the start the reward was handed
+    def reward_fn(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        assert torch.equal(starts, feats[:1].expand_as(feats))
+        return feats[:, 0]
+
+    def episode(*probs: float) -> torch.Tensor:
+        return torch.tensor([[p, 7.0] for p in probs])
+
+    episodes = [episode(0.0, 0.9, 0.1, 0.1, 0.1),  # fires only off a chunk end (frame 1): not a success
+                episode(0.0, 0.1, 0.1, 0.1, 0.9),  # fires at the chunk end, frame 4
+                episode(0.0, 0.1, 0.1, 0.1, 0.1, 0.8),  # fires on the last frame (a real success ends there)
+                episode(0.9)]  # a start only: no chunk end
+    fired = filtered_successes(reward_fn, episodes, execute=4)
+    assert fired.tolist() == [False, True, True, False]
+    # two frames must agree: frame 4 alone no longer counts, frames 3 and 4 do
+    assert filtered_successes(reward_fn, [episode(0, 0, 0, 0.1, 0.9), episode(0, 0, 0, 0.8, 0.9)], execute=4,
+                              success_frames=2).tolist() == [False, True]
+

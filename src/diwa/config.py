@@ -166,6 +166,12 @@ class ClassifierConfig(_Section):
                               "and on imagined training demos, labelled by the real frames (null: posterior only).")
     imagined_latents: Annotated[list[Literal["modes", "samples"]], Unique] = Field(
         ["modes", "samples"], min_length=1, description="How those windows are imagined: prior modes, sampled latents.")
+    decoded_keys: list[str] | None = Field(
+        None, description="Read the world model's decoded predictions of these observation keys (e.g. [scene]) "
+                          "instead of its latent features (null: the latent features, as in the paper).")
+    condition_on_start: bool = Field(
+        False, description="Also read the episode's start feature: the oracles judge a scene against its start "
+                           "(play frames are paired with the frames 0..window-1 before them, every imagined_stride).")
 
     @model_validator(mode="after")
     def _check(self) -> ClassifierConfig:
@@ -244,6 +250,9 @@ class FinetuneConfig(_Section):
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
                                 "successful for the reward (1: the chunk's last frame only).")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
+    reward: Literal["classifier", "decoded_oracle"] = Field(
+        "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged ablation, "
+                                  "never offline-learnable) the skill's oracle on the world model's decoded scene.")
     online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
     online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
     online_envs: int = Field(10, ge=1, description="Real envs stepped in parallel by the online baseline.")

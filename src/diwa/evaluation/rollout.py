@@ -30,6 +30,7 @@ class EvalResult:
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
     start_features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered first frame (D,)
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
+    features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
@@ -42,9 +43,9 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], np.ndarray, list[np.ndarray]]:
-    """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, start features
-    and the actions each episode executed."""
+               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
+    each episode executed and its filtered features (start frame first)."""
     n = len(seeds)
     envs = envs[:n]
     keys = list(featurizer.model.obs_shapes)
@@ -53,7 +54,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
     state = featurizer.initial(n)
     state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
                                    np.ones(n, dtype=bool))
-    start_features = feats.copy()  # (n, D)
+    filtered: list[list[np.ndarray]] = [[f] for f in feats.copy()]  # per episode, (D,) per frame
     history = [feats] * obs_horizon  # the start is padded by repeating the first frame, as in training
     done = np.zeros(n, dtype=bool)
     success = np.zeros(n, dtype=bool)
@@ -80,8 +81,11 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             steps += 1
             state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
             history.append(feats)
-    return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f], start_features,
-            [np.stack(a) for a in executed])
+            for i in range(n):
+                if len(filtered[i]) <= len(executed[i]):  # this env stepped: keep its new frame
+                    filtered[i].append(feats[i])
+    return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f],
+            [np.stack(a) for a in executed], [np.stack(f) for f in filtered])
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
@@ -95,15 +99,16 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])
         render = [lo + i < render_episodes for i in range(len(seeds))]
-        successes, lengths, frames, starts, executed = _run_batch(envs, act, featurizer, seeds, skill=skill, max_steps=max_steps,
-                                                execute=execute, obs_horizon=obs_horizon, render=render,
-                                                camera=camera)
+        successes, lengths, frames, executed, filtered = _run_batch(
+            envs, act, featurizer, seeds, skill=skill, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
+            render=render, camera=camera)
         result.seeds += seeds
         result.successes += successes
         result.lengths += lengths
         result.frames += frames
-        result.start_features += list(starts)
+        result.start_features += [f[0] for f in filtered]
         result.actions += executed
+        result.features += filtered
         if on_batch is not None:
             on_batch(len(seeds))
     return result

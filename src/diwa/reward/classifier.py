@@ -1,13 +1,14 @@
 """The latent success classifier (the reward in imagination) and its supervised contrastive loss."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from diwa.config import ClassifierConfig
+from diwa.world_model.rssm import WorldModel
 
 STD_FLOOR_RATIO = 0.1  # no feature is scaled up more than 10x relative to the average feature spread
 STD_FLOOR_ABS = 1e-3  # and never by more than 1000x (constant features in the training set)
@@ -25,55 +26,89 @@ def relu_mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
 
 
 class SuccessClassifier(nn.Module):
-    """P(success | world-model feature): normaliser, embedding MLP, then a classification MLP to one logit.
+    """P(success | world-model feature[, the episode's start feature]): normaliser, embedding MLP, classification MLP.
 
-    Every method takes features of shape (..., D) and keeps the leading dimensions, so the
-    same network scores a batch (B, D) or imagined rollouts (T, B, D).
+    A skill's oracle judges the scene against the scene its episode started from ("the slider moved
+    10 cm"), which the current frame alone does not show. With `start_conditioned` the network reads
+    the current feature and the episode's first feature side by side, input (..., 2D); without, (..., D).
+    `inputs(feats, starts)` builds that input; `forward`, `embed` and the normaliser take it. With
+    `decoded_keys` the "features" are the world model's decoded predictions of those observation keys
+    (`view`), so the classifier cannot key on what the scene does not show. Leading
+    dimensions are kept, so the same network scores a batch (B, D) or imagined rollouts (T, B, D).
     """
 
     def __init__(self, feat_dim: int, embed: Sequence[int] = (256, 256), embed_dim: int = 128,
-                 head: Sequence[int] = (256, 256)) -> None:
+                 head: Sequence[int] = (256, 256), start_conditioned: bool = False,
+                 decoded_keys: Sequence[str] | None = None) -> None:
         super().__init__()
-        self.feat_dim, self.embed_dim = feat_dim, embed_dim
-        self.register_buffer("mean", torch.zeros(feat_dim))
-        self.register_buffer("std", torch.ones(feat_dim))
-        self.embedder = relu_mlp(feat_dim, embed, embed_dim)
+        self.feat_dim, self.embed_dim, self.start_conditioned = feat_dim, embed_dim, start_conditioned
+        self.decoded_keys = tuple(decoded_keys) if decoded_keys else None  # see `view`
+        self.in_dim = feat_dim * (2 if start_conditioned else 1)
+        self.register_buffer("mean", torch.zeros(self.in_dim))
+        self.register_buffer("std", torch.ones(self.in_dim))
+        self.embedder = relu_mlp(self.in_dim, embed, embed_dim)
         self.head = relu_mlp(embed_dim, head, 1)
 
+    def view(self, world_model: WorldModel, feats: torch.Tensor) -> torch.Tensor:
+        """What this classifier reads of world-model features (..., D): them, or their decoded `decoded_keys` (..., S)."""
+        if self.decoded_keys is None:
+            return feats
+        decoded = world_model.decode(feats)
+        return torch.cat([decoded[k] for k in self.decoded_keys], -1)
+
+    def inputs(self, feats: torch.Tensor, starts: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's input (..., in_dim) for features (..., D) of episodes that started at `starts` (..., D)."""
+        if not self.start_conditioned:
+            return feats
+        if starts is None:
+            raise ValueError("this classifier is start-conditioned: pass the episode's start features")
+        return torch.cat([feats, starts.expand_as(feats)], -1)
+
     @torch.no_grad()
-    def fit_normalizer(self, feats: torch.Tensor) -> None:
-        """Set the normaliser's mean and std from training features (N, D)."""
-        feats = feats.to(self.mean.device, torch.float32)
-        std = feats.std(0, correction=0)  # (D,)
+    def fit_normalizer(self, inputs: torch.Tensor) -> None:
+        """Set the normaliser's mean and std from training inputs (N, in_dim)."""
+        inputs = inputs.to(self.mean.device, torch.float32)
+        std = inputs.std(0, correction=0)  # (in_dim,)
         floor = max(STD_FLOOR_ABS, STD_FLOOR_RATIO * float(std.mean()))
-        self.mean.copy_(feats.mean(0))
+        self.mean.copy_(inputs.mean(0))
         self.std.copy_(std.clamp_min(floor))
 
-    def normalize(self, feats: torch.Tensor) -> torch.Tensor:
-        """Standardised features (..., D)."""
-        return (feats - self.mean) / self.std
+    def normalize(self, inputs: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs (..., in_dim)."""
+        return (inputs - self.mean) / self.std
 
-    def embed(self, feats: torch.Tensor) -> torch.Tensor:
+    def embed(self, inputs: torch.Tensor) -> torch.Tensor:
         """Embedding (..., E), not L2-normalised."""
-        return self.embedder(self.normalize(feats))
+        return self.embedder(self.normalize(inputs))
 
-    def embed_and_logits(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def embed_and_logits(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Embedding (..., E) and success logit (...) in one pass."""
-        emb = self.embed(feats)
+        emb = self.embed(inputs)
         return emb, self.head(emb).squeeze(-1)
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        """Success logits (...) of features (..., D)."""
-        return self.embed_and_logits(feats)[1]
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        """Success logits (...) of inputs (..., in_dim)."""
+        return self.embed_and_logits(inputs)[1]
 
-    def probability(self, feats: torch.Tensor) -> torch.Tensor:
-        """P(success) (...) of features (..., D)."""
-        return torch.sigmoid(self(feats))
+    def probability(self, feats: torch.Tensor, starts: torch.Tensor | None = None) -> torch.Tensor:
+        """P(success) (...) of features (..., D) (and their episodes' start features (..., D) if start-conditioned)."""
+        return torch.sigmoid(self(self.inputs(feats, starts)))
 
 
 def build_classifier(feat_dim: int, cfg: ClassifierConfig) -> SuccessClassifier:
     """A SuccessClassifier sized by `cfg`."""
-    return SuccessClassifier(feat_dim, embed=cfg.embed, embed_dim=cfg.embed_dim, head=cfg.head)
+    return SuccessClassifier(feat_dim, embed=cfg.embed, embed_dim=cfg.embed_dim, head=cfg.head,
+                             start_conditioned=cfg.condition_on_start, decoded_keys=cfg.decoded_keys)
+
+
+def classifier_reward(classifier: SuccessClassifier, world_model: WorldModel) -> Callable[[torch.Tensor, torch.Tensor],
+                                                                                        torch.Tensor]:
+    """The reward on world-model features (B, D) of episodes started at (B, D): the classifier's P(success) (B,)."""
+    def reward(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return classifier.probability(classifier.view(world_model, feats), classifier.view(world_model, starts))
+
+    return reward
 
 
 def supervised_nt_xent(embeddings: torch.Tensor, labels: torch.Tensor, temperature: float) -> torch.Tensor:

@@ -27,8 +27,8 @@ def window_starts(length: int, window: int, stride: int) -> list[tuple[int, int]
 
 def imagined_frames(featurizer: Featurizer, feats: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                     labels: Sequence[np.ndarray], *, window: int, stride: int, sample: bool,
-                    batch: int = 1024) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
-    """Open-loop imagined features (L-1, D), the real labels (L-1,) and the episode index of every window.
+                    batch: int = 1024) -> tuple[list[np.ndarray], list[np.ndarray], list[int], list[int]]:
+    """Open-loop imagined features (L-1, D), the real labels (L-1,), episode index and start frame of every window.
 
     feats[i] (T, D) are episode i's filtered features, actions[i] (T, A) the actions taken after each
     frame, labels[i] (T,) its per-frame success. A window starting at frame s is imagined from
@@ -38,7 +38,7 @@ def imagined_frames(featurizer: Featurizer, feats: Sequence[np.ndarray], actions
     for i, f in enumerate(feats):
         for s, n in window_starts(len(f), window, stride):
             by_length[n].append((i, s))
-    out_feats, out_labels, out_episodes = [], [], []
+    out_feats, out_labels, out_episodes, out_starts = [], [], [], []
     for n, windows in sorted(by_length.items()):
         for lo in range(0, len(windows), batch):
             part = windows[lo: lo + batch]
@@ -49,5 +49,6 @@ def imagined_frames(featurizer: Featurizer, feats: Sequence[np.ndarray], actions
                 out_feats.append(f)
                 out_labels.append(np.asarray(labels[i][s + 1: s + n], dtype=bool))
                 out_episodes.append(i)
-    return out_feats, out_labels, out_episodes
+                out_starts.append(s)
+    return out_feats, out_labels, out_episodes, out_starts
 

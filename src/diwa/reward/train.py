@@ -19,7 +19,7 @@ ArrayLike = np.ndarray | torch.Tensor
 class LabelledFeatures:
     """Frames of world-model features with success labels and where each frame came from."""
 
-    feats: torch.Tensor  # (N, D) float32
+    feats: torch.Tensor  # (N, in_dim) float32, the classifier's inputs (features, and start features if conditioned)
     labels: torch.Tensor  # (N,) bool, True: success
     episode: torch.Tensor  # (N,) int64, index of the episode within its source
     from_play: torch.Tensor  # (N,) bool, True: a play frame, False: a demo frame
@@ -222,10 +222,10 @@ def train_classifier(model: SuccessClassifier, train: LabelledFeatures, cfg: Cla
 
 @torch.no_grad()
 def predict_probabilities(model: SuccessClassifier, feats: torch.Tensor, batch: int = 8192) -> torch.Tensor:
-    """P(success) (N,) on the CPU for features (N, D), scored in chunks on the model's device."""
+    """P(success) (N,) on the CPU for classifier inputs (N, in_dim), scored in chunks on the model's device."""
     model.eval()
     device = model.mean.device
-    out = [model.probability(feats[i:i + batch].to(device)).cpu() for i in range(0, len(feats), batch)]
+    out = [torch.sigmoid(model(feats[i:i + batch].to(device))).cpu() for i in range(0, len(feats), batch)]
     return torch.cat(out) if out else torch.zeros(0)
 
 

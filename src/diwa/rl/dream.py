@@ -2,7 +2,8 @@
 
 Nothing here touches a simulator: start states are features of real frames taken from the
 datasets, a chunk of actions is executed by rolling the world model's prior, and the reward is the
-latent success classifier's verdict on the state at the end of the chunk.
+latent success classifier's verdict on the state at the end of the chunk, given the episode's start
+state (a start-conditioned classifier reads it; others ignore it).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import torch
 
 from diwa.world_model.rssm import WorldModel
 
-RewardFn = Callable[[torch.Tensor], torch.Tensor]  # features (B, D) -> P(success) (B,)
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # features (B, D), episode starts (B, D) -> P (B,)
 
 
 @dataclass
@@ -48,6 +49,7 @@ class DreamEnv:
         self.device = start_feats.device
         self.obs_horizon = obs_horizon
         self.history = torch.zeros(num_envs, obs_horizon, start_feats.shape[1], device=self.device)  # (B, To, D)
+        self.episode_starts = torch.zeros(num_envs, start_feats.shape[1], device=self.device)  # (B, D)
         self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
 
     def _draw_starts(self, n: int) -> torch.Tensor:
@@ -61,6 +63,7 @@ class DreamEnv:
         elif starts.shape != (self.num_envs, self.start_feats.shape[1]):
             raise ValueError(f"starts must be ({self.num_envs}, {self.start_feats.shape[1]}), got {tuple(starts.shape)}")
         self.history = starts[:, None].repeat(1, self.obs_horizon, 1)  # the start padded, as in training
+        self.episode_starts = starts.clone()
         self.elapsed.zero_()
         return self.history.clone()
 
@@ -76,7 +79,8 @@ class DreamEnv:
         self.elapsed += chunk.shape[1]
         # P(success) on the last `success_frames` frames (B, k); the weakest of them decides (k = 1: the chunk's end)
         last = torch.stack(visited[-self.success_frames:], 1)  # (B, k, D)
-        prob = self.reward_fn(last.flatten(0, 1)).view(last.shape[:2]).min(1).values
+        starts = self.episode_starts[:, None].expand_as(last)  # (B, k, D)
+        prob = self.reward_fn(last.flatten(0, 1), starts.flatten(0, 1)).view(last.shape[:2]).min(1).values
         terminated = prob > self.success_threshold
         truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
         ends = terminated | truncated
@@ -84,7 +88,9 @@ class DreamEnv:
         self.history = torch.cat([self.history, torch.stack(visited, 1)], 1)[:, -self.obs_horizon:]
         final_obs = self.history.clone()
         if ends.any():
-            self.history[ends] = self._draw_starts(int(ends.sum()))[:, None].repeat(1, self.obs_horizon, 1)
+            fresh = self._draw_starts(int(ends.sum()))  # (E, D)
+            self.history[ends] = fresh[:, None].repeat(1, self.obs_horizon, 1)
+            self.episode_starts[ends] = fresh
             self.elapsed[ends] = 0
         return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=terminated.float(), success_prob=prob,
                          terminated=terminated, truncated=truncated)
@@ -157,3 +163,23 @@ def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Ten
 
     success, _ = imagine_episodes(env, replay, tiled, execute)
     return success.view(repeats, len(starts))
+
+
+
+@torch.no_grad()
+def filtered_successes(reward_fn: RewardFn, episodes: list[torch.Tensor], *, execute: int,
+                       success_threshold: float = 0.5, success_frames: int = 1) -> torch.Tensor:
+    """Fine-tuning's success rule on real episodes' filtered frames (L_i+1, D): does it fire at a chunk end? (N,) bool.
+
+    The chunk ends are frames execute, 2*execute, ... and the episode's last frame (where a real
+    success ended it); frame 0 is each episode's start. A reward that is right on real states fires
+    on the episodes that succeeded for real and on no others.
+    """
+    fired = torch.zeros(len(episodes), dtype=torch.bool)
+    for i, feats in enumerate(episodes):
+        ends = sorted({*range(execute, len(feats), execute), len(feats) - 1} - {0})
+        if not ends:
+            continue
+        probs = reward_fn(feats, feats[:1].expand_as(feats))  # (L+1,) every frame, against the episode's start
+        fired[i] = any(bool(probs[max(t - success_frames + 1, 1): t + 1].min() > success_threshold) for t in ends)
+    return fired

@@ -1,0 +1,32 @@
+"""A privileged reward for ablations: the skill's own success oracle on the world model's decoded scene.
+
+Not something an offline learner has in general (it needs the task's success rule and a scene
+decoder), so it is never the default. It is the best any reward read from imagined states can do:
+fine-tuning with it separates what the reward gets wrong from what the world model imagines wrongly.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+from diwa.world_model.rssm import WorldModel
+
+Oracle = Callable[[np.ndarray, np.ndarray], bool]  # (start scene (S,), scene now (S,)) -> success
+
+
+class DecodedSceneOracle:
+    """P(success) in {0, 1} of imagined features: the oracle on the decoded scene against the decoded start scene."""
+
+    def __init__(self, model: WorldModel, oracle: Oracle, key: str = "scene") -> None:
+        if key not in model.vector_keys:
+            raise ValueError(f"the world model decodes {model.vector_keys}, not {key!r}: no scene for the oracle")
+        self.model, self.oracle, self.key = model, oracle, key
+
+    @torch.no_grad()
+    def probability(self, feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        """1.0 where the oracle calls the decoded scene of feats (B, D) a success from that of starts (B, D); (B,)."""
+        now = self.model.decode(feats)[self.key].double().cpu().numpy()  # (B, S)
+        start = self.model.decode(starts)[self.key].double().cpu().numpy()
+        return torch.tensor([float(self.oracle(s, n)) for s, n in zip(start, now)], device=feats.device)
