@@ -109,7 +109,7 @@ def skill_spec(env_name: str, skill: str) -> Any:
 
 
 def reward_function(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, device: Any) -> Callable:
-    """Fine-tuning's reward on imagined states (features, starts) -> P: the skill's classifier, or finetune.reward's oracle."""
+    """Fine-tuning's reward (features, starts) -> P(success): the skill's classifier, or finetune.reward's oracle."""
     if finetune_cfg.reward == "decoded_oracle":
         from diwa.reward.oracle import DecodedSceneOracle
 

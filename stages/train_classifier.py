@@ -49,7 +49,7 @@ def _paired(feats: np.ndarray, start: np.ndarray | None) -> np.ndarray:
 
 def _start_windows(feats: list[np.ndarray], scenes: list[np.ndarray], skill, window: int,
                    stride: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per episode: every window of its frames paired with the window's first frame, labelled by the oracle from there."""
+    """Per episode: every window of its frames beside the window's first frame, labelled by the oracle from there."""
     inputs, labels = [], []
     for f, sc in zip(feats, scenes):
         windows = window_starts(len(f), window, stride) or [(0, len(f))]

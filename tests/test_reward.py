@@ -202,7 +202,7 @@ def test_config_rejects_no_loss() -> None:
 
 
 def _moves(n: int, seed: int) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:
-    """Episodes that move a 1-D position from a random start; success: it moved 0.3 from there (feats, starts, labels)."""
+    """Episodes moving a 1-D position from a random start; success: it moved 0.3 (feats, starts, labels)."""
     g = torch.Generator().manual_seed(seed)
     feats, starts, labels = [], [], []
     for _ in range(n):

@@ -251,8 +251,8 @@ class FinetuneConfig(_Section):
                                 "successful for the reward (1: the chunk's last frame only).")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
     reward: Literal["classifier", "decoded_oracle"] = Field(
-        "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged ablation, "
-                                  "never offline-learnable) the skill's oracle on the world model's decoded scene.")
+        "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
+                                  "ablation, never offline-learnable) the skill's oracle on the decoded scene.")
     online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
     online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
     online_envs: int = Field(10, ge=1, description="Real envs stepped in parallel by the online baseline.")

@@ -50,7 +50,7 @@ class SuccessClassifier(nn.Module):
         self.head = relu_mlp(embed_dim, head, 1)
 
     def view(self, world_model: WorldModel, feats: torch.Tensor) -> torch.Tensor:
-        """What this classifier reads of world-model features (..., D): them, or their decoded `decoded_keys` (..., S)."""
+        """What this classifier reads of world-model features (..., D): them, or their decoded keys (..., S)."""
         if self.decoded_keys is None:
             return feats
         decoded = world_model.decode(feats)
