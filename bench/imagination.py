@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
 from diwa.policy import build_policy
-from diwa.reward.classifier import build_classifier, classifier_reward
+from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
 from diwa.rl.dream import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 from diwa.world_model.train import build_world_model
@@ -113,11 +113,9 @@ def main() -> None:
         states = model.rssm.imagine(state, torch.rand(256, 8, ACTION_DIM, device=device) * 2 - 1,
                                     sample=True)
         feats = states.features().reshape(-1, feat_dim).clone()
-    keys = params.classifier.decoded_keys
-    seen_dim = feat_dim if keys is None else sum(model.obs_shapes[k][0] for k in keys)
-    classifier = build_classifier(seen_dim, params.classifier).to(device).eval().requires_grad_(False)
     with torch.inference_mode():
-        seen = classifier.view(model, feats)
+        seen = decoded_view(model, feats, params.classifier.decoded_keys)  # what the classifier reads
+    classifier = build_classifier(seen.shape[-1], params.classifier).to(device).eval().requires_grad_(False)
     classifier.fit_normalizer(classifier.inputs(seen, seen))
     reward_fn = classifier_reward(classifier, model)
     policy = build_policy(pol_cfg, feat_dim, ACTION_DIM, seed=params.seed).to(device)

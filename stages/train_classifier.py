@@ -28,9 +28,10 @@ import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader, file_digest
-from diwa.data.labels import oracle_labels, start_relative_labels
+from diwa.data.labels import oracle_labels
 from diwa.reward import (LabelledFeatures, build_classifier, build_dataset, classification_metrics,
                          classifier_checkpoint, predict_probabilities, train_classifier)
+from diwa.reward.classifier import decoded_view
 from diwa.reward.imagined import imagined_frames, window_starts
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
@@ -54,7 +55,7 @@ def _start_windows(feats: list[np.ndarray], scenes: list[np.ndarray], skill, win
     for f, sc in zip(feats, scenes):
         windows = window_starts(len(f), window, stride) or [(0, len(f))]
         inputs.append(np.concatenate([_paired(f[s: s + n], f[s]) for s, n in windows]))
-        labels.append(np.concatenate([start_relative_labels(skill, sc[s: s + n], sc[s]) for s, n in windows]))
+        labels.append(np.concatenate([oracle_labels(skill, sc[s: s + n], sc[s: s + 1]) for s, n in windows]))
     return inputs, labels
 
 
@@ -75,7 +76,7 @@ def _with_imagined(data: LabelledFeatures, featurizer: Featurizer, sources: list
             if skill is not None:  # the window's first frame is the imagined episode's start
                 origin = [(episodes[e], s) for e, s in zip(eps, starts)]
                 imagined = [_paired(x, view(feats[i][s: s + 1])[0]) for x, (i, s) in zip(imagined, origin)]
-                ys = [start_relative_labels(skill, scenes[i][s + 1: s + 1 + len(y)], scenes[i][s])
+                ys = [oracle_labels(skill, scenes[i][s + 1: s + 1 + len(y)], scenes[i][s: s + 1])
                       for y, (i, s) in zip(ys, origin)]
             data = data.with_imagined(imagined, ys, [episodes[e] for e in eps], from_play=is_play)
     return data
@@ -128,8 +129,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     def view(feats: np.ndarray) -> np.ndarray:  # what the classifier reads of features (T, D)
         if cfg.decoded_keys is None:
             return feats
-        decoded = featurizer.decode(feats)
-        return np.concatenate([decoded[k] for k in cfg.decoded_keys], -1).astype(np.float32)
+        with torch.no_grad():
+            return decoded_view(featurizer.model, torch.from_numpy(feats).to(device), cfg.decoded_keys).cpu().numpy()
 
     demo_seen, play_seen = [view(f) for f in demo_feats], [view(f) for f in play_feats]
     window = params.demos.max_steps
@@ -186,7 +187,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         # Reward fidelity in imagination, on the held-out episodes only, through modes and sampled latents.
         play_windows = [(i, s) for i in val_play for s in range(0, play[i].length - window + 1, window)]
         window_labels = [play_labels[i][s: s + window] if conditioned is None else
-                         start_relative_labels(oracle, play_scenes[i][s: s + window], play_scenes[i][s])
+                         oracle_labels(oracle, play_scenes[i][s: s + window], play_scenes[i][s: s + 1])
                          for i, s in play_windows]
         metrics["imagination"] = {}
         for latents in ("modes", "samples"):

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from diwa.config import ClassifierConfig
+from diwa.config import ClassifierConfig, WorldModelConfig
 from diwa.reward import (BalancedSampler, auroc, build_classifier, build_dataset, classification_metrics,
-                         classifier_checkpoint, load_classifier, predict_probabilities, supervised_nt_xent,
-                         train_classifier)
+                         classifier_checkpoint, classifier_reward, load_classifier, predict_probabilities,
+                         supervised_nt_xent, train_classifier)
+from diwa.reward.oracle import DecodedSceneOracle
+from diwa.world_model.train import build_world_model
 
 TINY = ClassifierConfig(embed=[32], head=[32], embed_dim=16, steps=150, batch=64, lr=3e-3)
 
@@ -238,14 +240,17 @@ def test_start_conditioned_classifier_learns_success_relative_to_the_start() -> 
 
 
 
-def test_decoded_scene_oracle_judges_the_decoded_scene_against_the_decoded_start() -> None:
-    from diwa.config import WorldModelConfig
-    from diwa.reward.oracle import DecodedSceneOracle
-    from diwa.world_model.train import build_world_model
+TINY_WM = WorldModelConfig(deter=16, stoch=4, classes=4, hidden=16)
 
-    cfg = WorldModelConfig(deter=16, stoch=4, classes=4, hidden=16)
+
+def _world_model(obs_shapes: dict[str, tuple[int, ...]] | None = None):
+    """A tiny untrained world model that decodes proprio (3) and a scene (6); seeded."""
     torch.manual_seed(0)
-    model = build_world_model({"proprio": (3,), "scene": (6,)}, 7, cfg).eval()
+    return build_world_model(obs_shapes or {"proprio": (3,), "scene": (6,)}, 7, TINY_WM).eval()
+
+
+def test_decoded_scene_oracle_judges_the_decoded_scene_against_the_decoded_start() -> None:
+    model = _world_model()
     feats, starts = torch.randn(5, model.rssm.feat_dim), torch.randn(5, model.rssm.feat_dim)
     oracle = DecodedSceneOracle(model, lambda start, now: now[1] > start[1])  # "the slider moved right"
     with torch.no_grad():
@@ -253,17 +258,11 @@ def test_decoded_scene_oracle_judges_the_decoded_scene_against_the_decoded_start
     assert torch.equal(oracle.probability(feats, starts), moved.float())
     assert 0 < int(moved.sum()) < 5  # both verdicts occur
     with pytest.raises(ValueError, match="scene"):
-        DecodedSceneOracle(build_world_model({"proprio": (3,)}, 7, cfg), lambda start, now: True)
+        DecodedSceneOracle(_world_model({"proprio": (3,)}), lambda start, now: True)
 
 
 def test_a_decoded_scene_classifier_reads_the_world_models_decoded_scene() -> None:
-    from diwa.config import WorldModelConfig
-    from diwa.reward import classifier_reward
-    from diwa.world_model.train import build_world_model
-
-    torch.manual_seed(0)
-    model = build_world_model({"proprio": (3,), "scene": (6,)}, 7, WorldModelConfig(deter=16, stoch=4, classes=4,
-                                                                                     hidden=16)).eval()
+    model = _world_model()
     cfg = TINY.model_copy(update={"decoded_keys": ["scene"], "condition_on_start": True})
     classifier = build_classifier(6, cfg)
     feats, starts = torch.randn(5, model.rssm.feat_dim), torch.randn(5, model.rssm.feat_dim)

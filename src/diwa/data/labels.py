@@ -4,7 +4,7 @@ A skill oracle judges a scene against the scene its episode started from. A play
 episode start for the skill, so it counts as a success when the oracle says the skill would have
 succeeded from one of the skill's demonstrated start scenes: "the drawer is open as far as an
 expert's open_drawer ends", never a threshold written by hand on latents. A start-conditioned
-classifier instead pairs a play frame with an earlier frame as its start (`start_relative_labels`).
+classifier instead pairs a play frame with an earlier frame as its one start.
 """
 from __future__ import annotations
 
@@ -20,12 +20,6 @@ def oracle_labels(skill: Any, scenes: np.ndarray, starts: np.ndarray) -> np.ndar
     for t, now in enumerate(np.asarray(scenes, dtype=np.float64)):
         labels[t] = any(skill.success(start, now) for start in unique_starts)
     return labels
-
-
-def start_relative_labels(skill: Any, scenes: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """(T,) bool: the oracle's verdict on every frame of `scenes` (T, S) for an episode that started at `start` (S,)."""
-    start = np.asarray(start, dtype=np.float64)
-    return np.array([skill.success(start, now) for now in np.asarray(scenes, dtype=np.float64)], dtype=bool)
 
 
 def precondition_mask(skill: Any, scenes: np.ndarray, index: dict[str, int]) -> np.ndarray | None:

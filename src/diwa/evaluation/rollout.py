@@ -28,9 +28,13 @@ class EvalResult:
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
-    start_features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered first frame (D,)
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
     features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
+
+    @property
+    def start_features(self) -> list[np.ndarray]:
+        """Each episode's filtered first frame (D,)."""
+        return [f[0] for f in self.features]
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
@@ -69,6 +73,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             if steps >= max_steps or done.all():
                 break
             actions = np.asarray(chunk[:, j], dtype=np.float32)  # (n, A)
+            stepped = ~done  # finished envs are not stepped again
             for i, env in enumerate(envs):
                 if done[i]:
                     continue  # finished envs keep their last observation; their features are ignored
@@ -81,9 +86,8 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             steps += 1
             state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
             history.append(feats)
-            for i in range(n):
-                if len(filtered[i]) <= len(executed[i]):  # this env stepped: keep its new frame
-                    filtered[i].append(feats[i])
+            for i in np.flatnonzero(stepped):
+                filtered[i].append(feats[i])
     return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f],
             [np.stack(a) for a in executed], [np.stack(f) for f in filtered])
 
@@ -106,7 +110,6 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         result.successes += successes
         result.lengths += lengths
         result.frames += frames
-        result.start_features += [f[0] for f in filtered]
         result.actions += executed
         result.features += filtered
         if on_batch is not None:

@@ -25,6 +25,14 @@ def relu_mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*blocks)
 
 
+def decoded_view(world_model: WorldModel, feats: torch.Tensor, keys: Sequence[str] | None) -> torch.Tensor:
+    """World-model features (..., D) as a classifier reads them: themselves (keys None), or the decoded keys (..., S)."""
+    if not keys:
+        return feats
+    decoded = world_model.decode(feats)
+    return torch.cat([decoded[k] for k in keys], -1)
+
+
 class SuccessClassifier(nn.Module):
     """P(success | world-model feature[, the episode's start feature]): normaliser, embedding MLP, classification MLP.
 
@@ -51,10 +59,7 @@ class SuccessClassifier(nn.Module):
 
     def view(self, world_model: WorldModel, feats: torch.Tensor) -> torch.Tensor:
         """What this classifier reads of world-model features (..., D): them, or their decoded keys (..., S)."""
-        if self.decoded_keys is None:
-            return feats
-        decoded = world_model.decode(feats)
-        return torch.cat([decoded[k] for k in self.decoded_keys], -1)
+        return decoded_view(world_model, feats, self.decoded_keys)
 
     def inputs(self, feats: torch.Tensor, starts: torch.Tensor | None = None) -> torch.Tensor:
         """The network's input (..., in_dim) for features (..., D) of episodes that started at `starts` (..., D)."""

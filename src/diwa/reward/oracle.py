@@ -11,6 +11,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from diwa.reward.classifier import decoded_view
 from diwa.world_model.rssm import WorldModel
 
 Oracle = Callable[[np.ndarray, np.ndarray], bool]  # (start scene (S,), scene now (S,)) -> success
@@ -27,6 +28,6 @@ class DecodedSceneOracle:
     @torch.no_grad()
     def probability(self, feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         """1.0 where the oracle calls the decoded scene of feats (B, D) a success from that of starts (B, D); (B,)."""
-        now = self.model.decode(feats)[self.key].double().cpu().numpy()  # (B, S)
-        start = self.model.decode(starts)[self.key].double().cpu().numpy()
+        now = decoded_view(self.model, feats, [self.key]).double().cpu().numpy()  # (B, S)
+        start = decoded_view(self.model, starts, [self.key]).double().cpu().numpy()
         return torch.tensor([float(self.oracle(s, n)) for s, n in zip(start, now)], device=feats.device)

@@ -165,7 +165,6 @@ def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Ten
     return success.view(repeats, len(starts))
 
 
-
 @torch.no_grad()
 def filtered_successes(reward_fn: RewardFn, episodes: list[torch.Tensor], *, execute: int,
                        success_threshold: float = 0.5, success_frames: int = 1) -> torch.Tensor:
