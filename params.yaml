@@ -24,6 +24,9 @@ play:
                        # along failed base episodes 6.9 cm, successes 2.8; with tilted play 2.2 / 1.6)
     jitter_prob: 0.3   # share of segments with extra N(0, jitter_std^2) on every action dim: the shaky, half-released
     jitter_std: 0.3    # attempts a noisy policy makes. Validation starts 5000+, 8 skills x 50: base 74.7% -> 81.2%
+                       # partial_prob (default 0): share of attempts cut short (partial_shortfall [0.05, 0.5] of the push,
+                       # pull or press), the half-moved objects base policies leave. Measured (validation starts 5000+,
+                       # 8 x 50, at 0.3): base real 78.8% / imagined 96.4%, noise drop real 32 / imagined 3 pts: not adopted
 
 demos:
   skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,

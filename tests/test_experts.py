@@ -7,7 +7,7 @@ import pytest
 from diwa.data.collect import episode_rng, expert_success_rates, motion_fraction, play_episodes
 from diwa.envs import get_env_spec
 from diwa.envs.experts import make_expert
-from diwa.envs.playtable import PlayTableEnv
+from diwa.envs.playtable import SCENE_INDEX, PlayTableEnv
 from diwa.envs.skills import SKILLS
 
 EPISODES = 10  # the 100-episode figure is in the issue note (`diwa experts --episodes 100`)
@@ -85,14 +85,21 @@ def test_fumbled_attempts_aim_off_target_and_fail_more_often() -> None:
         attempt.phases = _offset_phases(attempt.phases, rng, (0.02, 0.06))
         outcomes.append(any(env.step(attempt.act(env))[4].get("success", False) for _ in range(90)))
     assert 0 < sum(outcomes) < 10  # near misses and lucky hits
-    agent = PlayAgent(np.random.default_rng(0), fumble_prob=1.0)
+    _assert_every_attempt_tagged("(fumbled)", fumble_prob=1.0)
+    with pytest.raises(ValueError, match="fumble_prob"):
+        PlayAgent(np.random.default_rng(0), fumble_prob=1.5)
+
+
+def _assert_every_attempt_tagged(tag: str, **option: float) -> None:
+    """With `option` at 1, every skill attempt that is not abandoned carries `tag` in the agent's segment log."""
+    from diwa.envs.play import PlayAgent
+
+    env, agent = PlayTableEnv(), PlayAgent(np.random.default_rng(0), **option)
     env.reset(seed=0)
     for _ in range(300):
         env.step(agent.act(env))
     skills = [s for s in agent.segments if s not in ("block", "free") and "abandoned" not in s]
-    assert skills and all(s.endswith("(fumbled)") for s in skills)
-    with pytest.raises(ValueError, match="fumble_prob"):
-        PlayAgent(np.random.default_rng(0), fumble_prob=1.5)
+    assert skills and all(s.endswith(tag) for s in skills)
 
 
 def _play(agent, env: PlayTableEnv, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -151,3 +158,43 @@ def test_jittered_play_segments_shake_every_action_dimension() -> None:
     _assert_off_draws_nothing(jitter_prob=0.0)
     with pytest.raises(ValueError, match="jitter_std"):
         PlayAgent(np.random.default_rng(0), jitter_std=-1.0)
+
+
+def test_partial_attempts_stop_the_object_short() -> None:
+    """A partial attempt cuts its first contact motion by a fraction and retreats from there: the slider moves less."""
+    from diwa.envs.play import PlayAgent, _shortened_phases
+
+    env = PlayTableEnv()
+    env.reset(seed=7, options={"skill": "move_slider_left"})
+    expert = make_expert("move_slider_left", env, np.random.default_rng(0), 0.0)
+    first = next(i for i, p in enumerate(expert.phases) if p.contact)
+    short = _shortened_phases(expert.phases, np.random.default_rng(1), (0.2, 0.5))
+    motion = expert.phases[first].target - expert.phases[first - 1].target
+    back = short[first].target - expert.phases[first].target
+    cut = -back @ motion / (motion @ motion)
+    assert 0.2 <= cut <= 0.5 and np.allclose(np.cross(back, motion), 0.0, atol=1e-9)  # back along the motion
+    for before, after in zip(expert.phases[first:], short[first:]):
+        np.testing.assert_allclose(after.target - before.target, back)  # release and retreat from where it stopped
+    for before, after in zip(expert.phases[:first], short[:first]):
+        np.testing.assert_array_equal(after.target, before.target)
+    travel = {}
+    for partial in (False, True):
+        moved = []
+        for i in range(6):
+            env.reset(seed=300 + i, options={"skill": "move_slider_left"})
+            rng = np.random.default_rng(i)
+            attempt = make_expert("move_slider_left", env, rng, 0.1)
+            if partial:
+                attempt.phases = _shortened_phases(attempt.phases, rng, (0.3, 0.5))
+            start = env.scene_state()[SCENE_INDEX["slider"]]
+            for _ in range(90):
+                env.step(attempt.act(env))
+            moved.append(abs(env.scene_state()[SCENE_INDEX["slider"]] - start))
+        travel[partial] = np.median(moved)
+    assert travel[True] < travel[False] - 0.03  # full pushes move it 12-16 cm
+    _assert_every_attempt_tagged("(partial)", partial_prob=1.0)
+    _assert_off_draws_nothing(partial_prob=0.0)
+    with pytest.raises(ValueError, match="partial_prob"):
+        PlayAgent(np.random.default_rng(0), partial_prob=2.0)
+    with pytest.raises(ValueError, match="partial_shortfall"):
+        PlayAgent(np.random.default_rng(0), partial_shortfall=(0.5, 0.2))
