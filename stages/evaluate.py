@@ -15,7 +15,11 @@ P(imagined success | real failure) says whether the reward in imagination tells 
 the very same actions. `filtered` takes the world model's dynamics out too: fine-tuning's success rule
 on the real episode's own filtered frames, so P(fires | real failure) is the reward's false-alarm rate
 on the policy's real states. With evaluate.sensitivity_noise, the base policy with Gaussian noise on every
-action is evaluated both ways too: how much of its real success drop imagination sees.
+action is evaluated both ways too: how much of its real success drop imagination sees. With
+evaluate.branch_episodes, the first real base episodes are branched at every decision (the policy's
+chunk against the same chunk plus noise, for real from the restored simulator state and in
+imagination from the filtered features): whether imagination's branches diverge where the real ones
+do, and whether a real outcome flip flips the imagined reward.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.evaluation import evaluate_policy, imagination_calibration
+from diwa.evaluation.branching import branch_episodes, branch_summary, supports_branching
 from diwa.evaluation.rollout import rollout_strip
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
 from diwa.policy import load_policy
@@ -109,6 +114,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             for level in metrics["sensitivity"]:
                 run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
                                  if isinstance(v, float)})
+        if cfg.branch_episodes > 0 and reward_fn is not None and supports_branching(envs[0]):
+            metrics["branching"] = _branching(cfg, params, skill, loaded["base"], envs[0], featurizer, reward_fn, seeds)
+            run.log_metrics({f"branching/{k}/{m}": v for k, block in metrics["branching"]["by_key"].items()
+                             for m, v in block.items() if isinstance(v, float)})
         if "base" in metrics and "finetuned" in metrics:
             metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
             run.log_metrics({"difference": metrics["difference"]})
@@ -151,6 +160,25 @@ def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featur
             base_summary["success_rate"], base_summary["imagination"]["imagined_success_rate"],
             float(np.mean(result.successes)), float(imagined.float().mean()))})
     return levels
+
+
+def _branching(cfg, params, skill: str, policy, env, featurizer: Featurizer, reward_fn, seeds: list[int]) -> dict:
+    """The base policy's first real episodes branched at every decision (evaluate.branch_episodes)."""
+    start = time.perf_counter()
+    branches = branch_episodes(env, policy.act_batch, featurizer, reward_fn, skill=skill,
+                               start_seeds=seeds[:cfg.branch_episodes], noise=cfg.branch_noise,
+                               follow_chunks=cfg.branch_follow_chunks, max_steps=cfg.max_steps,
+                               execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
+                               success_threshold=params.finetune.success_threshold,
+                               sample_latents=params.finetune.sample_latents, seed=params.seed)
+    summary = {"noise": cfg.branch_noise, "follow_chunks": cfg.branch_follow_chunks, **branch_summary(branches),
+               "seconds": time.perf_counter() - start}
+    scene = summary["by_key"].get("scene", {})
+    print(f"branching {skill}: {summary['points']} decisions, scene divergence real {scene.get('real', float('nan')):.4f} "
+          f"imagined {scene.get('imagined', float('nan')):.4f} (correlation {scene.get('correlation')}); "
+          f"{summary['real_flips']} real outcome flips, imagined reward flips with "
+          f"{summary['imagined_flip_given_real_flip']}")
+    return summary
 
 
 if __name__ == "__main__":

@@ -47,6 +47,16 @@ def _mean_levels(runs: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
             for group in zip(*runs)]
 
 
+def _mean_branching(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several seeds' branching blocks: decision and flip counts summed, rates and correlations averaged."""
+    keys = runs[0]["by_key"]
+    return {"points": sum(r["points"] for r in runs), "real_flips": sum(r["real_flips"] for r in runs),
+            "by_key": {k: {m: _mean_of([r["by_key"].get(k, {}).get(m) for r in runs])
+                           for m in ("real", "imagined", "correlation")} for k in keys},
+            **{m: _mean_of([r[m] for r in runs])
+               for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")}}
+
+
 def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, Any]:
     """The report's numbers for one skill: every seed's metrics files, pooled over seeds."""
     evaluations = []
@@ -85,6 +95,10 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     levels = [e.get("sensitivity") for e in evaluations]
     if all(levels):
         row["sensitivity"] = _mean_levels(levels)
+    # the base policy's real episodes branched at every decision: does imagination see what a different action does?
+    branchings = [e.get("branching") for e in evaluations]
+    if all(branchings):
+        row["branching"] = _mean_branching(branchings)
     row["by_seed"] = by_seed
     finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
     if all(f is not None for f in finetunes):
@@ -172,7 +186,39 @@ def markdown(summary: dict[str, Any]) -> str:
                     if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | | |")
     else:
         mean += f" — | — | | | | {_mean_sensitivity(summary)} | | |"
-    return "\n".join(lines + [mean]) + "\n"
+    return "\n".join(lines + [mean]) + "\n" + branching_markdown(summary)
+
+
+def branching_markdown(summary: dict[str, Any]) -> str:
+    """The branch check as a Markdown table (empty when no skill ran it)."""
+    rows = {skill: r["branching"] for skill, r in summary["skills"].items() if "branching" in r}
+    if not rows:
+        return ""
+    keys = list(next(iter(rows.values()))["by_key"])
+
+    def rate(x: float | None) -> str:
+        return "—" if x is None else _pct(x)
+
+    def corr(x: float | None) -> str:
+        return "—" if x is None else f"{x:+.2f}"
+
+    lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, branched at "
+             "every decision: its chunk against the same chunk plus noise, each followed by more policy chunks, for "
+             "real (simulator state restored) and in imagination (from the filtered features).", "",
+             "| skill | decisions | " + " | ".join(f"{k} divergence real / imagined (correlation)" for k in keys)
+             + " | real outcome flips | imagined reward flips if real flip / no real flip |",
+             "| --- | --- | " + " | ".join("---" for _ in keys) + " | --- | --- |"]
+    for skill, b in rows.items():
+        cells = [f"{b['by_key'][k]['real']:.3f} / {b['by_key'][k]['imagined']:.3f} ({corr(b['by_key'][k]['correlation'])})"
+                 if k in b["by_key"] and b["by_key"][k]["real"] is not None else "—" for k in keys]
+        lines.append(f"| {skill} | {b['points']} | " + " | ".join(cells) + f" | {b['real_flips']} | "
+                     f"{rate(b['imagined_flip_given_real_flip'])} / {rate(b['imagined_flip_given_no_real_flip'])} |")
+    mean_corr = [corr(_mean_of([b["by_key"].get(k, {}).get("correlation") for b in rows.values()])) for k in keys]
+    given = [_mean_of([b[m] for b in rows.values()])
+             for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")]
+    lines.append(f"| **mean** | {sum(b['points'] for b in rows.values())} | " + " | ".join(f"({c})" for c in mean_corr)
+                 + f" | {sum(b['real_flips'] for b in rows.values())} | {rate(given[0])} / {rate(given[1])} |")
+    return "\n".join(lines) + "\n"
 
 
 def _sensitivity_cell(levels: list[dict[str, Any]]) -> str:

@@ -250,3 +250,62 @@ def test_sensitivity_compares_imagined_drop_with_real_drop() -> None:
     assert seen["real_drop"] == pytest.approx(0.4) and seen["imagined_drop"] == pytest.approx(0.1)
     assert seen["drop_ratio"] == pytest.approx(0.25)  # imagination saw a quarter of the real loss
     assert sensitivity_summary(0.5, 0.9, 0.6, 0.9)["drop_ratio"] is None  # no real drop: no ratio
+
+
+# ---------------------------------------------------------------- branching: what a different action does
+
+
+def _random_chunks(cond: torch.Tensor) -> torch.Tensor:
+    """A policy that samples from torch's RNG, as a diffusion policy does: (B, To, D) -> (B, 4, A)."""
+    return torch.rand(cond.shape[0], 4, ACTION_DIM) * 2 - 1
+
+
+def _reward(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+    return torch.sigmoid(feats.sum(-1) - starts.sum(-1))  # (B,)
+
+
+def test_unperturbed_branches_are_identical_and_perturbed_ones_diverge(featurizer: Featurizer) -> None:
+    """Noise 0: restoring the simulator and sharing the sampling noise make both branches the same, real and
+    imagined; with noise the arm ends up elsewhere for real at every decision."""
+    from diwa.evaluation.branching import branch_episodes
+
+    env = PlayTableEnv(obs_keys=("proprio", "scene"), skill=SKILL)
+    same = branch_episodes(env, _random_chunks, featurizer, _reward, skill=SKILL, start_seeds=[0, 1], noise=0.0,
+                           follow_chunks=1, max_steps=8, execute=4, obs_horizon=1)
+    assert set(same.real) == {"proprio", "scene"} and len(same.real["proprio"]) == 4  # 2 episodes x 2 decisions
+    for key in same.real:
+        np.testing.assert_array_equal(same.real[key], 0.0)
+        np.testing.assert_array_equal(same.imagined[key], 0.0)
+    assert (same.real_success[:, 0] == same.real_success[:, 1]).all()
+    assert (same.imagined_success[:, 0] == same.imagined_success[:, 1]).all()
+    apart = branch_episodes(env, _random_chunks, featurizer, _reward, skill=SKILL, start_seeds=[0, 1], noise=0.5,
+                            follow_chunks=1, max_steps=8, execute=4, obs_horizon=1)
+    assert (apart.real["proprio"] > 1e-3).all() and (apart.imagined["proprio"] > 0).any()
+
+
+def test_branch_summary_correlates_divergences_and_conditions_flips() -> None:
+    from diwa.evaluation.branching import Branches, branch_summary
+
+    real = np.array([0.0, 0.1, 0.2, 0.3])
+    branches = Branches(real={"scene": real}, imagined={"scene": 2 * real + 1},
+                        real_success=np.array([[1, 1], [1, 0], [0, 1], [0, 0]], bool),
+                        imagined_success=np.array([[1, 0], [1, 1], [0, 1], [0, 0]], bool))
+    summary = branch_summary(branches)
+    assert summary["points"] == 4 and summary["real_flips"] == 2
+    assert summary["by_key"]["scene"] == pytest.approx({"real": 0.15, "imagined": 1.3, "correlation": 1.0})
+    assert summary["imagined_flip_given_real_flip"] == 0.5 and summary["imagined_flip_given_no_real_flip"] == 0.5
+    flat = branch_summary(Branches({"scene": np.zeros(3)}, {"scene": np.ones(3)}, np.zeros((3, 2), bool),
+                                   np.zeros((3, 2), bool)))
+    assert flat["by_key"]["scene"]["correlation"] is None and flat["imagined_flip_given_real_flip"] is None
+
+
+def test_branching_needs_an_env_that_restores_its_state(featurizer: Featurizer) -> None:
+    from diwa.evaluation.branching import branch_episodes, supports_branching
+
+    class Stateless:
+        action_space = None
+
+    assert supports_branching(PlayTableEnv()) and not supports_branching(Stateless())
+    with pytest.raises(TypeError, match="get_state"):
+        branch_episodes(Stateless(), _random_chunks, featurizer, _reward, skill=SKILL, start_seeds=[0], noise=0.3,
+                        follow_chunks=1, max_steps=8, execute=4, obs_horizon=1)

@@ -17,7 +17,11 @@ def _eval(root: Path, skill: str, seed: int, base: int, tuned: int, n: int = 50)
                      "replay": {"given_real_success": 0.5 + seed / 10, "given_real_failure": 0.7},
                      "filtered": {"given_real_success": 0.9, "given_real_failure": 0.2}}
     sensitivity = [{"noise": 0.3, "real_drop": 0.4, "imagined_drop": 0.02 * (seed + 1)}]
-    path.write_text(json.dumps({"base": row(base), "finetuned": row(tuned), "sensitivity": sensitivity}))
+    branching = {"points": 40 + seed, "real_flips": 4, "imagined_flip_given_real_flip": 0.25 * (seed + 1),
+                 "imagined_flip_given_no_real_flip": 0.1,
+                 "by_key": {"scene": {"real": 0.02, "imagined": 0.01, "correlation": 0.1 + 0.2 * seed}}}
+    path.write_text(json.dumps({"base": row(base), "finetuned": row(tuned), "sensitivity": sensitivity,
+                                "branching": branching}))
 
 
 def test_two_seeds_are_pooled_per_skill_with_their_spread(tmp_path: Path) -> None:
@@ -42,6 +46,10 @@ def test_two_seeds_are_pooled_per_skill_with_their_spread(tmp_path: Path) -> Non
     assert "Seeds [0, 1]" in table and "sd over seeds 14" in table and "90% → 90%" in table and "| 55% / 70% · 90% / 20% |" in table
     assert a["sensitivity"] == [pytest.approx({"noise": 0.3, "real_drop": 0.4, "imagined_drop": 0.03})]
     assert table.count("σ 0.3: 40 / 3 pts") == 3  # skills a and b, and their mean
+    assert a["branching"]["points"] == 81 and a["branching"]["real_flips"] == 8  # counts summed over seeds
+    assert a["branching"]["by_key"]["scene"]["correlation"] == pytest.approx(0.2)  # rates averaged
+    assert "| a | 81 | 0.020 / 0.010 (+0.20) | 8 | 38% / 10% |" in table
+    assert "| **mean** | 162 | (+0.20) | 16 | 38% / 10% |" in table
 
 
 def test_a_missing_seed_is_a_clear_error(tmp_path: Path) -> None:

@@ -279,6 +279,12 @@ class EvaluateConfig(_Section):
         "Std of Gaussian noise added to every action of the base policy (data units, clipped to the action bounds): "
         "each level is evaluated for real and in imagination, to see whether imagination ranks a worse policy "
         "below the base (needs imagined_repeats > 0; empty: skip)."))
+    branch_episodes: int = Field(0, ge=0, description=(
+        "Real base-policy episodes (the first start seeds) branched at every decision: the policy's chunk and the "
+        "same chunk plus branch_noise, each followed by branch_follow_chunks policy chunks, for real (the simulator "
+        "state restored) and in imagination; does imagination see what a different action does? (0: skip)."))
+    branch_noise: float = Field(0.3, gt=0.0, description="Std of the Gaussian noise on the branched chunk.")
+    branch_follow_chunks: int = Field(2, ge=0, description="Policy chunks after the branched one, before comparing.")
 
 
 class Params(_Section):
