@@ -174,8 +174,9 @@ def _branching(cfg, params, skill: str, policy, env, featurizer: Featurizer, rew
     summary = {"noise": cfg.branch_noise, "follow_chunks": cfg.branch_follow_chunks, **branch_summary(branches),
                "seconds": time.perf_counter() - start}
     scene = summary["by_key"].get("scene", {})
-    print(f"branching {skill}: {summary['points']} decisions, scene divergence real {scene.get('real', float('nan')):.4f} "
-          f"imagined {scene.get('imagined', float('nan')):.4f} (correlation {scene.get('correlation')}); "
+    print(f"branching {skill}: {summary['points']} decisions, scene divergence real "
+          f"{scene.get('real', float('nan')):.4f} imagined {scene.get('imagined', float('nan')):.4f} "
+          f"(correlation {scene.get('correlation')}); "
           f"{summary['real_flips']} real outcome flips, imagined reward flips with "
           f"{summary['imagined_flip_given_real_flip']}")
     return summary

@@ -189,6 +189,14 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines + [mean]) + "\n" + branching_markdown(summary)
 
 
+def _divergence_cell(block: dict[str, Any] | None) -> str:
+    """'0.007 / 0.010 (+0.26)': mean divergence of the branches real / imagined, and their correlation."""
+    if block is None or block["real"] is None:
+        return "—"
+    corr = "—" if block["correlation"] is None else f"{block['correlation']:+.2f}"
+    return f"{block['real']:.3f} / {block['imagined']:.3f} ({corr})"
+
+
 def branching_markdown(summary: dict[str, Any]) -> str:
     """The branch check as a Markdown table (empty when no skill ran it)."""
     rows = {skill: r["branching"] for skill, r in summary["skills"].items() if "branching" in r}
@@ -202,22 +210,22 @@ def branching_markdown(summary: dict[str, Any]) -> str:
     def corr(x: float | None) -> str:
         return "—" if x is None else f"{x:+.2f}"
 
-    lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, branched at "
-             "every decision: its chunk against the same chunk plus noise, each followed by more policy chunks, for "
-             "real (simulator state restored) and in imagination (from the filtered features).", "",
+    lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, "
+             "branched at every decision: its chunk against the same chunk plus noise, each followed by more policy "
+             "chunks, for real (simulator state restored) and in imagination (from the filtered features).", "",
              "| skill | decisions | " + " | ".join(f"{k} divergence real / imagined (correlation)" for k in keys)
              + " | real outcome flips | imagined reward flips if real flip / no real flip |",
              "| --- | --- | " + " | ".join("---" for _ in keys) + " | --- | --- |"]
     for skill, b in rows.items():
-        cells = [f"{b['by_key'][k]['real']:.3f} / {b['by_key'][k]['imagined']:.3f} ({corr(b['by_key'][k]['correlation'])})"
-                 if k in b["by_key"] and b["by_key"][k]["real"] is not None else "—" for k in keys]
+        cells = [_divergence_cell(b["by_key"].get(k)) for k in keys]
         lines.append(f"| {skill} | {b['points']} | " + " | ".join(cells) + f" | {b['real_flips']} | "
                      f"{rate(b['imagined_flip_given_real_flip'])} / {rate(b['imagined_flip_given_no_real_flip'])} |")
     mean_corr = [corr(_mean_of([b["by_key"].get(k, {}).get("correlation") for b in rows.values()])) for k in keys]
     given = [_mean_of([b[m] for b in rows.values()])
              for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")]
-    lines.append(f"| **mean** | {sum(b['points'] for b in rows.values())} | " + " | ".join(f"({c})" for c in mean_corr)
-                 + f" | {sum(b['real_flips'] for b in rows.values())} | {rate(given[0])} / {rate(given[1])} |")
+    points, flips = sum(b["points"] for b in rows.values()), sum(b["real_flips"] for b in rows.values())
+    lines.append(f"| **mean** | {points} | " + " | ".join(f"({c})" for c in mean_corr)
+                 + f" | {flips} | {rate(given[0])} / {rate(given[1])} |")
     return "\n".join(lines) + "\n"
 
 

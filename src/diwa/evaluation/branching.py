@@ -38,6 +38,11 @@ def supports_branching(env: Any) -> bool:
     return callable(getattr(inner, "get_state", None)) and callable(getattr(inner, "set_state", None))
 
 
+def _frame(featurizer: Featurizer, obs: dict) -> dict[str, np.ndarray]:
+    """One env's observation as the featurizer's batch of one: {key: (1, ...)}."""
+    return {k: np.asarray(obs[k])[None] for k in featurizer.model.obs_shapes}
+
+
 def _chunk(act_batch: ChunkFn, history: list[torch.Tensor], obs_horizon: int, execute: int, seed: int,
            device: torch.device) -> np.ndarray:
     """The policy's chunk for one env from its last obs_horizon features, sampled with a fixed seed."""
@@ -49,15 +54,13 @@ def _chunk(act_batch: ChunkFn, history: list[torch.Tensor], obs_horizon: int, ex
 def _real_branch(env: Any, featurizer: Featurizer, state: Any, history: list[torch.Tensor], first: np.ndarray,
                  follow: Callable[[list[torch.Tensor], int], np.ndarray], chunks: int) -> tuple[dict, bool]:
     """Execute `first` then `chunks` policy chunks for real; the last observation and whether the oracle fired."""
-    keys = list(featurizer.model.obs_shapes)
     history, success, obs = list(history), False, {}
     for c in range(chunks + 1):
         actions = first if c == 0 else follow(history, c)
         for action in actions:
             obs, _, _, _, info = env.step(action)
             success |= bool(info.get("success", False))
-            state, feats = featurizer.step(state, {k: np.asarray(obs[k])[None] for k in keys}, action[None],
-                                           np.zeros(1, dtype=bool))
+            state, feats = featurizer.step(state, _frame(featurizer, obs), action[None], np.zeros(1, dtype=bool))
             history.append(torch.as_tensor(feats[0]))
     return obs, success
 
@@ -92,7 +95,7 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
     real_success, imagined_success = [], []
     for episode, start_seed in enumerate(start_seeds):
         obs, _ = env.reset(seed=int(start_seed), options={"skill": skill})
-        state, feats = featurizer.step(featurizer.initial(1), {k: np.asarray(obs[k])[None] for k in featurizer.model.obs_shapes},
+        state, feats = featurizer.step(featurizer.initial(1), _frame(featurizer, obs),
                                        np.zeros((1, env.action_space.shape[0]), np.float32), np.ones(1, dtype=bool))
         start = torch.as_tensor(feats[0])
         history = [start] * obs_horizon  # padded by repeating the first frame, as in training and evaluation
@@ -100,7 +103,8 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
             base_seed = seed + 100_003 * episode + 101 * decision
 
             def follow(h: list[torch.Tensor], c: int, base_seed: int = base_seed) -> np.ndarray:
-                return _chunk(act_batch, h, obs_horizon, execute, base_seed + c, featurizer.device)  # the same noise in both branches
+                # the same sampling noise in both branches
+                return _chunk(act_batch, h, obs_horizon, execute, base_seed + c, featurizer.device)
 
             chunk = follow(history, 0)
             noisy = np.clip(chunk + noise * rng.standard_normal(chunk.shape), low, high).astype(np.float32)
@@ -123,8 +127,7 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
             for action in chunk:
                 obs, _, _, _, info = env.step(action)
                 done |= bool(info.get("success", False))
-                state, feats = featurizer.step(state, {k: np.asarray(obs[k])[None] for k in featurizer.model.obs_shapes},
-                                               action[None], np.zeros(1, dtype=bool))
+                state, feats = featurizer.step(state, _frame(featurizer, obs), action[None], np.zeros(1, dtype=bool))
                 history.append(torch.as_tensor(feats[0]))
             if done:
                 break
