@@ -142,6 +142,8 @@ finetune:
   clip_rate: 3.0
   bc_alpha: 0.05
   target_kl: 0.1       # null: no early stopping on KL
+                       # Measured (4 skills, validation starts): actor_lr 1e-3, clip 0.2, no KL stop, bc_alpha 0 -> real
+                       # success -59 pts with the classifier, -60.5 with decoded_oracle; imagined success stays 54-100%
   update_epochs: 5
   minibatch: 3600      # (decision, denoising step) samples per PPO minibatch
   reward_scaling: true
