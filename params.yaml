@@ -173,4 +173,4 @@ evaluate:
                            # imagination see that it got worse? ([] to skip; ~10 s per skill)
   branch_episodes: 10    # branch 10 real base episodes at every decision: chunk vs chunk + N(0, branch_noise^2), each
   branch_noise: 0.3      # followed by branch_follow_chunks policy chunks, real and imagined: do the two branches' real
-  branch_follow_chunks: 2  # and imagined divergences correlate, do real outcome flips flip the reward? (~25 s per skill)
+  branch_follow_chunks: 2  # and imagined divergences correlate, do real outcome flips flip the reward? (14-23 s per skill)

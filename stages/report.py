@@ -189,12 +189,16 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines + [mean]) + "\n" + branching_markdown(summary)
 
 
+def _signed(x: float | None) -> str:
+    """'+0.26' ('—' for None): a correlation."""
+    return "—" if x is None else f"{x:+.2f}"
+
+
 def _divergence_cell(block: dict[str, Any] | None) -> str:
     """'0.007 / 0.010 (+0.26)': mean divergence of the branches real / imagined, and their correlation."""
     if block is None or block["real"] is None:
         return "—"
-    corr = "—" if block["correlation"] is None else f"{block['correlation']:+.2f}"
-    return f"{block['real']:.3f} / {block['imagined']:.3f} ({corr})"
+    return f"{block['real']:.3f} / {block['imagined']:.3f} ({_signed(block['correlation'])})"
 
 
 def branching_markdown(summary: dict[str, Any]) -> str:
@@ -207,9 +211,6 @@ def branching_markdown(summary: dict[str, Any]) -> str:
     def rate(x: float | None) -> str:
         return "—" if x is None else _pct(x)
 
-    def corr(x: float | None) -> str:
-        return "—" if x is None else f"{x:+.2f}"
-
     lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, "
              "branched at every decision: its chunk against the same chunk plus noise, each followed by more policy "
              "chunks, for real (simulator state restored) and in imagination (from the filtered features).", "",
@@ -220,7 +221,7 @@ def branching_markdown(summary: dict[str, Any]) -> str:
         cells = [_divergence_cell(b["by_key"].get(k)) for k in keys]
         lines.append(f"| {skill} | {b['points']} | " + " | ".join(cells) + f" | {b['real_flips']} | "
                      f"{rate(b['imagined_flip_given_real_flip'])} / {rate(b['imagined_flip_given_no_real_flip'])} |")
-    mean_corr = [corr(_mean_of([b["by_key"].get(k, {}).get("correlation") for b in rows.values()])) for k in keys]
+    mean_corr = [_signed(_mean_of([b["by_key"].get(k, {}).get("correlation") for b in rows.values()])) for k in keys]
     given = [_mean_of([b[m] for b in rows.values()])
              for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")]
     points, flips = sum(b["points"] for b in rows.values()), sum(b["real_flips"] for b in rows.values())

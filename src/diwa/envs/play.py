@@ -72,9 +72,6 @@ def _shortened_phases(phases: list[Phase], rng: np.random.Generator, shortfall: 
     if first is None or first == 0:
         return phases
     motion = phases[first].target - phases[first - 1].target  # (3,) the push, pull or press
-    length = float(np.linalg.norm(motion))
-    if length < 1e-6:
-        return phases
     back = -motion * rng.uniform(*shortfall)
     return phases[:first] + [dataclasses.replace(p, target=p.target + back) for p in phases[first:]]
 
@@ -94,7 +91,8 @@ class PlayAgent:
         if jitter_std < 0:
             raise ValueError(f"jitter_std must be >= 0, got {jitter_std}")
         if len(partial_shortfall) != 2 or not 0.0 <= partial_shortfall[0] <= partial_shortfall[1] <= 1.0:
-            raise ValueError(f"partial_shortfall must be [low, high] with 0 <= low <= high <= 1, got {partial_shortfall}")
+            raise ValueError("partial_shortfall must be [low, high] with 0 <= low <= high <= 1, "
+                             f"got {partial_shortfall}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
         # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
         # shallow presses. The world model learns from them that getting close is not the same as succeeding.

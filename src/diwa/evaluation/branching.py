@@ -32,10 +32,14 @@ class Branches:
     imagined_success: np.ndarray  # (P, 2) the reward fired at a chunk end of imagined branch A / B
 
 
+def _sim(env: Any) -> Any:
+    """The env under its wrappers: where get_state / set_state live."""
+    return getattr(env, "unwrapped", env)
+
+
 def supports_branching(env: Any) -> bool:
     """True when the env can save and restore its full simulator state (get_state / set_state)."""
-    inner = getattr(env, "unwrapped", env)
-    return callable(getattr(inner, "get_state", None)) and callable(getattr(inner, "set_state", None))
+    return callable(getattr(_sim(env), "get_state", None)) and callable(getattr(_sim(env), "set_state", None))
 
 
 def _frame(featurizer: Featurizer, obs: dict) -> dict[str, np.ndarray]:
@@ -51,24 +55,31 @@ def _chunk(act_batch: ChunkFn, history: list[torch.Tensor], obs_horizon: int, ex
     return act_batch(cond)[0, :execute].detach().cpu().numpy().astype(np.float32)  # (Ta, A)
 
 
-def _real_branch(env: Any, featurizer: Featurizer, state: Any, history: list[torch.Tensor], first: np.ndarray,
-                 follow: Callable[[list[torch.Tensor], int], np.ndarray], chunks: int) -> tuple[dict, bool]:
-    """Execute `first` then `chunks` policy chunks for real; the last observation and whether the oracle fired."""
-    history, success, obs = list(history), False, {}
-    for c in range(chunks + 1):
-        actions = first if c == 0 else follow(history, c)
-        for action in actions:
-            obs, _, _, _, info = env.step(action)
-            success |= bool(info.get("success", False))
-            state, feats = featurizer.step(state, _frame(featurizer, obs), action[None], np.zeros(1, dtype=bool))
-            history.append(torch.as_tensor(feats[0]))
-    return obs, success
+@dataclass
+class _Real:
+    """Where a real episode stands: the filter's state, the features so far, the last observation, success so far."""
+
+    state: Any
+    history: list[torch.Tensor]
+    obs: dict
+    success: bool = False
+
+
+def _step_chunk(env: Any, featurizer: Featurizer, at: _Real, actions: np.ndarray) -> _Real:
+    """Execute `actions` (Ta, A) for real from `at`, filtering every frame; a new _Real (`at` is left as it was)."""
+    state, history, obs, success = at.state, list(at.history), at.obs, at.success
+    for action in actions:
+        obs, _, _, _, info = env.step(action)
+        success |= bool(info.get("success", False))
+        state, feats = featurizer.step(state, _frame(featurizer, obs), action[None], np.zeros(1, dtype=bool))
+        history.append(torch.as_tensor(feats[0]))
+    return _Real(state, history, obs, success)
 
 
 def _imagined_branch(featurizer: Featurizer, reward_fn: RewardFn, history: list[torch.Tensor], start: torch.Tensor,
                      first: np.ndarray, follow: Callable[[list[torch.Tensor], int], np.ndarray], chunks: int,
                      threshold: float, sample: bool) -> tuple[dict[str, np.ndarray], bool]:
-    """The same in the prior from the decision's features: the last decoded frame and whether the reward fired."""
+    """A branch in the prior from the decision's features: the last decoded frame and whether the reward fired."""
     history, success = list(history), False
     for c in range(chunks + 1):
         actions = first if c == 0 else follow(history, c)
@@ -86,7 +97,7 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
     """Branch every decision of one real episode per start seed (one env; its state is saved and restored)."""
     if not supports_branching(env):
         raise TypeError(f"{type(env).__name__} has no get_state / set_state: the branch check needs to restore states")
-    sim = env.unwrapped if hasattr(env, "unwrapped") else env
+    sim = _sim(env)
     keys = [k for k, shape in featurizer.model.obs_shapes.items() if len(shape) == 1]  # vector observations
     low, high = env.action_space.low, env.action_space.high
     rng = np.random.default_rng(seed)
@@ -98,7 +109,7 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
         state, feats = featurizer.step(featurizer.initial(1), _frame(featurizer, obs),
                                        np.zeros((1, env.action_space.shape[0]), np.float32), np.ones(1, dtype=bool))
         start = torch.as_tensor(feats[0])
-        history = [start] * obs_horizon  # padded by repeating the first frame, as in training and evaluation
+        at = _Real(state, [start] * obs_horizon, obs)  # padded by repeating the first frame, as in evaluation
         for decision in range(-(-max_steps // execute)):
             base_seed = seed + 100_003 * episode + 101 * decision
 
@@ -106,30 +117,29 @@ def branch_episodes(env: Any, act_batch: ChunkFn, featurizer: Featurizer, reward
                 # the same sampling noise in both branches
                 return _chunk(act_batch, h, obs_horizon, execute, base_seed + c, featurizer.device)
 
-            chunk = follow(history, 0)
+            chunk = follow(at.history, 0)
             noisy = np.clip(chunk + noise * rng.standard_normal(chunk.shape), low, high).astype(np.float32)
             saved = sim.get_state()
             ends, outcomes = [], []
             for first in (chunk, noisy):
                 sim.set_state(saved)
-                end, success = _real_branch(env, featurizer, state, history, first, follow, follow_chunks)
-                ends.append(end)
-                outcomes.append(success)
-            dreams = [_imagined_branch(featurizer, reward_fn, history, start, first, follow, follow_chunks,
+                now = _step_chunk(env, featurizer, _Real(at.state, at.history, at.obs), first)
+                if first is chunk:  # the episode goes on from here, with the policy's own chunk
+                    resume, after_chunk = sim.get_state(), now
+                for c in range(1, follow_chunks + 1):
+                    now = _step_chunk(env, featurizer, now, follow(now.history, c))
+                ends.append(now.obs)
+                outcomes.append(now.success)
+            dreams = [_imagined_branch(featurizer, reward_fn, at.history, start, first, follow, follow_chunks,
                                        success_threshold, sample_latents) for first in (chunk, noisy)]
             for k in keys:
                 real[k].append(float(np.linalg.norm(np.asarray(ends[0][k]) - np.asarray(ends[1][k]))))
                 imagined[k].append(float(np.linalg.norm(dreams[0][0][k] - dreams[1][0][k])))
             real_success.append(outcomes)
             imagined_success.append([dreams[0][1], dreams[1][1]])
-            sim.set_state(saved)  # the episode goes on with the policy's own chunk
-            done = False
-            for action in chunk:
-                obs, _, _, _, info = env.step(action)
-                done |= bool(info.get("success", False))
-                state, feats = featurizer.step(state, _frame(featurizer, obs), action[None], np.zeros(1, dtype=bool))
-                history.append(torch.as_tensor(feats[0]))
-            if done:
+            sim.set_state(resume)
+            at = after_chunk
+            if at.success:
                 break
     return Branches({k: np.array(v) for k, v in real.items()}, {k: np.array(v) for k, v in imagined.items()},
                     np.array(real_success, dtype=bool).reshape(-1, 2),
