@@ -65,6 +65,27 @@ stages:
       - data/plots/world_model_open_loop.png:
           cache: false
 
+  train_dynamics:
+    cmd: python -m stages.train_dynamics
+    deps:
+      - data/play.hdf5
+      - src/diwa/world_model/state_dynamics.py
+      - src/diwa/data/sequences.py
+      - stages/train_dynamics.py
+    params:
+      - seed
+      - dynamics
+      - policy.execute
+      - world_model.val_fraction
+    outs:
+      - data/dynamics.pt
+    metrics:
+      - data/metrics/dynamics.json:
+          cache: false
+    plots:
+      - data/plots/dynamics_forecast.png:
+          cache: false
+
   encode_demos:
     foreach: ${demos.skills}
     do:
@@ -148,10 +169,14 @@ stages:
     cmd: python -m stages.finetune --skill ${item.skill} --seed ${item.seed}
     deps:
       - data/world_model.pt
+      - data/dynamics.pt
       - data/reward/${item.skill}.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/latents/${item.skill}.hdf5
       - data/latents/play.hdf5
+      - data/demos/${item.skill}.hdf5
+      - data/play.hdf5
+      - src/diwa/world_model/state_dynamics.py
       - src/diwa/rl
       - src/diwa/policy
       - src/diwa/reward

@@ -76,6 +76,17 @@ world_model:
   eval_windows: 128
   eval_samples: 8      # open-loop point forecast: the mean of 8 sampled futures (modes and one sample reported too)
 
+# dynamics MLP on the observed vector state (proprio, scene): predicts every frame of a policy chunk; what
+# imagination steps with when finetune.dynamics is `state` (the RSSM's posterior filters its predicted frames)
+dynamics:
+  keys: [proprio, scene]  # the state, in this order; must be the world model's obs_keys
+  hidden: 512
+  layers: 3
+  steps: 4000
+  batch: 1024
+  lr: 1.0e-3
+  eval_chunks: 8       # held-out forecast, chained chunk by chunk
+
 # reward classifier on world-model latents: NT-Xent + cross-entropy (paper: [512, 512] + [512, 512])
 classifier:
   embed: [256, 256]
@@ -155,6 +166,8 @@ finetune:
                        # (validation starts, 8 x 50): fine-tuned - base +3.0 pts with it, +3.0 with the classifier
   sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
                           # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
+  dynamics: rssm       # rssm: imagine with the world model's prior; state: with the dynamics MLP (data/dynamics.pt),
+                       # its frames filtered by the RSSM posterior (decoded_oracle then reads the imagined state's scene)
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
                   turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1 min/skill here); [] to skip
   online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps

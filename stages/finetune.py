@@ -4,6 +4,8 @@ No simulator is built or stepped: start states are features of real frames from 
 (every demo's first frame, and play frames where the skill's precondition holds), chunks run in the
 world model's prior, and the reward is the latent success classifier at each chunk's end
 (`finetune.reward: decoded_oracle` swaps in the skill's oracle on the decoded scene, an ablation).
+With `finetune.dynamics: state` the chunks run in the state dynamics MLP (data/dynamics.pt) instead,
+its predicted frames filtered by the RSSM's posterior.
 """
 from __future__ import annotations
 
@@ -16,38 +18,123 @@ import torch
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.data.labels import precondition_mask
+from diwa.errors import ConfigError, DataError
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.rl.dream import DreamEnv
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
+from diwa.rl.state_dream import StateDreamEnv
 from diwa.tracking import stage_run
+from diwa.world_model.state_dynamics import load_dynamics, stack_state
 from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, reward_function, run_key, run_main,
                            save_figure, save_torch, seeded_params, skill_argument, skill_spec, write_json)
 
 PLAY_LATENTS = "data/latents/play.hdf5"
+PLAY = "data/play.hdf5"
+DYNAMICS = "data/dynamics.pt"
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
           "value_loss", "policy_loss", "bc_loss", "std", "ratio", "epochs", "seconds", "episodes")
 
 
 
-def start_features(skill_name: str, spec, root, max_play: int, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    """Imagination start states (N, D): every demo's first frame plus play frames meeting the precondition."""
+def start_features(skill_name: str, spec, root, max_play: int, rng: np.random.Generator,
+                   state_keys: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """Imagination start states (N, D): every demo's first frame plus play frames meeting the precondition.
+
+    With `state_keys`, also those frames' vector states (N, S) (stack_state of the recorded obs), for
+    the state dynamics model; None otherwise.
+    """
     with EpisodeReader(root / f"data/latents/{skill_name}.hdf5", kind="latents") as reader:
         demo_starts = reader.array("start_features")  # (N, D)
     index = {name: sl.start for name, (key, sl) in spec.tracked_objects.items() if key == "scene"}
-    play_starts = []
+    play_starts, play_states = [], []
     if max_play > 0:
+        recorded = _play_states(root, state_keys) if state_keys else {}
         with EpisodeReader(root / PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
             for episode in reader:
                 mask = precondition_mask(spec.skills[skill_name], episode.obs["scene"], index)
                 if mask is not None:
                     play_starts.append(episode.obs["features"][mask])
+                    if state_keys:
+                        play_states.append(_match(recorded, episode.obs["scene"])[mask])
     play = np.concatenate(play_starts) if play_starts else np.zeros((0, demo_starts.shape[1]), np.float32)
+    pick = np.arange(len(play))
     if len(play) > max_play:
-        play = play[rng.choice(len(play), max_play, replace=False)]
-    return np.concatenate([demo_starts, play]).astype(np.float32), {"demo_starts": len(demo_starts),
-                                                                     "play_starts": len(play)}
+        pick = rng.choice(len(play), max_play, replace=False)
+        play = play[pick]
+    counts = {"demo_starts": len(demo_starts), "play_starts": len(play)}
+    if not state_keys:
+        return np.concatenate([demo_starts, play]).astype(np.float32), None, counts
+    with EpisodeReader(root / f"data/demos/{skill_name}.hdf5", kind="demos", required_obs=state_keys) as reader:
+        demo_states = np.stack([stack_state({k: ep.obs[k][0] for k in state_keys}, state_keys) for ep in reader])
+    if len(demo_states) != len(demo_starts):
+        raise DataError(f"data/demos/{skill_name}.hdf5 has {len(demo_states)} demos but its latents "
+                        f"{len(demo_starts)} start features: re-run encode_demos")
+    width = len(demo_states[0])
+    states = np.concatenate([demo_states] + ([np.concatenate(play_states)[pick]] if play_states else
+                                             [np.zeros((0, width), np.float32)]))
+    return np.concatenate([demo_starts, play]).astype(np.float32), states.astype(np.float32), counts
+
+
+def _play_states(root, keys: Sequence[str]) -> dict[bytes, np.ndarray]:
+    """Play episodes' vector states (T, S), keyed by their scene array's bytes (encode_play may reorder episodes)."""
+    with EpisodeReader(root / PLAY, kind="play", required_obs=list(keys) + ["scene"]) as reader:
+        return {np.ascontiguousarray(ep.obs["scene"]).tobytes(): stack_state(ep.obs, keys) for ep in reader}
+
+
+def _match(recorded: dict[bytes, np.ndarray], scene: np.ndarray) -> np.ndarray:
+    states = recorded.get(np.ascontiguousarray(scene).tobytes())
+    if states is None:
+        raise DataError(f"{PLAY_LATENTS} has an episode that {PLAY} does not: re-run encode_play")
+    return states
+
+
+def _imagined_envs(cfg, skill: str, spec, root, world_model, reward_fn, policy, rng: np.random.Generator, device,
+                   seed: int) -> tuple[DreamEnv | StateDreamEnv, dict]:
+    """The imagined envs finetune.dynamics asks for, and how many demo and play starts they draw from."""
+    generator = torch.Generator().manual_seed(seed)
+    if cfg.dynamics == "rssm":
+        starts, _, counts = start_features(skill, spec, root, cfg.play_starts, rng)
+        return DreamEnv(world_model, reward_fn, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
+                        max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
+                        success_threshold=cfg.success_threshold, sample_latents=cfg.sample_latents,
+                        success_frames=cfg.success_frames, generator=generator), counts
+    if policy.cfg.obs_horizon != 1 or cfg.success_frames != 1 or cfg.sample_latents:
+        raise ConfigError("finetune.dynamics: state supports policy.obs_horizon 1, finetune.success_frames 1 and "
+                          "finetune.sample_latents false")
+    dynamics, keys = load_dynamics(str(root / DYNAMICS), device)
+    if set(keys) != set(world_model.obs_shapes):
+        raise ConfigError(f"{DYNAMICS} models {keys}, the world model filters {list(world_model.obs_shapes)}: "
+                          "set dynamics.keys to the world model's obs_keys")
+    if dynamics.chunk != policy.cfg.execute:
+        raise ConfigError(f"{DYNAMICS} predicts chunks of {dynamics.chunk} actions, the policy executes "
+                          f"{policy.cfg.execute}: re-run train_dynamics")
+    starts, states, counts = start_features(skill, spec, root, cfg.play_starts, rng, state_keys=keys)
+    feats = torch.from_numpy(starts).to(device)
+    state_reward = None
+    if cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
+        state_reward = _state_oracle(spec.skills[skill].success, keys, world_model)
+    return StateDreamEnv(world_model, dynamics, feats, torch.from_numpy(states).to(device),
+                         world_model.rssm.split_features(feats), num_envs=cfg.envs,
+                         max_episode_steps=cfg.max_episode_steps, obs_keys=tuple(keys),
+                         reward_fn=None if state_reward else reward_fn, state_reward=state_reward,
+                         success_threshold=cfg.success_threshold, generator=generator), counts
+
+
+def _state_oracle(oracle, keys: Sequence[str], world_model):
+    """The skill's oracle on imagined states (B, S) against start states (B, S): P in {0, 1} (B,)."""
+    if "scene" not in keys:
+        raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
+    offset = sum(world_model.obs_shapes[k][0] for k in keys[: list(keys).index("scene")])
+    width = world_model.obs_shapes["scene"][0]
+
+    def probability(states: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        now = states[:, offset: offset + width].double().cpu().numpy()
+        start = starts[:, offset: offset + width].double().cpu().numpy()
+        return torch.tensor([float(oracle(s, n)) for s, n in zip(start, now)], device=states.device)
+
+    return probability
 
 
 def _curve_plot(history: list[dict], skill: str):
@@ -81,12 +168,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     world_model.requires_grad_(False)
     reward_fn = reward_function(cfg, skill, spec, world_model, device)
     policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
-    starts, start_counts = start_features(skill, spec, root, cfg.play_starts, rng)
-    env = DreamEnv(world_model, reward_fn, torch.from_numpy(starts).to(device), num_envs=cfg.envs,
-                   max_episode_steps=cfg.max_episode_steps, obs_horizon=policy.cfg.obs_horizon,
-                   success_threshold=cfg.success_threshold, sample_latents=cfg.sample_latents,
-                   success_frames=cfg.success_frames,
-                   generator=torch.Generator().manual_seed(params.seed))
+    env, start_counts = _imagined_envs(cfg, skill, spec, root, world_model, reward_fn, policy, rng, device,
+                                       params.seed)
     ppo = DiffusionPPO(policy, cfg, device)
     section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), **start_counts}
     with stage_run("finetune", repo_root=root, cfg=params.tracking, params=section, skill=skill,

@@ -5,6 +5,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -22,6 +23,7 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
                         "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
                         "eval_horizons": [1, 2, 4, 8], "eval_windows": 8},
+        "dynamics": {"hidden": 32, "layers": 2, "steps": 20, "batch": 64, "eval_chunks": 2},
         "classifier": {"embed": [32], "head": [32], "embed_dim": 16, "steps": 30, "batch": 32},
         "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
@@ -75,6 +77,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert not list((work / "data").rglob("*.tmp-*")), "a partial file was left behind"
     play = json.loads((work / "data/metrics/play.json").read_text())
     assert play["frames"] == 180 and play["episodes"] == 3 and "drawer" in play["object_motion_fraction"]
+    dynamics = json.loads((work / "data/metrics/dynamics.json").read_text())
+    assert dynamics["horizons_in_chunks"] == [1, 2] and set(dynamics["forecast"]) == {"proprio", "scene"}
+    assert all(len(errs["model_error"]) == 2 for errs in dynamics["forecast"].values())
     wm = json.loads((work / "data/metrics/world_model.json").read_text())
     assert wm["open_loop"]["horizons"] == [1, 2, 4, 8] and len(wm["open_loop"]["model_error"]) == 4
     assert np.isfinite(wm["val_loss"])
@@ -123,6 +128,13 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert "Data and pipelines are up to date" in second.stdout
     assert "Running stage" not in second.stdout
 
+    # the other imagination (finetune.dynamics) through the same stage, outside the DAG
+    other = "rssm" if params["finetune"]["dynamics"] == "state" else "state"
+    _sh([sys.executable, "-m", "stages.finetune", "--skill", "turn_on_led", "--seed", "0", "--set",
+         f"finetune.dynamics={other}"], work, env)
+    again = json.loads((work / "data/metrics/finetune/turn_on_led/seed0.json").read_text())
+    assert again["env_steps"] == 0 and len(again["history"]) == 2
+
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
@@ -132,6 +144,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
             "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
             "pretrain_policy@turn_on_led-0", "pretrain_policy@turn_on_led-1", "finetune@open_drawer-1",
-            "evaluate@turn_on_led-0", "report"} <= names
+            "evaluate@turn_on_led-0", "report", "train_dynamics"} <= names
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"

@@ -12,6 +12,7 @@ from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
+from diwa.rl.state_dream import StateDreamEnv
 from diwa.world_model.train import build_world_model
 
 torch.set_num_threads(1)
@@ -424,3 +425,62 @@ def test_filtered_successes_apply_the_success_rule_at_chunk_ends_and_the_last_fr
     assert filtered_successes(reward_fn, [episode(0, 0, 0, 0.1, 0.9), episode(0, 0, 0, 0.8, 0.9)], execute=4,
                               success_frames=2).tolist() == [False, True]
 
+
+
+# ---------------------------------------------------------------- imagination with state dynamics
+
+
+def _state_world_model(seed: int = 0):
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build_world_model({"proprio": (3,), "scene": (2,)}, ACTION_DIM, TINY_WM)
+
+
+class _Drift(torch.nn.Module):
+    """A stand-in ChunkDynamics: every action adds its sum to every state dim (frames (B, Ta, S))."""
+
+    chunk = 2
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return state[:, None] + actions.sum(-1, keepdim=True).cumsum(1)
+
+
+def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_state() -> None:
+    model = _state_world_model()
+    gen = torch.Generator().manual_seed(0)
+    states = torch.randn(6, 5, generator=gen)  # proprio (3) + scene (2)
+    filt = model.rssm.initial(6, torch.device("cpu"))
+    filt.h = torch.randn(6, TINY_WM.deter, generator=gen)
+    feats = filt.features()
+    seen = {}
+
+    def reached(now: torch.Tensor, start: torch.Tensor) -> torch.Tensor:  # success: scene dim 0 rose by 1
+        seen["start"] = start.clone()
+        return (now[:, 3] - start[:, 3] > 1.0).float()
+
+    env = StateDreamEnv(model, _Drift(), feats, states, filt, num_envs=2, max_episode_steps=4, state_reward=reached,
+                        generator=torch.Generator().manual_seed(1))
+    obs = env.reset(torch.tensor([0, 1]))
+    torch.testing.assert_close(obs[:, 0], feats[:2])
+    chunk = torch.tensor([[[0.5, 0.5], [0.5, 0.5]], [[0.0, 0.0], [0.1, 0.0]]])  # env 0 drifts +2, env 1 +0.1
+    expected = type(filt)(filt.h[:2].clone(), filt.z[:2].clone())
+    frames = _Drift()(states[:2], chunk)
+    embeds = model.embed({"proprio": frames[..., :3], "scene": frames[..., 3:]})
+    for j in range(2):  # what the RSSM's posterior makes of the predicted frames
+        expected, _ = model.rssm.obs_step(expected, chunk[:, j], embeds[:, j], torch.zeros(2, dtype=torch.bool),
+                                          sample=False)
+    out = env.step(chunk)
+    torch.testing.assert_close(out.final_obs[:, 0], expected.features())
+    torch.testing.assert_close(seen["start"], states[:2])  # the reward reads each env's own start state
+    assert out.terminated.tolist() == [True, False] and out.reward.tolist() == [1.0, 0.0]
+    assert out.truncated.tolist() == [False, False]
+    assert bool((feats == out.obs[0, 0]).all(1).any())  # env 0 auto-reset to a start
+    torch.testing.assert_close(out.obs[1], out.final_obs[1])
+    torch.testing.assert_close(env.states[1], frames[1, -1])  # env 1 goes on from its predicted state
+    out = env.step(torch.zeros(2, 2, ACTION_DIM))
+    assert out.truncated.tolist() == [False, True]  # env 1: 4 env steps without success
+    with pytest.raises(ValueError, match="exactly one"):
+        StateDreamEnv(model, _Drift(), feats, states, filt, num_envs=2, max_episode_steps=4)
+    with pytest.raises(ValueError, match="pair up"):
+        StateDreamEnv(model, _Drift(), feats, states[:3], filt, num_envs=2, max_episode_steps=4,
+                      state_reward=reached)

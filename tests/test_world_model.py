@@ -228,3 +228,33 @@ def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> 
     open_loop.backward()
     grad = model.rssm.prior_net[-1].weight.grad
     assert grad is not None and grad.abs().sum() > 0  # one-step KL is no longer the prior's only teacher
+
+
+def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_path) -> None:
+    from diwa.world_model.state_dynamics import (dynamics_checkpoint, forecast_errors, load_dynamics,
+                                                 train_chunk_dynamics)
+
+    rng = np.random.default_rng(0)
+
+    def episode(length: int = 40) -> tuple[np.ndarray, np.ndarray]:  # a point pushed by its action, one dim static
+        actions = rng.uniform(-1, 1, (length, 1)).astype(np.float32)
+        pos = np.concatenate([[0.0], np.cumsum(0.1 * actions[:-1, 0])])
+        return np.stack([pos, np.full(length, 0.5)], 1).astype(np.float32), actions
+
+    train = [episode() for _ in range(30)]
+    held_out = [episode() for _ in range(5)]
+    torch.manual_seed(0)
+    model = train_chunk_dynamics([s for s, _ in train], [a for _, a in train], 2, steps=300, batch=128, hidden=32,
+                                 layers=2)
+    errors = forecast_errors(model, [s for s, _ in held_out], [a for _, a in held_out],
+                             {"point": slice(0, 1), "static": slice(1, 2)}, np.array([0.1, 1.0]), chunks=3)
+    point = errors["point"]
+    assert len(point["model_error"]) == len(point["copy_last_error"]) == 3
+    assert all(m < 0.2 * c for m, c in zip(point["model_error"], point["copy_last_error"]))  # it learnt the push
+    assert point["copy_last_error"][0] < point["copy_last_error"][-1]  # the baseline degrades with horizon
+    assert errors["static"]["copy_last_error"] == [0.0, 0.0, 0.0]
+    torch.save(dynamics_checkpoint(model, ["point"]), tmp_path / "dyn.pt")
+    loaded, keys = load_dynamics(str(tmp_path / "dyn.pt"))
+    state, actions = torch.zeros(4, 2), torch.ones(4, 2, 1)
+    assert keys == ["point"] and loaded(state, actions).shape == (4, 2, 2)
+    torch.testing.assert_close(loaded(state, actions), model(state, actions))

@@ -144,6 +144,19 @@ class WorldModelConfig(_Section):
     eval_samples: int = Field(8, ge=1, description="Sampled futures averaged into the open-loop point forecast.")
 
 
+class DynamicsConfig(_Section):
+    """A dynamics MLP on the observed vector state (state_dynamics.ChunkDynamics), an alternative to the RSSM prior."""
+
+    keys: Annotated[list[ObsKey], Unique] = Field(
+        ["proprio", "scene"], min_length=1, description="Vector observation keys that make the state (in this order).")
+    hidden: int = Field(512, ge=1, description="Hidden width.")
+    layers: int = Field(3, ge=1, description="Hidden layers.")
+    steps: int = Field(4000, ge=1, description="Training steps.")
+    batch: int = Field(1024, ge=1, description="Windows per batch.")
+    lr: float = Field(1e-3, gt=0.0, description="Adam learning rate (cosine decay to lr/100).")
+    eval_chunks: int = Field(8, ge=1, description="Held-out forecast horizon in chunks (chained predictions).")
+
+
 class ClassifierConfig(_Section):
     """Latent success classifier (the reward)."""
 
@@ -250,6 +263,9 @@ class FinetuneConfig(_Section):
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
                                 "successful for the reward (1: the chunk's last frame only).")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
+    dynamics: Literal["rssm", "state"] = Field(
+        "rssm", description="What steps imagination: the RSSM's prior, or the state dynamics MLP (data/dynamics.pt) "
+                            "whose predicted frames the RSSM's posterior filters.")
     reward: Literal["classifier", "decoded_oracle"] = Field(
         "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
                                   "ablation, never offline-learnable) the skill's oracle on the decoded scene.")
@@ -298,6 +314,7 @@ class Params(_Section):
     play: PlayConfig = Field(description="Play data collection.")
     demos: DemosConfig = Field(description="Expert demonstrations.")
     world_model: WorldModelConfig = Field(description="World model.")
+    dynamics: DynamicsConfig = Field(default_factory=DynamicsConfig, description="State dynamics model.")
     classifier: ClassifierConfig = Field(description="Reward classifier.")
     policy: PolicyConfig = Field(description="Diffusion policy.")
     finetune: FinetuneConfig = Field(description="Fine-tuning in imagination.")

@@ -1,0 +1,95 @@
+"""Imagined envs whose dynamics are a state-space model (ChunkDynamics), filtered by the RSSM's posterior.
+
+Like DreamEnv, nothing here touches a simulator. Each env carries the imagined low-dimensional state
+(proprio, scene) and the RSSM's filter state: a chunk is predicted frame by frame by the dynamics
+model, every predicted frame is filtered by the RSSM's posterior as a real frame would be, and the
+policy is conditioned on those features. The reward reads either the features (the classifier) or
+the imagined state itself (`state_reward`, e.g. the skill's oracle on the imagined scene).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from diwa.rl.dream import DreamStep, RewardFn
+from diwa.world_model.rssm import State, WorldModel
+from diwa.world_model.state_dynamics import ChunkDynamics
+
+StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (B, S), start states (B, S) -> P (B,)
+
+
+class StateDreamEnv:
+    """`num_envs` imagined episodes from paired start (features (N, D), states (N, S)); one step executes a chunk."""
+
+    def __init__(self, model: WorldModel, dynamics: ChunkDynamics, start_feats: torch.Tensor,
+                 start_states: torch.Tensor, start_filter: State, *, num_envs: int, max_episode_steps: int,
+                 reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
+                 obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
+                 generator: torch.Generator | None = None) -> None:
+        if (reward_fn is None) == (state_reward is None):
+            raise ValueError("give exactly one of reward_fn (on features) and state_reward (on imagined states)")
+        if not (len(start_feats) == len(start_states) == len(start_filter.h)) or len(start_feats) == 0:
+            raise ValueError(f"start features {len(start_feats)}, states {len(start_states)} and filter states "
+                             f"{len(start_filter.h)} must pair up (N >= 1)")
+        self.model, self.dynamics = model.eval(), dynamics.eval()
+        self.reward_fn, self.state_reward = reward_fn, state_reward
+        self.start_feats, self.start_states, self.start_filter = start_feats, start_states, start_filter
+        self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
+        self.success_threshold, self.generator = success_threshold, generator
+        self.device = start_feats.device
+        sizes = [model.obs_shapes[k][0] for k in obs_keys]
+        self.slices = dict(zip(obs_keys, torch.tensor([0] + sizes).cumsum(0).tolist()))
+        self.obs_keys, self.sizes = obs_keys, sizes
+        self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self._assign(torch.zeros(num_envs, dtype=torch.long, device=self.device))
+
+    def _assign(self, idx: torch.Tensor, where: torch.Tensor | None = None) -> None:
+        """Put start `idx` (E,) into envs `where` (E,) bool mask (all envs when None)."""
+        if where is None:
+            self.states = self.start_states[idx].clone()  # (B, S) imagined state
+            self.filter = State(self.start_filter.h[idx].clone(), self.start_filter.z[idx].clone())
+            self.feats = self.start_feats[idx].clone()  # (B, D)
+            self.episode_feats, self.episode_states = self.feats.clone(), self.states.clone()
+            return
+        self.states[where] = self.start_states[idx]
+        self.filter.h[where], self.filter.z[where] = self.start_filter.h[idx], self.start_filter.z[idx]
+        self.feats[where] = self.start_feats[idx]
+        self.episode_feats[where], self.episode_states[where] = self.start_feats[idx], self.start_states[idx]
+
+    def _draw(self, n: int) -> torch.Tensor:
+        return torch.randint(len(self.start_feats), (n,), generator=self.generator, device="cpu").to(self.device)
+
+    def reset(self, starts: torch.Tensor | None = None) -> torch.Tensor:
+        """Start every env from random starts (or start indices (B,)); returns the condition (B, 1, D)."""
+        self._assign(self._draw(self.num_envs) if starts is None else starts.to(self.device))
+        self.elapsed.zero_()
+        return self.feats[:, None].clone()
+
+    def _split(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: states[..., self.slices[k]: self.slices[k] + n] for k, n in zip(self.obs_keys, self.sizes)}
+
+    @torch.no_grad()
+    def step(self, chunk: torch.Tensor) -> DreamStep:
+        """Predict the chunk's frames (B, Te, S), filter each through the RSSM posterior; reward at the chunk's end."""
+        frames = self.dynamics(self.states, chunk)  # (B, Te, S)
+        embeds = self.model.embed(self._split(frames))  # (B, Te, E)
+        not_first = torch.zeros(len(chunk), dtype=torch.bool, device=self.device)
+        state = self.filter
+        for j in range(chunk.shape[1]):
+            state, _ = self.model.rssm.obs_step(state, chunk[:, j], embeds[:, j], not_first, sample=False)
+        self.filter, self.states, self.feats = state, frames[:, -1], state.features()
+        self.elapsed += chunk.shape[1]
+        if self.state_reward is not None:
+            prob = self.state_reward(self.states, self.episode_states)
+        else:
+            prob = self.reward_fn(self.feats, self.episode_feats)
+        terminated = prob > self.success_threshold
+        truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
+        ends = terminated | truncated
+        final_obs = self.feats[:, None].clone()
+        if ends.any():
+            self._assign(self._draw(int(ends.sum())), ends)
+            self.elapsed[ends] = 0
+        return DreamStep(obs=self.feats[:, None].clone(), final_obs=final_obs, reward=terminated.float(),
+                         success_prob=prob, terminated=terminated, truncated=truncated)

@@ -1,0 +1,138 @@
+"""A plain dynamics model on the observed low-dimensional state: (state, action chunk) -> the chunk's frames.
+
+The env's vector observations (proprio, scene) are its state, so an MLP can predict them directly,
+a residual from the chunk's first frame, for every frame of the chunk at once (no compounding
+within a chunk). On held-out play it forecasts the scene one chunk ahead 4.5x better than the
+RSSM's prior (bench/dynamics_probe.py). The RSSM stays the filter: imagined frames are fed to its
+posterior, so the policy and the classifier see the features they were trained on.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class ChunkDynamics(nn.Module):
+    """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals."""
+
+    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3) -> None:
+        super().__init__()
+        self.state_dim, self.chunk, self.action_dim = state_dim, chunk, action_dim
+        self.hidden, self.layers = hidden, layers
+        dims = [state_dim + chunk * action_dim] + [hidden] * layers
+        blocks: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            blocks += [nn.Linear(a, b), nn.SiLU()]
+        self.net = nn.Sequential(*blocks, nn.Linear(hidden, chunk * state_dim))
+        self.register_buffer("x_mean", torch.zeros(state_dim + chunk * action_dim))
+        self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
+        self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
+        self.register_buffer("d_std", torch.ones(chunk * state_dim))
+
+    def _inputs(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
+
+    def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
+        """Per-dim mean and std of inputs and of residuals frames - state; a floor keeps static dims finite."""
+        x = torch.cat([state, actions.flatten(1)], -1)
+        delta = (frames - state[:, None]).flatten(1)
+        self.x_mean.copy_(x.mean(0))
+        self.x_std.copy_(x.std(0).clamp_min(1e-4))
+        self.d_mean.copy_(delta.mean(0))
+        self.d_std.copy_(delta.std(0).clamp_min(1e-4))
+
+    def loss(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the normalised residuals of every frame."""
+        target = ((frames - state[:, None]).flatten(1) - self.d_mean) / self.d_std
+        return (self.net(self._inputs(state, actions)) - target).pow(2).mean()
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The predicted state after each action of the chunk (B, Ta, S)."""
+        delta = self.net(self._inputs(state, actions)) * self.d_std + self.d_mean  # (B, Ta*S)
+        return state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
+
+
+def stack_state(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
+    """The state as the dynamics model sees it: concat of obs[k] over keys, (..., S) float32."""
+    return np.concatenate([np.asarray(obs[k], np.float32) for k in keys], -1)
+
+
+def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                  chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every window of episodes' states (T, S) and actions (T, A): start (N, S), actions (N, Ta, A), frames (N, Ta, S).
+
+    states[t] is observed before actions[t]; frames are states t+1..t+chunk.
+    """
+    starts, acts, frames = [], [], []
+    for s, a in zip(states, actions):
+        n = len(a) - chunk
+        if n <= 0:
+            continue
+        idx = np.arange(n)[:, None] + np.arange(chunk)[None]  # (n, Ta)
+        starts.append(s[:n])
+        acts.append(a[idx])
+        frames.append(s[idx + 1])
+    return tuple(torch.as_tensor(np.concatenate(x)).float() for x in (starts, acts, frames))  # type: ignore
+
+
+def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int, *, steps: int,
+                         batch: int = 1024, lr: float = 1e-3, hidden: int = 512, layers: int = 3, seed: int = 0,
+                         on_step: Any = None) -> ChunkDynamics:
+    """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step."""
+    torch.manual_seed(seed)
+    start, acts, frames = chunk_windows(states, actions, chunk)
+    model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers)
+    model.fit_normalisers(start, acts, frames)
+    optimiser = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps, eta_min=lr / 100)
+    generator = torch.Generator().manual_seed(seed)
+    for step in range(steps):
+        idx = torch.randint(0, len(start), (batch,), generator=generator)
+        loss = model.loss(start[idx], acts[idx], frames[idx])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        if on_step is not None:
+            on_step(step + 1, float(loss.detach()))
+    return model.eval()
+
+
+@torch.no_grad()
+def forecast_errors(model: ChunkDynamics, states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                    key_slices: Mapping[str, slice], std: np.ndarray, chunks: int) -> dict[str, dict[str, list[float]]]:
+    """Held-out episodes: per key, MSE (per-dim std units) of chained chunk forecasts and of copy-last, 1..chunks ahead.
+
+    Every window of chunks * model.chunk actions is predicted chunk by chunk from its first real state.
+    """
+    horizon = chunks * model.chunk
+    starts, acts, frames = chunk_windows(states, actions, horizon)  # (N, S), (N, H, A), (N, H, S)
+    if len(starts) == 0:
+        raise ValueError(f"no held-out episode is longer than {horizon} steps")
+    scale = torch.as_tensor(std, dtype=torch.float32)
+    now, predicted = starts, []
+    for c in range(chunks):
+        now = model(now, acts[:, c * model.chunk: (c + 1) * model.chunk])[:, -1]  # (N, S)
+        predicted.append(now)
+    real = frames[:, model.chunk - 1:: model.chunk]  # (N, chunks, S) the state after each chunk
+    guess = {"model_error": torch.stack(predicted, 1), "copy_last_error": starts[:, None].expand_as(real)}
+    return {key: {name: (((g[..., sl] - real[..., sl]) / scale[sl]) ** 2).mean((0, 2)).tolist()
+                  for name, g in guess.items()} for key, sl in key_slices.items()}
+
+
+def dynamics_checkpoint(model: ChunkDynamics, keys: Sequence[str], extra: Mapping[str, Any] | None = None) -> dict:
+    """What torch.save writes: the architecture, the state keys, and the weights."""
+    return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
+            "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict(),
+            **dict(extra or {})}
+
+
+def load_dynamics(path: str, device: torch.device | str = "cpu") -> tuple[ChunkDynamics, list[str]]:
+    """A saved ChunkDynamics (eval mode, on `device`) and the obs keys its state is made of."""
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"])
+    model.load_state_dict(ckpt["state_dict"])
+    return model.to(device).eval(), list(ckpt["keys"])

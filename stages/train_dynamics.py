@@ -1,0 +1,101 @@
+"""Stage train_dynamics: a dynamics MLP on play's vector state → data/dynamics.pt, data/metrics/dynamics.json.
+
+It predicts every frame of a policy chunk (policy.execute actions) from the state before it. The
+play episodes the world model holds out are held out here too; the metrics are their forecast
+errors one to dynamics.eval_chunks chunks ahead (chained), beside copy-last, in units of each
+dimension's play std. Fine-tuning uses it when finetune.dynamics is `state`.
+"""
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+
+from diwa.config import load_stage_params, params_hash
+from diwa.data.hdf5 import EpisodeReader
+from diwa.data.sequences import split_episodes
+from diwa.errors import ConfigError
+from diwa.tracking import stage_run
+from diwa.world_model.state_dynamics import dynamics_checkpoint, forecast_errors, stack_state, train_chunk_dynamics
+from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
+
+PLAY = "data/play.hdf5"
+OUT = "data/dynamics.pt"
+METRICS = "data/metrics/dynamics.json"
+PLOT = "data/plots/dynamics_forecast.png"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    params = load_stage_params(args.params, ["env", "world_model", "dynamics", "policy", "tracking"], args.overrides)
+    cfg, root, chunk = params.dynamics, repo_root(), params.policy.execute
+    missing = [k for k in cfg.keys if k not in params.env.obs_keys]
+    if missing:
+        raise ConfigError(f"dynamics.keys: {', '.join(missing)} not recorded (env.obs_keys: "
+                          f"{', '.join(params.env.obs_keys)})")
+    with EpisodeReader(root / PLAY, kind="play", required_obs=cfg.keys) as reader:
+        episodes = list(reader)
+    train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
+                                        np.random.default_rng(params.seed))  # the world model's split
+    states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
+    actions = [ep.actions.astype(np.float32) for ep in episodes]
+    sizes = [episodes[0].obs[k].shape[-1] for k in cfg.keys]
+    bounds = np.cumsum([0] + sizes)
+    key_slices = {k: slice(int(a), int(b)) for k, a, b in zip(cfg.keys, bounds[:-1], bounds[1:])}
+    section = {"seed": params.seed, "dynamics": cfg.model_dump(), "chunk": chunk}
+    with stage_run("train_dynamics", repo_root=root, cfg=params.tracking, params=section,
+                   params_hash=params_hash(params, ["dynamics"])) as run, progress() as bar:
+        task = bar.add_task("dynamics", total=cfg.steps)
+
+        def on_step(step: int, loss: float) -> None:
+            bar.advance(task)
+            if step % params.tracking.log_every == 0:
+                run.log_metrics({"train/loss": loss}, step=step)
+
+        start = time.perf_counter()
+        model = train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
+                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
+                                     layers=cfg.layers, seed=params.seed, on_step=on_step)
+        seconds = time.perf_counter() - start
+        std = np.concatenate([states[i] for i in train_ids]).std(0).clip(1e-6)  # (S,) play std per dim
+        errors = forecast_errors(model, [states[i] for i in val_ids], [actions[i] for i in val_ids], key_slices,
+                                 std, cfg.eval_chunks)
+        save_torch(dynamics_checkpoint(model, cfg.keys), root / OUT)
+        metrics = {"chunk": chunk, "steps": cfg.steps, "seconds": seconds, "train_episodes": len(train_ids),
+                   "val_episodes": len(val_ids), "horizons_in_chunks": list(range(1, cfg.eval_chunks + 1)),
+                   "forecast": errors}
+        write_json(root / METRICS, metrics)
+        run.log_metrics({"seconds": seconds})
+        for key, errs in errors.items():
+            for c, (m, copy) in enumerate(zip(errs["model_error"], errs["copy_last_error"]), 1):
+                run.log_metrics({f"forecast/{key}/model_error": m, f"forecast/{key}/copy_last_error": copy}, step=c)
+        save_figure(_forecast_plot(errors, chunk), root / PLOT)
+        run.log_artifact(root / PLOT)
+    print(f"dynamics: {seconds:.0f} s; held-out scene MSE 1 / {cfg.eval_chunks} chunks ahead "
+          + ", ".join(f"{k} {e['model_error'][0]:.4f} / {e['model_error'][-1]:.4f} (copy-last "
+                      f"{e['copy_last_error'][0]:.4f} / {e['copy_last_error'][-1]:.4f})" for k, e in errors.items()))
+
+
+def _forecast_plot(errors: dict[str, dict[str, list[float]]], chunk: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(errors), figsize=(4.5 * len(errors), 3.4), squeeze=False)
+    for ax, (key, errs) in zip(axes[0], errors.items()):
+        steps = [chunk * (c + 1) for c in range(len(errs["model_error"]))]
+        ax.plot(steps, errs["model_error"], "o-", label="dynamics MLP (chained chunks)")
+        ax.plot(steps, errs["copy_last_error"], "s--", label="copy last observation")
+        ax.set_yscale("log")
+        ax.set_xlabel("horizon (env steps)")
+        ax.set_ylabel("MSE (per-dim play std units)")
+        ax.set_title(f"held-out play: {key}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+if __name__ == "__main__":
+    run_main(main)
