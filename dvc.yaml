@@ -69,7 +69,7 @@ stages:
     cmd: python -m stages.train_dynamics
     deps:
       - data/play.hdf5
-      - src/diwa/world_model/state_dynamics.py
+      - src/diwa/dynamics.py
       - src/diwa/data/sequences.py
       - stages/train_dynamics.py
     params:
@@ -176,7 +176,7 @@ stages:
       - data/latents/play.hdf5
       - data/demos/${item.skill}.hdf5
       - data/play.hdf5
-      - src/diwa/world_model/state_dynamics.py
+      - src/diwa/dynamics.py
       - src/diwa/rl
       - src/diwa/policy
       - src/diwa/reward

@@ -102,13 +102,15 @@ classifier:
   weight_decay: 1.0e-4
   val_fraction: 0.2    # demo (and play) episodes held out, split by episode, never by frame
   play_negatives: 20000  # most play frames labelled failure kept as negatives (null: all)
-  imagined_stride: 18  # also train on training play replayed open loop in imagination, a window (demos.max_steps)
-                       # every 18 frames, and on the training demos replayed whole; imagined frame t gets real
-                       # frame t's label (null: posterior features only, as in the paper)
+  imagined_stride: null  # null: posterior features only, as in the paper (state dynamics imagination feeds the
+                       # classifier posterior features). 18: also train on play replayed open loop in the RSSM's prior,
+                       # a window (demos.max_steps) every 18 frames, and the demos replayed whole, imagined frame t with
+                       # real frame t's label (what the RSSM imagination needed)
   imagined_latents: [modes, samples]  # imagine those windows through the prior's modes and through sampled latents
-  condition_on_start: false  # also read the episode's start feature (the oracles judge against the start). Measured on
-                       # the sliders: imagined base success 99.5% either way, still fires on the real failures' own frames
-  decoded_keys: null   # e.g. [scene]: read the world model's decoded scene, not its latent (see issue 5's note)
+  condition_on_start: true  # also read the episode's start (the oracles judge against the start)
+  decoded_keys: [scene]  # read the world model's decoded scene, not its latent. With the two lines above, on the base's
+                       # real filtered frames (validation starts) it fires on 0-40% of real failures; the latent classifier
+                       # with imagined training fired on 92% of the sliders' (issue 5's note)
 
 # diffusion policy pretraining on demonstrations (paper: MLP [512, 512, 512])
 policy:
@@ -166,8 +168,11 @@ finetune:
                        # (validation starts, 8 x 50): fine-tuned - base +3.0 pts with it, +3.0 with the classifier
   sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
                           # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
-  dynamics: rssm       # rssm: imagine with the world model's prior; state: with the dynamics MLP (data/dynamics.pt),
-                       # its frames filtered by the RSSM posterior (decoded_oracle then reads the imagined state's scene)
+  dynamics: state      # state: imagine with the dynamics MLP (data/dynamics.pt), its frames filtered by the RSSM
+                       # posterior (decoded_oracle then reads the imagined state's scene); rssm: with the world model's prior.
+                       # Measured (validation starts 5000+, 8 x 50): fine-tuned - base +6.0 pts with state (no skill
+                       # fell), -8.0 and +3.0 with rssm in the last two runs; held-out play scene MSE one chunk ahead
+                       # .011 (MLP) vs .055 (RSSM prior modes) vs .069 (copy-last): bench/dynamics_probe.py
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
                   turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1 min/skill here); [] to skip
   online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps

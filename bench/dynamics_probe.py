@@ -1,7 +1,7 @@
 """Benchmark: is it the play data or the world model? A plain dynamics MLP on the true state, beside the RSSM.
 
     python bench/dynamics_probe.py [--skills S ...] [--episodes 10] [--start-seed 5000] [--steps 4000]
-                                   [--noise 0.3] [--threads 2]
+                                   [--noise 0.3] [--dynamics data/dynamics.pt] [--threads 2]
 
 Fine-tuning needs imagination to tell a chunk that works from one that nearly works. The RSSM does
 not (the evaluate stage's branch check). This probe asks whether *any* model trained on the same play
@@ -9,7 +9,7 @@ could: an MLP is fitted on the play data's true low-dimensional state (proprio, 
 state one chunk (policy.execute actions) later, a residual, with the same episode split as the world
 model. It is then compared with the RSSM on two things:
 
-The MLP is diwa.world_model.state_dynamics.ChunkDynamics (what `finetune.dynamics: state` imagines with).
+The MLP is diwa.dynamics.ChunkDynamics (what `finetune.dynamics: state` imagines with).
 
 1. held-out play windows: the scene's error one chunk ahead and eight chunks ahead (chained), in the
    world model's own units (mean squared error over dims, in units of each dim's play std);
@@ -38,7 +38,7 @@ from diwa.data.hdf5 import EpisodeReader  # noqa: E402
 from diwa.data.sequences import split_episodes  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.world_model.state_dynamics import ChunkDynamics, stack_state, train_chunk_dynamics  # noqa: E402
+from diwa.dynamics import ChunkDynamics, load_dynamics, stack_state, train_chunk_dynamics  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
 from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec  # noqa: E402
 
@@ -174,6 +174,8 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.3)
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--dynamics", default=None,
+                        help="a train_dynamics checkpoint (e.g. data/dynamics.pt) instead of training one here")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -185,11 +187,17 @@ def main() -> None:
     train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
                                         np.random.default_rng(params.seed))  # the world model's split
     chunk = params.policy.execute
-    began = time.monotonic()
-    train = [episodes[i] for i in train_ids]
-    dynamics = train_chunk_dynamics([_state(e.obs) for e in train], [e.actions for e in train], chunk,
-                                    steps=args.steps, batch=args.batch, seed=params.seed)
-    print(f"dynamics MLP trained in {time.monotonic() - began:.0f} s on {len(train_ids)} play episodes")
+    if args.dynamics:
+        dynamics, keys = load_dynamics(args.dynamics)
+        if keys != list(KEYS) or dynamics.chunk != chunk:
+            raise SystemExit(f"{args.dynamics} models {keys} over chunks of {dynamics.chunk}, not {list(KEYS)} / {chunk}")
+        print(f"dynamics MLP from {args.dynamics}")
+    else:
+        began = time.monotonic()
+        train = [episodes[i] for i in train_ids]
+        dynamics = train_chunk_dynamics([_state(e.obs) for e in train], [e.actions for e in train], chunk,
+                                        steps=args.steps, batch=args.batch, seed=params.seed)
+        print(f"dynamics MLP trained in {time.monotonic() - began:.0f} s on {len(train_ids)} play episodes")
     torch.set_grad_enabled(False)
     play = play_errors(dynamics, world_model, [episodes[i] for i in val_ids], chunk, 8,
                        params.world_model.eval_context, 256, np.random.default_rng(params.seed + 2))

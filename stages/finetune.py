@@ -25,7 +25,7 @@ from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.rl.state_dream import StateDreamEnv
 from diwa.tracking import stage_run
-from diwa.world_model.state_dynamics import load_dynamics, stack_state
+from diwa.dynamics import load_dynamics, stack_state
 from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, reward_function, run_key, run_main,
                            save_figure, save_torch, seeded_params, skill_argument, skill_spec, write_json)

@@ -17,7 +17,7 @@ from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
 from diwa.errors import ConfigError
 from diwa.tracking import stage_run
-from diwa.world_model.state_dynamics import dynamics_checkpoint, forecast_errors, stack_state, train_chunk_dynamics
+from diwa.dynamics import dynamics_checkpoint, forecast_errors, stack_state, train_chunk_dynamics
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
 PLAY = "data/play.hdf5"

@@ -231,7 +231,7 @@ def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> 
 
 
 def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_path) -> None:
-    from diwa.world_model.state_dynamics import (dynamics_checkpoint, forecast_errors, load_dynamics,
+    from diwa.dynamics import (dynamics_checkpoint, forecast_errors, load_dynamics,
                                                  train_chunk_dynamics)
 
     rng = np.random.default_rng(0)

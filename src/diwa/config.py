@@ -145,7 +145,7 @@ class WorldModelConfig(_Section):
 
 
 class DynamicsConfig(_Section):
-    """A dynamics MLP on the observed vector state (state_dynamics.ChunkDynamics), an alternative to the RSSM prior."""
+    """A dynamics MLP on the observed vector state (diwa.dynamics.ChunkDynamics), an alternative to the RSSM prior."""
 
     keys: Annotated[list[ObsKey], Unique] = Field(
         ["proprio", "scene"], min_length=1, description="Vector observation keys that make the state (in this order).")

@@ -14,7 +14,7 @@ import torch
 
 from diwa.rl.dream import DreamStep, RewardFn
 from diwa.world_model.rssm import State, WorldModel
-from diwa.world_model.state_dynamics import ChunkDynamics
+from diwa.dynamics import ChunkDynamics
 
 StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (B, S), start states (B, S) -> P (B,)
 
