@@ -2,7 +2,7 @@
 
 The env's vector observations (proprio, scene) are its state, so an MLP can predict them directly,
 a residual from the chunk's first frame, for every frame of the chunk at once (no compounding
-within a chunk). On held-out play it forecasts the scene one chunk ahead 4.5x better than the
+within a chunk). On held-out play it forecasts the scene one chunk ahead 4.9x better than the
 RSSM's prior (bench/dynamics_probe.py). The RSSM stays the filter: imagined frames are fed to its
 posterior, so the policy and the classifier see the features they were trained on.
 """
