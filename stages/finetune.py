@@ -25,7 +25,8 @@ from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.rl.state_dream import StateDreamEnv
 from diwa.tracking import stage_run
-from diwa.dynamics import load_dynamics, stack_state
+from diwa.dynamics import load_dynamics, stack_state, state_slices
+from diwa.reward.oracle import StateSceneOracle
 from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, reward_function, run_key, run_main,
                            save_figure, save_torch, seeded_params, skill_argument, skill_spec, write_json)
@@ -71,9 +72,8 @@ def start_features(skill_name: str, spec, root, max_play: int, rng: np.random.Ge
     if len(demo_states) != len(demo_starts):
         raise DataError(f"data/demos/{skill_name}.hdf5 has {len(demo_states)} demos but its latents "
                         f"{len(demo_starts)} start features: re-run encode_demos")
-    width = len(demo_states[0])
-    states = np.concatenate([demo_states] + ([np.concatenate(play_states)[pick]] if play_states else
-                                             [np.zeros((0, width), np.float32)]))
+    play_rows = np.concatenate(play_states)[pick] if play_states else np.zeros((0, demo_states.shape[1]), np.float32)
+    states = np.concatenate([demo_states, play_rows])
     return np.concatenate([demo_starts, play]).astype(np.float32), states.astype(np.float32), counts
 
 
@@ -111,30 +111,17 @@ def _imagined_envs(cfg, skill: str, spec, root, world_model, reward_fn, policy, 
         raise ConfigError(f"{DYNAMICS} predicts chunks of {dynamics.chunk} actions, the policy executes "
                           f"{policy.cfg.execute}: re-run train_dynamics")
     starts, states, counts = start_features(skill, spec, root, cfg.play_starts, rng, state_keys=keys)
-    feats = torch.from_numpy(starts).to(device)
     state_reward = None
     if cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
-        state_reward = _state_oracle(spec.skills[skill].success, keys, world_model)
-    return StateDreamEnv(world_model, dynamics, feats, torch.from_numpy(states).to(device),
-                         world_model.rssm.split_features(feats), num_envs=cfg.envs,
+        if "scene" not in keys:
+            raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
+        scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]
+        state_reward = StateSceneOracle(spec.skills[skill].success, scene).probability
+    return StateDreamEnv(world_model, dynamics, torch.from_numpy(starts).to(device),
+                         torch.from_numpy(states).to(device), num_envs=cfg.envs,
                          max_episode_steps=cfg.max_episode_steps, obs_keys=tuple(keys),
                          reward_fn=None if state_reward else reward_fn, state_reward=state_reward,
                          success_threshold=cfg.success_threshold, generator=generator), counts
-
-
-def _state_oracle(oracle, keys: Sequence[str], world_model):
-    """The skill's oracle on imagined states (B, S) against start states (B, S): P in {0, 1} (B,)."""
-    if "scene" not in keys:
-        raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
-    offset = sum(world_model.obs_shapes[k][0] for k in keys[: list(keys).index("scene")])
-    width = world_model.obs_shapes["scene"][0]
-
-    def probability(states: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
-        now = states[:, offset: offset + width].double().cpu().numpy()
-        start = starts[:, offset: offset + width].double().cpu().numpy()
-        return torch.tensor([float(oracle(s, n)) for s, n in zip(start, now)], device=states.device)
-
-    return probability
 
 
 def _curve_plot(history: list[dict], skill: str):

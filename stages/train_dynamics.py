@@ -17,7 +17,7 @@ from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
 from diwa.errors import ConfigError
 from diwa.tracking import stage_run
-from diwa.dynamics import dynamics_checkpoint, forecast_errors, stack_state, train_chunk_dynamics
+from diwa.dynamics import dynamics_checkpoint, forecast_errors, stack_state, state_slices, train_chunk_dynamics
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
 PLAY = "data/play.hdf5"
@@ -40,9 +40,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                         np.random.default_rng(params.seed))  # the world model's split
     states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
     actions = [ep.actions.astype(np.float32) for ep in episodes]
-    sizes = [episodes[0].obs[k].shape[-1] for k in cfg.keys]
-    bounds = np.cumsum([0] + sizes)
-    key_slices = {k: slice(int(a), int(b)) for k, a, b in zip(cfg.keys, bounds[:-1], bounds[1:])}
+    key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
     section = {"seed": params.seed, "dynamics": cfg.model_dump(), "chunk": chunk}
     with stage_run("train_dynamics", repo_root=root, cfg=params.tracking, params=section,
                    params_hash=params_hash(params, ["dynamics"])) as run, progress() as bar:

@@ -458,7 +458,7 @@ def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_st
         seen["start"] = start.clone()
         return (now[:, 3] - start[:, 3] > 1.0).float()
 
-    env = StateDreamEnv(model, _Drift(), feats, states, filt, num_envs=2, max_episode_steps=4, state_reward=reached,
+    env = StateDreamEnv(model, _Drift(), feats, states, num_envs=2, max_episode_steps=4, state_reward=reached,
                         generator=torch.Generator().manual_seed(1))
     obs = env.reset(torch.tensor([0, 1]))
     torch.testing.assert_close(obs[:, 0], feats[:2])
@@ -480,7 +480,7 @@ def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_st
     out = env.step(torch.zeros(2, 2, ACTION_DIM))
     assert out.truncated.tolist() == [False, True]  # env 1: 4 env steps without success
     with pytest.raises(ValueError, match="exactly one"):
-        StateDreamEnv(model, _Drift(), feats, states, filt, num_envs=2, max_episode_steps=4)
+        StateDreamEnv(model, _Drift(), feats, states, num_envs=2, max_episode_steps=4)
     with pytest.raises(ValueError, match="pair up"):
-        StateDreamEnv(model, _Drift(), feats, states[:3], filt, num_envs=2, max_episode_steps=4,
+        StateDreamEnv(model, _Drift(), feats, states[:3], num_envs=2, max_episode_steps=4,
                       state_reward=reached)

@@ -60,6 +60,12 @@ def stack_state(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarra
     return np.concatenate([np.asarray(obs[k], np.float32) for k in keys], -1)
 
 
+def state_slices(sizes: Mapping[str, int], keys: Sequence[str]) -> dict[str, slice]:
+    """Where each key's dims sit in stack_state's output: key -> slice, for keys of sizes[key] dims each."""
+    bounds = np.cumsum([0] + [sizes[k] for k in keys]).tolist()
+    return {k: slice(a, b) for k, a, b in zip(keys, bounds[:-1], bounds[1:])}
+
+
 def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                   chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Every window of episodes' states (T, S) and actions (T, A): start (N, S), actions (N, Ta, A), frames (N, Ta, S).
@@ -123,11 +129,10 @@ def forecast_errors(model: ChunkDynamics, states: Sequence[np.ndarray], actions:
                   for name, g in guess.items()} for key, sl in key_slices.items()}
 
 
-def dynamics_checkpoint(model: ChunkDynamics, keys: Sequence[str], extra: Mapping[str, Any] | None = None) -> dict:
+def dynamics_checkpoint(model: ChunkDynamics, keys: Sequence[str]) -> dict:
     """What torch.save writes: the architecture, the state keys, and the weights."""
     return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
-            "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict(),
-            **dict(extra or {})}
+            "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict()}
 
 
 def load_dynamics(path: str, device: torch.device | str = "cpu") -> tuple[ChunkDynamics, list[str]]:

@@ -17,6 +17,25 @@ from diwa.world_model.rssm import WorldModel
 Oracle = Callable[[np.ndarray, np.ndarray], bool]  # (start scene (S,), scene now (S,)) -> success
 
 
+def _oracle_probability(oracle: Oracle, start: np.ndarray, now: np.ndarray, device: torch.device) -> torch.Tensor:
+    """1.0 where oracle(start[i], now[i]) holds, for scenes (B, S); (B,) on `device`."""
+    return torch.tensor([float(oracle(s, n)) for s, n in zip(start, now)], device=device)
+
+
+class StateSceneOracle:
+    """P(success) in {0, 1} of imagined states: the oracle on the state's scene dims against the start state's."""
+
+    def __init__(self, oracle: Oracle, scene: slice) -> None:
+        self.oracle, self.scene = oracle, scene
+
+    @torch.no_grad()
+    def probability(self, states: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        """1.0 where the oracle calls states (B, S) a success from starts (B, S); (B,)."""
+        now = states[:, self.scene].double().cpu().numpy()
+        start = starts[:, self.scene].double().cpu().numpy()
+        return _oracle_probability(self.oracle, start, now, states.device)
+
+
 class DecodedSceneOracle:
     """P(success) in {0, 1} of imagined features: the oracle on the decoded scene against the decoded start scene."""
 
@@ -30,4 +49,4 @@ class DecodedSceneOracle:
         """1.0 where the oracle calls the decoded scene of feats (B, D) a success from that of starts (B, D); (B,)."""
         now = decoded_view(self.model, feats, [self.key]).double().cpu().numpy()  # (B, S)
         start = decoded_view(self.model, starts, [self.key]).double().cpu().numpy()
-        return torch.tensor([float(self.oracle(s, n)) for s, n in zip(start, now)], device=feats.device)
+        return _oracle_probability(self.oracle, start, now, feats.device)

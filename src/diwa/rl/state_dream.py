@@ -13,8 +13,8 @@ from typing import Callable
 import torch
 
 from diwa.rl.dream import DreamStep, RewardFn
-from diwa.world_model.rssm import State, WorldModel
-from diwa.dynamics import ChunkDynamics
+from diwa.dynamics import ChunkDynamics, state_slices
+from diwa.world_model.rssm import WorldModel
 
 StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (B, S), start states (B, S) -> P (B,)
 
@@ -23,24 +23,22 @@ class StateDreamEnv:
     """`num_envs` imagined episodes from paired start (features (N, D), states (N, S)); one step executes a chunk."""
 
     def __init__(self, model: WorldModel, dynamics: ChunkDynamics, start_feats: torch.Tensor,
-                 start_states: torch.Tensor, start_filter: State, *, num_envs: int, max_episode_steps: int,
+                 start_states: torch.Tensor, *, num_envs: int, max_episode_steps: int,
                  reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
                  obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
                  generator: torch.Generator | None = None) -> None:
         if (reward_fn is None) == (state_reward is None):
             raise ValueError("give exactly one of reward_fn (on features) and state_reward (on imagined states)")
-        if not (len(start_feats) == len(start_states) == len(start_filter.h)) or len(start_feats) == 0:
-            raise ValueError(f"start features {len(start_feats)}, states {len(start_states)} and filter states "
-                             f"{len(start_filter.h)} must pair up (N >= 1)")
+        if len(start_feats) != len(start_states) or len(start_feats) == 0:
+            raise ValueError(f"start features ({len(start_feats)}) and states ({len(start_states)}) must pair up "
+                             "(N >= 1)")
         self.model, self.dynamics = model.eval(), dynamics.eval()
         self.reward_fn, self.state_reward = reward_fn, state_reward
-        self.start_feats, self.start_states, self.start_filter = start_feats, start_states, start_filter
+        self.start_feats, self.start_states = start_feats, start_states
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.success_threshold, self.generator = success_threshold, generator
         self.device = start_feats.device
-        sizes = [model.obs_shapes[k][0] for k in obs_keys]
-        self.slices = dict(zip(obs_keys, torch.tensor([0] + sizes).cumsum(0).tolist()))
-        self.obs_keys, self.sizes = obs_keys, sizes
+        self.slices = state_slices({k: model.obs_shapes[k][0] for k in obs_keys}, obs_keys)
         self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self._assign(torch.zeros(num_envs, dtype=torch.long, device=self.device))
 
@@ -48,12 +46,10 @@ class StateDreamEnv:
         """Put start `idx` (E,) into envs `where` (E,) bool mask (all envs when None)."""
         if where is None:
             self.states = self.start_states[idx].clone()  # (B, S) imagined state
-            self.filter = State(self.start_filter.h[idx].clone(), self.start_filter.z[idx].clone())
-            self.feats = self.start_feats[idx].clone()  # (B, D)
+            self.feats = self.start_feats[idx].clone()  # (B, D) the RSSM filter's state, concat(h, z)
             self.episode_feats, self.episode_states = self.feats.clone(), self.states.clone()
             return
         self.states[where] = self.start_states[idx]
-        self.filter.h[where], self.filter.z[where] = self.start_filter.h[idx], self.start_filter.z[idx]
         self.feats[where] = self.start_feats[idx]
         self.episode_feats[where], self.episode_states[where] = self.start_feats[idx], self.start_states[idx]
 
@@ -67,7 +63,7 @@ class StateDreamEnv:
         return self.feats[:, None].clone()
 
     def _split(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {k: states[..., self.slices[k]: self.slices[k] + n] for k, n in zip(self.obs_keys, self.sizes)}
+        return {k: states[..., sl] for k, sl in self.slices.items()}
 
     @torch.no_grad()
     def step(self, chunk: torch.Tensor) -> DreamStep:
@@ -75,10 +71,10 @@ class StateDreamEnv:
         frames = self.dynamics(self.states, chunk)  # (B, Te, S)
         embeds = self.model.embed(self._split(frames))  # (B, Te, E)
         not_first = torch.zeros(len(chunk), dtype=torch.bool, device=self.device)
-        state = self.filter
+        state = self.model.rssm.split_features(self.feats)
         for j in range(chunk.shape[1]):
             state, _ = self.model.rssm.obs_step(state, chunk[:, j], embeds[:, j], not_first, sample=False)
-        self.filter, self.states, self.feats = state, frames[:, -1], state.features()
+        self.states, self.feats = frames[:, -1], state.features()
         self.elapsed += chunk.shape[1]
         if self.state_reward is not None:
             prob = self.state_reward(self.states, self.episode_states)
