@@ -173,6 +173,9 @@ finetune:
                        # Measured (validation starts 5000+, 8 x 50): fine-tuned - base +6.0 pts with state (no skill
                        # fell), -8.0 and +3.0 with rssm in the last two runs; held-out play scene MSE one chunk ahead
                        # .011 (MLP) vs .055 (RSSM prior modes) vs .069 (copy-last): bench/dynamics_probe.py
+  binary_state: mean   # state dynamics: keep the regression's value of the lights (0/1 dims), or sample: draw them on/off
+                       # with it as P(on). Measured (validation starts 5000+, 50 each): sample gave turn_off_led 58% and
+                       # turn_on_led 66% against mean's 78% / 90% (base 78% / 82%): a drawn flip pays for uncertainty
   online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
                   turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1 min/skill here); [] to skip
   online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps

@@ -121,7 +121,8 @@ def _imagined_envs(cfg, skill: str, spec, root, world_model, reward_fn, policy, 
                          torch.from_numpy(states).to(device), num_envs=cfg.envs,
                          max_episode_steps=cfg.max_episode_steps, obs_keys=tuple(keys),
                          reward_fn=None if state_reward else reward_fn, state_reward=state_reward,
-                         success_threshold=cfg.success_threshold, generator=generator), counts
+                         success_threshold=cfg.success_threshold, sample_binary=cfg.binary_state == "sample",
+                         generator=generator), counts
 
 
 def _curve_plot(history: list[dict], skill: str):

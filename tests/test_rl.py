@@ -459,7 +459,7 @@ def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_st
         return (now[:, 3] - start[:, 3] > 1.0).float()
 
     env = StateDreamEnv(model, _Drift(), feats, states, num_envs=2, max_episode_steps=4, state_reward=reached,
-                        generator=torch.Generator().manual_seed(1))
+                        sample_binary=False, generator=torch.Generator().manual_seed(1))
     obs = env.reset(torch.tensor([0, 1]))
     torch.testing.assert_close(obs[:, 0], feats[:2])
     chunk = torch.tensor([[[0.5, 0.5], [0.5, 0.5]], [[0.0, 0.0], [0.1, 0.0]]])  # env 0 drifts +2, env 1 +0.1

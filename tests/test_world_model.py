@@ -230,6 +230,27 @@ def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> 
     assert grad is not None and grad.abs().sum() > 0  # one-step KL is no longer the prior's only teacher
 
 
+def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability() -> None:
+    from diwa.dynamics import ChunkDynamics
+
+    model = ChunkDynamics(2, 3, 1, hidden=8, layers=1)  # state: a light (0/1) and a position
+    state = torch.tensor([[0.0, 0.2], [1.0, 0.7], [0.0, 0.4]])
+    frames = torch.stack([state + torch.tensor([0.0, 0.1 * j]) for j in range(1, 4)], 1)  # (3, 3, 2)
+    model.fit_normalisers(state, torch.zeros(3, 3, 1), frames)
+    assert model.binary.tolist() == [True, False]
+    with torch.no_grad():  # every prediction is the residual mean: the light's P(on) 0.1, 0.2, 0.3 along the chunk
+        model.net[-1].weight.zero_()
+        model.net[-1].bias.zero_()
+        model.d_mean.copy_(torch.tensor([0.1, 0.05, 0.2, 0.1, 0.3, 0.15]))
+    off = torch.zeros(20000, 2)
+    mean = model(off, torch.zeros(20000, 3, 1))
+    drawn = model.sample(off, torch.zeros(20000, 3, 1), torch.Generator().manual_seed(0))
+    assert set(drawn[..., 0].unique().tolist()) == {0.0, 1.0}
+    assert abs(float(drawn[:, -1, 0].mean()) - 0.3) < 0.02  # on at the chunk's end with P 0.3
+    assert bool((drawn[:, 1:, 0] >= drawn[:, :-1, 0]).all())  # once on within the chunk, it stays on
+    torch.testing.assert_close(drawn[..., 1], mean[..., 1])  # the position keeps the regression's value
+
+
 def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_path) -> None:
     from diwa.dynamics import (dynamics_checkpoint, forecast_errors, load_dynamics,
                                                  train_chunk_dynamics)

@@ -266,6 +266,9 @@ class FinetuneConfig(_Section):
     dynamics: Literal["rssm", "state"] = Field(
         "rssm", description="What steps imagination: the RSSM's prior, or the state dynamics MLP (data/dynamics.pt) "
                             "whose predicted frames the RSSM's posterior filters.")
+    binary_state: Literal["sample", "mean"] = Field(
+        "mean", description="With state dynamics: draw each 0/1 state dim (the lights) on or off with the "
+                              "dynamics' prediction as P(on), or keep the regression's mean.")
     reward: Literal["classifier", "decoded_oracle"] = Field(
         "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
                                   "ablation, never offline-learnable) the skill's oracle on the decoded scene.")

@@ -31,13 +31,17 @@ class ChunkDynamics(nn.Module):
         self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
         self.register_buffer("d_std", torch.ones(chunk * state_dim))
+        self.register_buffer("binary", torch.zeros(state_dim, dtype=torch.bool))  # dims that only take 0 and 1
 
     def _inputs(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
 
     def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
-        """Per-dim mean and std of inputs and of residuals frames - state; a floor keeps static dims finite."""
+        """Per-dim mean and std of inputs and of residuals frames - state (a floor keeps static dims finite);
+        which state dims are binary (only 0 and 1 seen, both of them: latches such as a light)."""
         x = torch.cat([state, actions.flatten(1)], -1)
+        seen = torch.cat([state, frames.flatten(0, 1)])  # (N + N*Ta, S)
+        self.binary.copy_(((seen == 0) | (seen == 1)).all(0) & (seen.amax(0) > seen.amin(0)))
         delta = (frames - state[:, None]).flatten(1)
         self.x_mean.copy_(x.mean(0))
         self.x_std.copy_(x.std(0).clamp_min(1e-4))
@@ -53,6 +57,22 @@ class ChunkDynamics(nn.Module):
         """The predicted state after each action of the chunk (B, Ta, S)."""
         delta = self.net(self._inputs(state, actions)) * self.d_std + self.d_mean  # (B, Ta*S)
         return state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
+
+    def sample(self, state: torch.Tensor, actions: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """forward's frames (B, Ta, S), each binary dim drawn on or off with its prediction as P(on).
+
+        The regression's mean of a 0/1 dim estimates P(on); keeping the mean instead would leave a
+        light half-lit and feed that unseen value back in. One uniform per env and dim holds for the
+        whole chunk, so a light switched on within a chunk stays on to its end.
+        """
+        frames = self(state, actions)  # (B, Ta, S)
+        if not bool(self.binary.any()):
+            return frames
+        p_on = frames[..., self.binary].clamp(0.0, 1.0)  # (B, Ta, K)
+        u = torch.rand(len(state), 1, p_on.shape[-1], generator=generator).to(frames.device)  # (B, 1, K)
+        frames[..., self.binary] = (p_on > u).to(frames.dtype)
+        return frames
 
 
 def stack_state(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
