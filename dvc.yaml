@@ -204,10 +204,13 @@ stages:
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
       - data/reward/${item.skill}.pt
+      - data/dynamics.pt
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/policy
       - src/diwa/rl/dream.py
+      - src/diwa/rl/state_dream.py
+      - src/diwa/dynamics.py
       - src/diwa/reward
       - stages/evaluate.py
       - stages/common.py
@@ -219,6 +222,8 @@ stages:
       - finetune.sample_latents
       - finetune.success_frames
       - finetune.reward
+      - finetune.dynamics
+      - finetune.binary_state
     metrics:
       - data/metrics/eval/${item.skill}/seed${item.seed}.json:
           cache: false

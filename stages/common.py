@@ -15,6 +15,7 @@ from diwa.atomic_files import replaced_atomically
 from diwa.errors import DiwaError
 
 WORLD_MODEL = "data/world_model.pt"  # the frozen world model every downstream stage reads
+DYNAMICS = "data/dynamics.pt"  # the state dynamics MLP imagination steps with when finetune.dynamics is `state`
 
 
 def repo_root() -> Path:
@@ -118,6 +119,31 @@ def reward_function(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, 
 
     classifier, _ = load_classifier(str(repo_root() / f"data/reward/{skill}.pt"), device)
     return classifier_reward(classifier.requires_grad_(False), world_model)
+
+
+def state_dream_kwargs(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, reward_fn: Callable,
+                       execute: int, device: Any) -> dict:
+    """StateDreamEnv's model, dynamics, keys and reward for finetune.dynamics `state`, checked against the policy."""
+    from diwa.dynamics import load_dynamics, state_slices
+    from diwa.errors import ConfigError
+    from diwa.reward.oracle import StateSceneOracle
+
+    dynamics, keys = load_dynamics(str(repo_root() / DYNAMICS), device)
+    if set(keys) != set(world_model.obs_shapes):
+        raise ConfigError(f"{DYNAMICS} models {keys}, the world model filters {list(world_model.obs_shapes)}: "
+                          "set dynamics.keys to the world model's obs_keys")
+    if dynamics.chunk != execute:
+        raise ConfigError(f"{DYNAMICS} predicts chunks of {dynamics.chunk} actions, the policy executes "
+                          f"{execute}: re-run train_dynamics")
+    kwargs = dict(model=world_model, dynamics=dynamics, obs_keys=tuple(keys), reward_fn=reward_fn,
+                  success_threshold=finetune_cfg.success_threshold,
+                  sample_binary=finetune_cfg.binary_state == "sample")
+    if finetune_cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
+        if "scene" not in keys:
+            raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
+        scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]
+        kwargs.update(reward_fn=None, state_reward=StateSceneOracle(spec.skills[skill].success, scene).probability)
+    return kwargs
 
 
 def save_figure(fig: Any, path: Path) -> None:

@@ -5,9 +5,9 @@ evaluate.start_seed + i, the skill's precondition met), sees the world model's f
 of the real observations, samples a chunk, executes `policy.execute` actions and replans. Success
 is the oracle's; rates come with 95% Wilson intervals.
 
-With evaluate.imagined_repeats > 0 each policy is also run in imagination (the world model's prior,
-rewarded as fine-tuning is: the skill's classifier, or finetune.reward's oracle) from the filtered first frame of every
-real episode: the imagined success rate beside the real one, and whether imagination succeeds on
+With evaluate.imagined_repeats > 0 each policy is also run in fine-tuning's imagination (finetune.dynamics:
+the world model's prior, or the state dynamics MLP filtered by the world model; rewarded as fine-tuning
+is: the skill's classifier, or finetune.reward's oracle) from the first frame of every real episode: the imagined success rate beside the real one, and whether imagination succeeds on
 the starts that succeed for real, measure how far the fine-tuning signal can be trusted. `replay`
 separates the world model from the policy's sampling noise: each real episode's executed actions are
 replayed open loop in imagination from its start, so P(imagined success | real success) against
@@ -17,7 +17,7 @@ on the real episode's own filtered frames, so P(fires | real failure) is the rew
 on the policy's real states. With evaluate.sensitivity_noise, the base policy with Gaussian noise on every
 action is evaluated both ways too: how much of its real success drop imagination sees. With
 evaluate.branch_episodes, the first real base episodes are branched at every decision (the policy's
-chunk against the same chunk plus noise, for real from the restored simulator state and in
+chunk against the same chunk plus noise, for real from the restored simulator state and in the RSSM's
 imagination from the filtered features): whether imagination's branches diverge where the real ones
 do, and whether a real outcome flip flips the imagined reward.
 """
@@ -35,13 +35,15 @@ from diwa.evaluation.branching import branch_episodes, branch_summary, supports_
 from diwa.evaluation.rollout import rollout_strip
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
 from diwa.policy import load_policy
+from diwa.dynamics import stack_state
 from diwa.rl.dream import filtered_successes, imagined_successes, replayed_successes
+from diwa.rl.state_dream import state_imagined_successes
 from diwa.compare import register_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, make_env, parse_args, progress, repo_root, reward_function, run_key,
-                           run_main, seeded_params, skill_argument, skill_spec, write_json)
+                           run_main, seeded_params, skill_argument, skill_spec, state_dream_kwargs, write_json)
 
 POLICIES = ("base", "finetuned")
 
@@ -70,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise FileNotFoundError(f"data/policy/{key}/base.pt: no base policy to evaluate (run pretrain_policy)")
     reward_fn = reward_function(params.finetune, skill, spec, model, device) if cfg.imagined_repeats > 0 else None
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
-    metrics: dict = {"start_seeds": [seeds[0], seeds[-1]]}
+    metrics: dict = {"start_seeds": [seeds[0], seeds[-1]], "imagination_dynamics": params.finetune.dynamics}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
         loaded = {}
@@ -87,16 +89,14 @@ def main(argv: Sequence[str] | None = None) -> None:
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
             if reward_fn is not None:
-                starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
-                rule = _imagination_rule(cfg, params, policy)
+                imagine = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
                 torch.manual_seed(params.seed)
-                imagined = imagined_successes(model, reward_fn, policy.act_batch, starts,
-                                              obs_horizon=policy.cfg.obs_horizon, **rule)
+                imagined = imagine(policy.act_batch, result)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
                 torch.manual_seed(params.seed)
-                replayed = replayed_successes(model, reward_fn, starts,
-                                              [torch.from_numpy(a) for a in result.actions], **rule)
+                replayed = imagine(None, result)
                 summary["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
+                rule = _imagination_rule(cfg, params, policy)
                 filtered = filtered_successes(reward_fn, [torch.from_numpy(f).to(device) for f in result.features],
                                               execute=policy.cfg.execute, success_threshold=rule["success_threshold"],
                                               success_frames=rule["success_frames"])
@@ -109,8 +109,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             for i, frames in enumerate(result.frames):
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
         if cfg.sensitivity_noise and reward_fn is not None:
-            metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer, model,
-                                                  reward_fn, seeds, metrics["base"], bar)
+            imagine = _imagination(cfg, params, loaded["base"], model, reward_fn, skill, spec, device)
+            metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer, imagine,
+                                                  seeds, metrics["base"], bar)
             for level in metrics["sensitivity"]:
                 run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
                                  if isinstance(v, float)})
@@ -139,7 +140,33 @@ def _imagination_rule(cfg, params, policy) -> dict:
                 success_frames=params.finetune.success_frames)
 
 
-def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featurizer, model, reward_fn,
+def _imagination(cfg, params, policy, model, reward_fn, skill: str, spec, device):
+    """imagine(act, real result) -> imagined outcomes (repeats, N) from the real episodes' starts, in fine-tuning's
+    imagination; act None replays each real episode's executed actions instead."""
+    rule = _imagination_rule(cfg, params, policy)
+    if params.finetune.dynamics == "state":
+        kwargs = state_dream_kwargs(params.finetune, skill, spec, model, reward_fn, policy.cfg.execute, device)
+        keys = list(kwargs["obs_keys"])
+
+        def imagine_state(act, result) -> torch.Tensor:
+            starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
+            states = torch.from_numpy(np.stack([stack_state(o, keys) for o in result.start_obs])).to(device)  # (N, S)
+            replay = None if act is not None else [torch.from_numpy(a) for a in result.actions]
+            return state_imagined_successes(kwargs, act, starts, states, repeats=rule["repeats"], replay=replay,
+                                            max_episode_steps=rule["max_episode_steps"], execute=rule["execute"])
+
+        return imagine_state
+
+    def imagine_rssm(act, result) -> torch.Tensor:
+        starts = torch.from_numpy(np.stack(result.start_features)).to(device)  # (N, D)
+        if act is None:
+            return replayed_successes(model, reward_fn, starts, [torch.from_numpy(a) for a in result.actions], **rule)
+        return imagined_successes(model, reward_fn, act, starts, obs_horizon=policy.cfg.obs_horizon, **rule)
+
+    return imagine_rssm
+
+
+def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featurizer, imagine,
                  seeds: list[int], base_summary: dict, bar) -> list[dict]:
     """The base policy with action noise, real and imagined, against the base (evaluate.sensitivity_noise)."""
     space = envs[0].action_space
@@ -152,10 +179,8 @@ def _sensitivity(cfg, params, skill: str, policy, envs: list, featurizer: Featur
                                  featurizer, skill=skill, start_seeds=seeds, max_steps=cfg.max_steps,
                                  execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
                                  on_batch=lambda n, t=task: bar.advance(t, n))
-        starts = torch.from_numpy(np.stack(result.start_features)).to(policy.device)
         torch.manual_seed(params.seed)
-        imagined = imagined_successes(model, reward_fn, noisy, starts, obs_horizon=policy.cfg.obs_horizon,
-                                      **_imagination_rule(cfg, params, policy))
+        imagined = imagine(noisy, result)
         levels.append({"noise": noise, **sensitivity_summary(
             base_summary["success_rate"], base_summary["imagination"]["imagined_success_rate"],
             float(np.mean(result.successes)), float(imagined.float().mean()))})

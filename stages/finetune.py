@@ -25,15 +25,14 @@ from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.rl.state_dream import StateDreamEnv
 from diwa.tracking import stage_run
-from diwa.dynamics import load_dynamics, stack_state, state_slices
-from diwa.reward.oracle import StateSceneOracle
+from diwa.dynamics import stack_state
 from diwa.world_model.train import load_world_model
 from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, reward_function, run_key, run_main,
-                           save_figure, save_torch, seeded_params, skill_argument, skill_spec, write_json)
+                           save_figure, save_torch, seeded_params, skill_argument, skill_spec, state_dream_kwargs,
+                           write_json)
 
 PLAY_LATENTS = "data/latents/play.hdf5"
 PLAY = "data/play.hdf5"
-DYNAMICS = "data/dynamics.pt"
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
           "value_loss", "policy_loss", "bc_loss", "std", "ratio", "epochs", "seconds", "episodes")
 
@@ -103,26 +102,12 @@ def _imagined_envs(cfg, skill: str, spec, root, world_model, reward_fn, policy, 
     if policy.cfg.obs_horizon != 1 or cfg.success_frames != 1 or cfg.sample_latents:
         raise ConfigError("finetune.dynamics: state supports policy.obs_horizon 1, finetune.success_frames 1 and "
                           "finetune.sample_latents false")
-    dynamics, keys = load_dynamics(str(root / DYNAMICS), device)
-    if set(keys) != set(world_model.obs_shapes):
-        raise ConfigError(f"{DYNAMICS} models {keys}, the world model filters {list(world_model.obs_shapes)}: "
-                          "set dynamics.keys to the world model's obs_keys")
-    if dynamics.chunk != policy.cfg.execute:
-        raise ConfigError(f"{DYNAMICS} predicts chunks of {dynamics.chunk} actions, the policy executes "
-                          f"{policy.cfg.execute}: re-run train_dynamics")
-    starts, states, counts = start_features(skill, spec, root, cfg.play_starts, rng, state_keys=keys)
-    state_reward = None
-    if cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
-        if "scene" not in keys:
-            raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
-        scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]
-        state_reward = StateSceneOracle(spec.skills[skill].success, scene).probability
-    return StateDreamEnv(world_model, dynamics, torch.from_numpy(starts).to(device),
-                         torch.from_numpy(states).to(device), num_envs=cfg.envs,
-                         max_episode_steps=cfg.max_episode_steps, obs_keys=tuple(keys),
-                         reward_fn=None if state_reward else reward_fn, state_reward=state_reward,
-                         success_threshold=cfg.success_threshold, sample_binary=cfg.binary_state == "sample",
-                         generator=generator), counts
+    kwargs = state_dream_kwargs(cfg, skill, spec, world_model, reward_fn, policy.cfg.execute, device)
+    starts, states, counts = start_features(skill, spec, root, cfg.play_starts, rng,
+                                            state_keys=list(kwargs["obs_keys"]))
+    return StateDreamEnv(start_feats=torch.from_numpy(starts).to(device),
+                         start_states=torch.from_numpy(states).to(device), num_envs=cfg.envs,
+                         max_episode_steps=cfg.max_episode_steps, generator=generator, **kwargs), counts
 
 
 def _curve_plot(history: list[dict], skill: str):

@@ -80,6 +80,9 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
             by_seed[str(s)]["difference"] = diffs[-1]
         if len(diffs) > 1:
             row["difference"]["seed_sd"] = float(np.std(diffs, ddof=1))
+    dynamics = {e.get("imagination_dynamics") for e in evaluations} - {None}
+    if dynamics:  # what stepped imagination in the evaluation's imagined columns (finetune.dynamics)
+        row["imagination_dynamics"] = "/".join(sorted(dynamics))
     for name in ("base", "finetuned"):  # imagination from the evaluation starts (evaluate.imagined_repeats)
         imagined = _mean_of([e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations])
         if imagined is not None:
@@ -186,7 +189,14 @@ def markdown(summary: dict[str, Any]) -> str:
                     if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | | |")
     else:
         mean += f" — | — | | | | {_mean_sensitivity(summary)} | | |"
-    return "\n".join(lines + [mean]) + "\n" + branching_markdown(summary)
+    dynamics = sorted({r["imagination_dynamics"] for r in summary["skills"].values() if "imagination_dynamics" in r})
+    note = []
+    if dynamics:
+        names = {"state": "the state dynamics MLP, its frames filtered by the world model",
+                 "rssm": "the world model's prior"}
+        note = ["", "Imagination in this table (fine-tuning's and the evaluation's) steps with "
+                + " and ".join(names.get(d, d) for d in dynamics) + " (finetune.dynamics)."]
+    return "\n".join(lines + [mean] + note) + "\n" + branching_markdown(summary)
 
 
 def _signed(x: float | None) -> str:
@@ -213,7 +223,8 @@ def branching_markdown(summary: dict[str, Any]) -> str:
 
     lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, "
              "branched at every decision: its chunk against the same chunk plus noise, each followed by more policy "
-             "chunks, for real (simulator state restored) and in imagination (from the filtered features).", "",
+             "chunks, for real (simulator state restored) and in the world model's imagination (its prior, from the "
+             "filtered features).", "",
              "| skill | decisions | " + " | ".join(f"{k} divergence real / imagined (correlation)" for k in keys)
              + " | real outcome flips | imagined reward flips if real flip / no real flip |",
              "| --- | --- | " + " | ".join("---" for _ in keys) + " | --- | --- |"]

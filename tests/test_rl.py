@@ -12,7 +12,7 @@ from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
-from diwa.rl.state_dream import StateDreamEnv
+from diwa.rl.state_dream import StateDreamEnv, state_imagined_successes
 from diwa.world_model.train import build_world_model
 
 torch.set_num_threads(1)
@@ -484,3 +484,25 @@ def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_st
     with pytest.raises(ValueError, match="pair up"):
         StateDreamEnv(model, _Drift(), feats, states[:3], num_envs=2, max_episode_steps=4,
                       state_reward=reached)
+
+
+def test_state_imagined_successes_replays_each_real_episode_and_runs_the_policy() -> None:
+    model = _state_world_model()
+    feats = model.rssm.initial(3, torch.device("cpu")).features()  # (3, D)
+    states = torch.zeros(3, 5)
+
+    def reached(now: torch.Tensor, start: torch.Tensor) -> torch.Tensor:  # success: scene dim 0 rose by 1
+        return (now[:, 3] - start[:, 3] > 1.0).float()
+
+    kwargs = dict(model=model, dynamics=_Drift(), state_reward=reached, obs_keys=("proprio", "scene"))
+    # each action adds its sum to the state: episode 0 rises 4 x 1.0, episode 1 stays, episode 2 rises 2 x 0.02
+    replay = [torch.full((4, ACTION_DIM), 0.5), torch.zeros(3, ACTION_DIM), torch.full((2, ACTION_DIM), 0.01)]
+    replayed = state_imagined_successes(kwargs, None, feats, states, repeats=2, max_episode_steps=8, execute=2,
+                                        replay=replay)
+    assert replayed.tolist() == [[True, False, False]] * 2
+    pushing = state_imagined_successes(kwargs, lambda obs: torch.full((len(obs), 2, ACTION_DIM), 0.5), feats,
+                                       states, repeats=1, max_episode_steps=8, execute=2)
+    assert pushing.tolist() == [[True, True, True]]
+    with pytest.raises(ValueError, match="action sequences"):
+        state_imagined_successes(kwargs, None, feats, states, repeats=1, max_episode_steps=8, execute=2,
+                                 replay=replay[:2])

@@ -257,9 +257,11 @@ def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_pat
 
     rng = np.random.default_rng(0)
 
-    def episode(length: int = 40) -> tuple[np.ndarray, np.ndarray]:  # a point pushed by its action, one dim static
-        actions = rng.uniform(-1, 1, (length, 1)).astype(np.float32)
-        pos = np.concatenate([[0.0], np.cumsum(0.1 * actions[:-1, 0])])
+    def episode(length: int = 40) -> tuple[np.ndarray, np.ndarray]:  # a point pushed by its action inside walls
+        actions = rng.uniform(-1, 1, (length, 1)).astype(np.float32)  # at +-0.5; one dim static
+        pos = [0.0]
+        for a in actions[:-1, 0]:
+            pos.append(float(np.clip(pos[-1] + 0.1 * a, -0.5, 0.5)))
         return np.stack([pos, np.full(length, 0.5)], 1).astype(np.float32), actions
 
     train = [episode() for _ in range(30)]
@@ -274,6 +276,9 @@ def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_pat
     assert all(m < 0.2 * c for m, c in zip(point["model_error"], point["copy_last_error"]))  # it learnt the push
     assert point["copy_last_error"][0] < point["copy_last_error"][-1]  # the baseline degrades with horizon
     assert errors["static"]["copy_last_error"] == [0.0, 0.0, 0.0]
+    top = float(np.concatenate([s for s, _ in train])[:, 0].max())
+    pushed = model(torch.tensor([[top, 0.5]]), torch.full((1, 2, 1), 5.0))  # shoved into the wall, harder than seen
+    assert float(pushed[..., 0].max()) <= top  # the forecast stays inside the training range
     torch.save(dynamics_checkpoint(model, ["point"]), tmp_path / "dyn.pt")
     loaded, keys = load_dynamics(str(tmp_path / "dyn.pt"))
     state, actions = torch.zeros(4, 2), torch.ones(4, 2, 1)

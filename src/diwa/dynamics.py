@@ -32,16 +32,20 @@ class ChunkDynamics(nn.Module):
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
         self.register_buffer("d_std", torch.ones(chunk * state_dim))
         self.register_buffer("binary", torch.zeros(state_dim, dtype=torch.bool))  # dims that only take 0 and 1
+        self.register_buffer("low", torch.full((state_dim,), -torch.inf))  # the training states' range per dim
+        self.register_buffer("high", torch.full((state_dim,), torch.inf))
 
     def _inputs(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
 
     def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
-        """Per-dim mean and std of inputs and of residuals frames - state (a floor keeps static dims finite);
-        which state dims are binary (only 0 and 1 seen, both of them: latches such as a light)."""
+        """Per-dim mean and std of inputs and of residuals frames - state (a floor keeps static dims finite),
+        the states' range, and which dims are binary (only 0 and 1 seen, both of them: latches such as a light)."""
         x = torch.cat([state, actions.flatten(1)], -1)
         seen = torch.cat([state, frames.flatten(0, 1)])  # (N + N*Ta, S)
         self.binary.copy_(((seen == 0) | (seen == 1)).all(0) & (seen.amax(0) > seen.amin(0)))
+        self.low.copy_(seen.amin(0))
+        self.high.copy_(seen.amax(0))
         delta = (frames - state[:, None]).flatten(1)
         self.x_mean.copy_(x.mean(0))
         self.x_std.copy_(x.std(0).clamp_min(1e-4))
@@ -54,9 +58,15 @@ class ChunkDynamics(nn.Module):
         return (self.net(self._inputs(state, actions)) - target).pow(2).mean()
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The predicted state after each action of the chunk (B, Ta, S)."""
+        """The predicted state after each action of the chunk (B, Ta, S), inside the training states' range.
+
+        The range keeps an open-loop rollout from leaving what the data showed: an MLP that never saw
+        the gripper pushed against the workspace's edge would otherwise carry it on through, and it
+        extrapolates freely out there (it closed a drawer 20 cm beyond the reachable space).
+        """
         delta = self.net(self._inputs(state, actions)) * self.d_std + self.d_mean  # (B, Ta*S)
-        return state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
+        frames = state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
+        return torch.maximum(torch.minimum(frames, self.high), self.low)
 
     def sample(self, state: torch.Tensor, actions: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:

@@ -30,6 +30,7 @@ class EvalResult:
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
     features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
+    start_obs: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each reset observation
 
     @property
     def start_features(self) -> list[np.ndarray]:
@@ -47,13 +48,15 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                                     list[dict[str, np.ndarray]]]:
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
-    each episode executed and its filtered features (start frame first)."""
+    each episode executed, its filtered features (start frame first) and its reset observation."""
     n = len(seeds)
     envs = envs[:n]
     keys = list(featurizer.model.obs_shapes)
     obs = [env.reset(seed=int(s), options={"skill": skill})[0] for env, s in zip(envs, seeds)]
+    start_obs = [{k: np.array(o[k]) for k in keys} for o in obs]
     action_dim = envs[0].action_space.shape[0]
     state = featurizer.initial(n)
     state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
@@ -89,7 +92,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             for i in np.flatnonzero(stepped):
                 filtered[i].append(feats[i])
     return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f],
-            [np.stack(a) for a in executed], [np.stack(f) for f in filtered])
+            [np.stack(a) for a in executed], [np.stack(f) for f in filtered], start_obs)
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
@@ -103,7 +106,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])
         render = [lo + i < render_episodes for i in range(len(seeds))]
-        successes, lengths, frames, executed, filtered = _run_batch(
+        successes, lengths, frames, executed, filtered, start_obs = _run_batch(
             envs, act, featurizer, seeds, skill=skill, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
             render=render, camera=camera)
         result.seeds += seeds
@@ -112,6 +115,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         result.frames += frames
         result.actions += executed
         result.features += filtered
+        result.start_obs += start_obs
         if on_batch is not None:
             on_batch(len(seeds))
     return result

@@ -8,7 +8,7 @@ state (a start-conditioned classifier reads it; others ignore it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 
@@ -100,8 +100,9 @@ ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> acti
 
 
 @torch.no_grad()
-def imagine_episodes(env: DreamEnv, act: ChunkFn, starts: torch.Tensor, execute: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """One imagined episode per start (B, D), run to success or the step limit; returns success (B,) and length (B,)."""
+def imagine_episodes(env: Any, act: ChunkFn, starts: torch.Tensor, execute: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """One imagined episode per start (what env.reset takes: DreamEnv start features (B, D), StateDreamEnv start
+    indices (B,)), run to success or the step limit; returns success (B,) and length (B,)."""
     obs = env.reset(starts)
     success = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
     done = torch.zeros_like(success)
@@ -131,6 +132,30 @@ def imagined_successes(model: WorldModel, reward_fn: RewardFn, act: ChunkFn, sta
     return success.view(repeats, len(starts))
 
 
+def replay_chunks(actions: list[torch.Tensor], *, repeats: int, max_episode_steps: int, execute: int,
+                  device: torch.device | str) -> ChunkFn:
+    """A ChunkFn replaying each episode's actions (L_i, A), tiled `repeats` times, then zeros to the step limit.
+
+    One shared clock: an env that ended is auto-reset by its env, and imagine_episodes ignores it after.
+    """
+    action_dim = actions[0].shape[-1]
+    padded = torch.zeros(len(actions), max_episode_steps, action_dim, device=device)  # (N, L, A)
+    for i, a in enumerate(actions):
+        padded[i, : len(a)] = a[:max_episode_steps].to(device)
+    tiled_actions = padded.repeat(repeats, 1, 1)  # (R*N, L, A)
+    position = {"step": 0}
+
+    def replay(_: torch.Tensor) -> torch.Tensor:
+        lo = position["step"]
+        position["step"] += execute
+        chunk = tiled_actions[:, lo: lo + execute]
+        if chunk.shape[1] < execute:
+            chunk = torch.cat([chunk, chunk.new_zeros(len(chunk), execute - chunk.shape[1], action_dim)], 1)
+        return chunk
+
+    return replay
+
+
 @torch.no_grad()
 def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Tensor, actions: list[torch.Tensor], *,
                        repeats: int, max_episode_steps: int, execute: int, success_threshold: float = 0.5,
@@ -142,25 +167,11 @@ def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Ten
     """
     if len(actions) != len(starts):
         raise ValueError(f"{len(starts)} starts but {len(actions)} action sequences")
-    action_dim = actions[0].shape[-1]
-    padded = torch.zeros(len(actions), max_episode_steps, action_dim, device=starts.device)  # (N, L, A)
-    for i, a in enumerate(actions):
-        padded[i, : len(a)] = a[:max_episode_steps].to(starts.device)
-    tiled_actions = padded.repeat(repeats, 1, 1)  # (R*N, L, A)
     tiled = starts.repeat(repeats, 1)
     env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
                    success_threshold=success_threshold, sample_latents=sample_latents, success_frames=success_frames)
-    position = {"step": 0}
-
-    def replay(_: torch.Tensor) -> torch.Tensor:
-        # one shared clock: an env that ended is auto-reset by DreamEnv, and imagine_episodes ignores it after
-        lo = position["step"]
-        position["step"] += execute
-        chunk = tiled_actions[:, lo: lo + execute]
-        if chunk.shape[1] < execute:
-            chunk = torch.cat([chunk, chunk.new_zeros(len(chunk), execute - chunk.shape[1], action_dim)], 1)
-        return chunk
-
+    replay = replay_chunks(actions, repeats=repeats, max_episode_steps=max_episode_steps, execute=execute,
+                           device=starts.device)
     success, _ = imagine_episodes(env, replay, tiled, execute)
     return success.view(repeats, len(starts))
 

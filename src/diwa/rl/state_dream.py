@@ -14,7 +14,7 @@ from typing import Callable
 
 import torch
 
-from diwa.rl.dream import DreamStep, RewardFn
+from diwa.rl.dream import ChunkFn, DreamStep, RewardFn, imagine_episodes, replay_chunks
 from diwa.dynamics import ChunkDynamics, state_slices
 from diwa.world_model.rssm import WorldModel
 
@@ -94,3 +94,24 @@ class StateDreamEnv:
             self.elapsed[ends] = 0
         return DreamStep(obs=self.feats[:, None].clone(), final_obs=final_obs, reward=terminated.float(),
                          success_prob=prob, terminated=terminated, truncated=truncated)
+
+
+@torch.no_grad()
+def state_imagined_successes(env_kwargs: dict, act: ChunkFn | None, starts: torch.Tensor, start_states: torch.Tensor,
+                             *, repeats: int, max_episode_steps: int, execute: int,
+                             replay: list[torch.Tensor] | None = None) -> torch.Tensor:
+    """Imagined outcomes (repeats, N) from paired starts (N, D) and states (N, S), each `repeats` times.
+
+    `env_kwargs` are StateDreamEnv's (model, dynamics, reward, obs_keys, ...); the episodes are the
+    policy `act`'s, or with `replay` each real episode's executed actions (L_i, A), then zeros.
+    """
+    if replay is not None and len(replay) != len(starts):
+        raise ValueError(f"{len(starts)} starts but {len(replay)} action sequences")
+    tiled, tiled_states = starts.repeat(repeats, 1), start_states.repeat(repeats, 1)  # start i at rows i, N+i, ...
+    env = StateDreamEnv(start_feats=tiled, start_states=tiled_states, num_envs=len(tiled),
+                        max_episode_steps=max_episode_steps, **env_kwargs)
+    if replay is not None:
+        act = replay_chunks(replay, repeats=repeats, max_episode_steps=max_episode_steps, execute=execute,
+                            device=starts.device)
+    success, _ = imagine_episodes(env, act, torch.arange(len(tiled), device=starts.device), execute)
+    return success.view(repeats, len(starts))
