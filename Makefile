@@ -6,14 +6,18 @@ export DVC_NO_ANALYTICS := 1
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS := 120
 
-.PHONY: all setup repro flow schedule compare test test-fast bench experts mlflow-ui clean
+.PHONY: all setup repro repro-serial flow schedule compare test test-fast bench experts mlflow-ui clean
 
 all: setup repro  ## set everything up and run the whole pipeline at the default scale
 
 setup:  ## install system libraries, the venv, torch (CPU) and diwa
 	@scripts/setup.sh
 
-repro: setup  ## dvc repro of the whole DAG, grouped as one pipeline run in MLflow
+repro: setup  ## the whole DVC DAG: every stage by `dvc repro --single-item`, independent ones in parallel (the Prefect flow), one torch thread each
+	DIWA_TORCH_THREADS=1 python -m pipelines.flow --task-runner threads --max-workers $$(nproc)
+	dvc metrics show
+
+repro-serial: setup  ## plain `dvc repro`: the same DAG one stage at a time, grouped as one pipeline run in MLflow
 	DIWA_PIPELINE_RUN_ID=$$(python -c 'import uuid; print(uuid.uuid4().hex)') dvc repro
 	dvc metrics show
 

@@ -161,7 +161,10 @@ finetune:
   minibatch: 3600      # (decision, denoising step) samples per PPO minibatch
   reward_scaling: true
   critic_warmup_iters: 2
-  play_starts: 500     # play frames meeting the skill's precondition, added to the demo starts
+  play_starts: 0       # play frames meeting the skill's precondition, added to the demos' first frames (the env's
+                       # reset distribution, as evaluation's). Measured (validation starts 5000+, 8 x 50, state
+                       # dynamics): fine-tuned - base +9.75 pts with 0 (no skill fell), +4.75 with 500 (those start
+                       # the gripper mid-play, where the eval never starts it)
   success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
   success_frames: 1    # the classifier must fire on the last N imagined frames of a chunk (<= policy.execute)
   reward: classifier   # decoded_oracle: the skill's oracle on the decoded imagined scene, a privileged ablation. Measured

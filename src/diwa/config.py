@@ -257,7 +257,8 @@ class FinetuneConfig(_Section):
     minibatch: int = Field(500, ge=1, description="Samples per PPO minibatch.")
     reward_scaling: bool = Field(True, description="Scale rewards by a running return std.")
     critic_warmup_iters: int = Field(2, ge=0, description="Iterations training only the critic.")
-    play_starts: int = Field(500, ge=0, description="Most play frames meeting the skill's precondition used as starts.")
+    play_starts: int = Field(0, ge=0, description="Most play frames meeting the skill's precondition used as starts, "
+                             "besides every demo's first frame.")
     success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
                                      description="Classifier probability above which an imagined chunk succeeds.")
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
