@@ -1,0 +1,94 @@
+"""Benchmark: where does the state dynamics MLP go wrong? Real base episodes replayed through it open loop.
+
+    python bench/dynamics_replay.py [--skills S ...] [--episodes 20] [--start-seed 5000]
+                                    [--dynamics data/dynamics.pt] [--trace SEED]
+
+The evaluate stage's `replay` block says how often a real failure, its actions replayed in imagination,
+is imagined a success. This says why, per episode: each base-policy episode (validation starts, never
+the evaluation ones) is run for real; its executed actions are then fed, chunk by chunk, to the dynamics
+model from the real start state, as fine-tuning's imagination does (no correction by real states). It
+prints, per episode, the real outcome, the end-effector error after 16 steps and at the end (cm), and
+how far the scene moved (its largest dim change) for real and in the MLP's rollout. `--trace SEED` also prints that
+episode's real and imagined trajectories every chunk. Not a test.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
+
+from diwa.config import load_stage_params  # noqa: E402
+from diwa.dynamics import load_dynamics, stack_state  # noqa: E402
+from diwa.evaluation import evaluate_policy  # noqa: E402
+from diwa.policy import load_policy  # noqa: E402
+from diwa.world_model.featurizer import Featurizer  # noqa: E402
+from diwa.world_model.train import load_world_model  # noqa: E402
+from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec  # noqa: E402
+
+
+@torch.no_grad()
+def replay(dynamics, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The dynamics' open-loop states (L+1, S) from a real start state (S,) under the executed actions (L, A)."""
+    state, states = torch.from_numpy(start[None]).float(), [start]
+    acts = torch.from_numpy(actions).float()
+    for lo in range(0, len(acts) - len(acts) % dynamics.chunk, dynamics.chunk):
+        frames = dynamics(state, acts[None, lo: lo + dynamics.chunk])[0]  # (Ta, S)
+        states += list(frames.numpy())
+        state = frames[-1:]
+    return np.stack(states)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skills", nargs="*", default=None)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--start-seed", type=int, default=5000)
+    parser.add_argument("--dynamics", default="data/dynamics.pt")
+    parser.add_argument("--trace", type=int, default=None, help="print this start seed's trajectories")
+    args = parser.parse_args()
+    root = repo_root()
+    params = load_stage_params(str(root / "params.yaml"), ["env", "demos", "evaluate"], [])
+    world_model, _ = load_world_model(str(root / WORLD_MODEL), "cpu")
+    featurizer = Featurizer(world_model, "cpu")
+    dynamics, keys = load_dynamics(str(root / args.dynamics))
+    sizes = {k: world_model.obs_shapes[k][0] for k in keys}
+    scene_at = sum(sizes[k] for k in keys[: keys.index("scene")])  # where the scene starts in the state
+    env_cfg = params.env.model_copy(update={"obs_keys": list(world_model.obs_shapes)})
+    seeds = list(range(args.start_seed, args.start_seed + args.episodes))
+    for skill in args.skills or params.demos.skills:
+        spec = skill_spec(params.env.name, skill)
+        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(10, len(seeds)))]
+        policy = load_policy(str(root / f"data/policy/{run_key(skill, 0)}/base.pt"), "cpu")
+        torch.manual_seed(0)
+        result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds,
+                                 max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
+        print(f"== {skill}: real success {np.mean(result.successes):.2f} over {len(seeds)} episodes")
+        print("  seed  real  steps  ee error @16 / end (cm)  scene moved: real / imagined")
+        for seed, success, actions in zip(seeds, result.successes, result.actions):
+            obs, _ = envs[0].reset(seed=seed, options={"skill": skill})
+            real = [stack_state(obs, keys)]
+            for action in actions:  # the same actions again: the env is deterministic given its seed
+                obs, *_ = envs[0].step(action)
+                real.append(stack_state(obs, keys))
+            real_states = np.stack(real)  # (L+1, S)
+            imagined = replay(dynamics, real_states[0], actions)  # (L'+1, S), L' the whole chunks
+            n = len(imagined)
+            ee_error = np.linalg.norm(imagined[:, :3] - real_states[:n, :3], axis=1) * 100
+            scene = slice(scene_at, scene_at + sizes["scene"])
+            moved = [float(np.abs(s[n - 1, scene] - s[0, scene]).max()) for s in (real_states, imagined)]
+            print(f"  {seed}  {str(bool(success)):5s}  {len(actions):4d}  {ee_error[min(16, n - 1)]:7.2f} / "
+                  f"{ee_error[-1]:6.2f}  {moved[0]:.3f} / {moved[1]:.3f}")
+            if args.trace == seed:
+                print("    t   real ee xyz (cm)        imagined ee xyz (cm)    real scene          imagined scene")
+                for t in range(0, n, policy.cfg.execute):
+                    print(f"    {t:3d} {np.round(real_states[t, :3] * 100, 1)} {np.round(imagined[t, :3] * 100, 1)} "
+                          f"{np.round(real_states[t, scene_at:], 3)} {np.round(imagined[t, scene_at:], 3)}")
+
+
+if __name__ == "__main__":
+    main()
