@@ -33,14 +33,20 @@ from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec 
 
 @torch.no_grad()
 def replay(dynamics, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """The dynamics' open-loop states (L+1, S) from a real start state (S,) under the executed actions (L, A)."""
+    """The dynamics' open-loop states (L+1, S) from a real start state (S,) under the executed actions (L, A).
+
+    A last partial chunk is padded with zero actions, as the evaluate stage's replay does; its padded
+    frames are dropped.
+    """
     state, states = torch.from_numpy(start[None]).float(), [start]
     acts = torch.from_numpy(actions).float()
-    for lo in range(0, len(acts) - len(acts) % dynamics.chunk, dynamics.chunk):
+    pad = -len(acts) % dynamics.chunk
+    acts = torch.cat([acts, acts.new_zeros(pad, acts.shape[1])])
+    for lo in range(0, len(acts), dynamics.chunk):
         frames = dynamics(state, acts[None, lo: lo + dynamics.chunk])[0]  # (Ta, S)
         states += list(frames.numpy())
         state = frames[-1:]
-    return np.stack(states)
+    return np.stack(states[: len(actions) + 1])
 
 
 def main() -> None:
@@ -76,7 +82,7 @@ def main() -> None:
                 obs, *_ = envs[0].step(action)
                 real.append(stack_state(obs, keys))
             real_states = np.stack(real)  # (L+1, S)
-            imagined = replay(dynamics, real_states[0], actions)  # (L'+1, S), L' the whole chunks
+            imagined = replay(dynamics, real_states[0], actions)  # (L+1, S)
             n = len(imagined)
             ee_error = np.linalg.norm(imagined[:, :3] - real_states[:n, :3], axis=1) * 100
             scene = slice(scene_at, scene_at + sizes["scene"])
