@@ -75,15 +75,13 @@ def play_errors(dynamics: ChunkDynamics, world_model, val_eps: list, chunk: int,
     feats = featurizer.filter_batch(obs, acts[:, :context])[:, -1]  # (N, D)
     imagined = featurizer.decode(featurizer.imagine(feats, acts[:, context - 1: context - 1 + horizon]))
     rssm = np.concatenate([imagined[k] for k in KEYS], -1)  # (N, H, S)
-    now = torch.as_tensor(states[:, context - 1])
-    for c in range(1, chunks + 1):
-        t0 = context - 1 + (c - 1) * chunk
-        now = dynamics(now, torch.as_tensor(acts[:, t0: t0 + chunk]))[:, -1]
-        if c in (1, chunks):
-            real = states[:, context - 1 + c * chunk]
-            out["mlp"].append(float(_scene_error(world_model, now.numpy(), real, scene).mean()))
-            out["rssm"].append(float(_scene_error(world_model, rssm[:, c * chunk - 1], real, scene).mean()))
-            out["copy_last"].append(float(_scene_error(world_model, states[:, context - 1], real, scene).mean()))
+    mlp = dynamics.rollout(torch.as_tensor(states[:, context - 1]),
+                           torch.as_tensor(acts[:, context - 1: context - 1 + horizon])).numpy()  # (N, H, S)
+    for c in (1, chunks):
+        real = states[:, context - 1 + c * chunk]
+        out["mlp"].append(float(_scene_error(world_model, mlp[:, c * chunk - 1], real, scene).mean()))
+        out["rssm"].append(float(_scene_error(world_model, rssm[:, c * chunk - 1], real, scene).mean()))
+        out["copy_last"].append(float(_scene_error(world_model, states[:, context - 1], real, scene).mean()))
     return out
 
 
@@ -190,7 +188,8 @@ def main() -> None:
     if args.dynamics:
         dynamics, keys = load_dynamics(args.dynamics)
         if keys != list(KEYS) or dynamics.chunk != chunk:
-            raise SystemExit(f"{args.dynamics} models {keys} over chunks of {dynamics.chunk}, not {list(KEYS)} / {chunk}")
+            raise SystemExit(f"{args.dynamics} models {keys} over chunks of {dynamics.chunk}, "
+                             f"not {list(KEYS)} / {chunk}")
         print(f"dynamics MLP from {args.dynamics}")
     else:
         began = time.monotonic()

@@ -38,15 +38,10 @@ def replay(dynamics, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
     A last partial chunk is padded with zero actions, as the evaluate stage's replay does; its padded
     frames are dropped.
     """
-    state, states = torch.from_numpy(start[None]).float(), [start]
     acts = torch.from_numpy(actions).float()
-    pad = -len(acts) % dynamics.chunk
-    acts = torch.cat([acts, acts.new_zeros(pad, acts.shape[1])])
-    for lo in range(0, len(acts), dynamics.chunk):
-        frames = dynamics(state, acts[None, lo: lo + dynamics.chunk])[0]  # (Ta, S)
-        states += list(frames.numpy())
-        state = frames[-1:]
-    return np.stack(states[: len(actions) + 1])
+    acts = torch.cat([acts, acts.new_zeros(-len(acts) % dynamics.chunk, acts.shape[1])])  # (L', A) whole chunks
+    frames = dynamics.rollout(torch.from_numpy(start[None]).float(), acts[None])[0].numpy()  # (L', S)
+    return np.concatenate([start[None], frames[: len(actions)]])
 
 
 def main() -> None:

@@ -7,8 +7,9 @@ is the oracle's; rates come with 95% Wilson intervals.
 
 With evaluate.imagined_repeats > 0 each policy is also run in fine-tuning's imagination (finetune.dynamics:
 the world model's prior, or the state dynamics MLP filtered by the world model; rewarded as fine-tuning
-is: the skill's classifier, or finetune.reward's oracle) from the first frame of every real episode: the imagined success rate beside the real one, and whether imagination succeeds on
-the starts that succeed for real, measure how far the fine-tuning signal can be trusted. `replay`
+is: the skill's classifier, or finetune.reward's oracle) from the first frame of every real episode:
+the imagined success rate beside the real one, and whether imagination succeeds on the starts that
+succeed for real, measure how far the fine-tuning signal can be trusted. `replay`
 separates the world model from the policy's sampling noise: each real episode's executed actions are
 replayed open loop in imagination from its start, so P(imagined success | real success) against
 P(imagined success | real failure) says whether the reward in imagination tells the two apart for
@@ -75,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]], "imagination_dynamics": params.finetune.dynamics}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
-        loaded = {}
+        loaded, imagination = {}, {}
         for name in present:
             policy = loaded[name] = load_policy(str(root / f"data/policy/{key}/{name}.pt"), device)
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
@@ -89,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
             if reward_fn is not None:
-                imagine = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
+                imagine = imagination[name] = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
                 torch.manual_seed(params.seed)
                 imagined = imagine(policy.act_batch, result)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
@@ -109,9 +110,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             for i, frames in enumerate(result.frames):
                 run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
         if cfg.sensitivity_noise and reward_fn is not None:
-            imagine = _imagination(cfg, params, loaded["base"], model, reward_fn, skill, spec, device)
-            metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer, imagine,
-                                                  seeds, metrics["base"], bar)
+            metrics["sensitivity"] = _sensitivity(cfg, params, skill, loaded["base"], envs, featurizer,
+                                                  imagination["base"], seeds, metrics["base"], bar)
             for level in metrics["sensitivity"]:
                 run.log_metrics({f"sensitivity/noise{level['noise']}/{k}": v for k, v in level.items()
                                  if isinstance(v, float)})

@@ -68,6 +68,19 @@ class ChunkDynamics(nn.Module):
         frames = state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
         return torch.maximum(torch.minimum(frames, self.high), self.low)
 
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Open loop from state (B, S) through actions (B, L, A), L a multiple of the chunk: the states (B, L, S).
+
+        Each chunk starts from the previous chunk's last predicted frame, as imagination chains them.
+        """
+        if actions.shape[1] % self.chunk:
+            raise ValueError(f"{actions.shape[1]} actions are not whole chunks of {self.chunk}")
+        frames = []
+        for lo in range(0, actions.shape[1], self.chunk):
+            frames.append(self(state, actions[:, lo: lo + self.chunk]))  # (B, Ta, S)
+            state = frames[-1][:, -1]
+        return torch.cat(frames, 1)
+
     def sample(self, state: torch.Tensor, actions: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:
         """forward's frames (B, Ta, S), each binary dim drawn on or off with its prediction as P(on).
@@ -149,12 +162,10 @@ def forecast_errors(model: ChunkDynamics, states: Sequence[np.ndarray], actions:
     if len(starts) == 0:
         raise ValueError(f"no held-out episode is longer than {horizon} steps")
     scale = torch.as_tensor(std, dtype=torch.float32)
-    now, predicted = starts, []
-    for c in range(chunks):
-        now = model(now, acts[:, c * model.chunk: (c + 1) * model.chunk])[:, -1]  # (N, S)
-        predicted.append(now)
-    real = frames[:, model.chunk - 1:: model.chunk]  # (N, chunks, S) the state after each chunk
-    guess = {"model_error": torch.stack(predicted, 1), "copy_last_error": starts[:, None].expand_as(real)}
+    after_chunk = slice(model.chunk - 1, None, model.chunk)  # the state after each chunk
+    real = frames[:, after_chunk]  # (N, chunks, S)
+    guess = {"model_error": model.rollout(starts, acts)[:, after_chunk],
+             "copy_last_error": starts[:, None].expand_as(real)}
     return {key: {name: (((g[..., sl] - real[..., sl]) / scale[sl]) ** 2).mean((0, 2)).tolist()
                   for name, g in guess.items()} for key, sl in key_slices.items()}
 
