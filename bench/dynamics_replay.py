@@ -9,7 +9,9 @@ the evaluation ones) is run for real; its executed actions are then fed, chunk b
 model from the real start state, as fine-tuning's imagination does (no correction by real states). It
 prints, per episode, the real outcome, the end-effector error after 16 steps and at the end (cm), and
 how far the scene moved (its largest dim change) for real and in the MLP's rollout. `--trace SEED` also prints that
-episode's real and imagined trajectories every chunk. Not a test.
+episode's real and imagined trajectories every chunk. Last, per skill, one chunk at a time from the real states
+(no compounding): the palm's error after a chunk, and how often the skill's joint moved by over 4 mm in a chunk
+for real, in the prediction, or both. Not a test.
 """
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stage
 
 from diwa.config import load_stage_params  # noqa: E402
 from diwa.dynamics import load_dynamics, stack_state  # noqa: E402
+from diwa.envs.play import OBJECT_JOINT  # noqa: E402
+from diwa.envs.playtable import SCENE_INDEX  # noqa: E402
+from diwa.envs.skills import SKILLS  # noqa: E402
 from diwa.evaluation import evaluate_policy  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
@@ -42,6 +47,18 @@ def replay(dynamics, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
     acts = torch.cat([acts, acts.new_zeros(-len(acts) % dynamics.chunk, acts.shape[1])])  # (L', A) whole chunks
     frames = dynamics.rollout(torch.from_numpy(start[None]).float(), acts[None])[0].numpy()  # (L', S)
     return np.concatenate([start[None], frames[: len(actions)]])
+
+
+@torch.no_grad()
+def one_chunk_contacts(dynamics, starts: np.ndarray, actions: np.ndarray, frames: np.ndarray, joint: int,
+                       moved: float = 0.004) -> str:
+    """Chunks predicted from real states (N, S) under real actions (N, Ta, A) against real frames (N, Ta, S)."""
+    predicted = dynamics(torch.from_numpy(starts).float(), torch.from_numpy(actions).float()).numpy()  # (N, Ta, S)
+    palm_error = np.linalg.norm(predicted[:, -1, :3] - frames[:, -1, :3], axis=1).mean() * 100
+    real, imagined = (np.abs(f[:, -1, joint] - starts[:, joint]) > moved for f in (frames, predicted))
+    return (f"one chunk from real states ({len(starts)} chunks): palm error {palm_error:.2f} cm; joint moved > "
+            f"{moved * 1000:.0f} mm: both {int((real & imagined).sum())}, real only {int((real & ~imagined).sum())}, "
+            f"imagined only {int((~real & imagined).sum())}")
 
 
 def main() -> None:
@@ -70,6 +87,7 @@ def main() -> None:
                                  max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
         print(f"== {skill}: real success {np.mean(result.successes):.2f} over {len(seeds)} episodes")
         print("  seed  real  steps  ee error @16 / end (cm)  scene moved: real / imagined")
+        chunk_starts, chunk_actions, chunk_frames = [], [], []
         for seed, success, actions in zip(seeds, result.successes, result.actions):
             obs, _ = envs[0].reset(seed=seed, options={"skill": skill})
             real = [stack_state(obs, keys)]
@@ -77,6 +95,10 @@ def main() -> None:
                 obs, *_ = envs[0].step(action)
                 real.append(stack_state(obs, keys))
             real_states = np.stack(real)  # (L+1, S)
+            for t in range(0, len(actions) - dynamics.chunk + 1, dynamics.chunk):
+                chunk_starts.append(real_states[t])
+                chunk_actions.append(actions[t: t + dynamics.chunk])
+                chunk_frames.append(real_states[t + 1: t + 1 + dynamics.chunk])
             imagined = replay(dynamics, real_states[0], actions)  # (L+1, S)
             n = len(imagined)
             ee_error = np.linalg.norm(imagined[:, :3] - real_states[:n, :3], axis=1) * 100
@@ -89,6 +111,9 @@ def main() -> None:
                 for t in range(0, n, policy.cfg.execute):
                     print(f"    {t:3d} {np.round(real_states[t, :3] * 100, 1)} {np.round(imagined[t, :3] * 100, 1)} "
                           f"{np.round(real_states[t, scene_at:], 3)} {np.round(imagined[t, scene_at:], 3)}")
+        joint = scene_at + SCENE_INDEX[OBJECT_JOINT[next(iter(SKILLS[skill].precondition))]]
+        print("  " + one_chunk_contacts(dynamics, np.stack(chunk_starts), np.stack(chunk_actions).astype(np.float32),
+                                        np.stack(chunk_frames), joint))
 
 
 if __name__ == "__main__":
