@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
 
 from diwa.config import load_stage_params  # noqa: E402
-from diwa.dynamics import load_dynamics, stack_state  # noqa: E402
+from diwa.dynamics import load_dynamics, stack_state, state_slices  # noqa: E402
 from diwa.envs.play import OBJECT_JOINT  # noqa: E402
 from diwa.envs.playtable import SCENE_INDEX  # noqa: E402
 from diwa.envs.skills import SKILLS  # noqa: E402
@@ -74,8 +74,7 @@ def main() -> None:
     world_model, _ = load_world_model(str(root / WORLD_MODEL), "cpu")
     featurizer = Featurizer(world_model, "cpu")
     dynamics, keys = load_dynamics(str(root / args.dynamics))
-    sizes = {k: world_model.obs_shapes[k][0] for k in keys}
-    scene_at = sum(sizes[k] for k in keys[: keys.index("scene")])  # where the scene starts in the state
+    scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]  # its dims in the state
     env_cfg = params.env.model_copy(update={"obs_keys": list(world_model.obs_shapes)})
     seeds = list(range(args.start_seed, args.start_seed + args.episodes))
     for skill in args.skills or params.demos.skills:
@@ -102,7 +101,6 @@ def main() -> None:
             imagined = replay(dynamics, real_states[0], actions)  # (L+1, S)
             n = len(imagined)
             ee_error = np.linalg.norm(imagined[:, :3] - real_states[:n, :3], axis=1) * 100
-            scene = slice(scene_at, scene_at + sizes["scene"])
             moved = [float(np.abs(s[n - 1, scene] - s[0, scene]).max()) for s in (real_states, imagined)]
             print(f"  {seed}  {str(bool(success)):5s}  {len(actions):4d}  {ee_error[min(16, n - 1)]:7.2f} / "
                   f"{ee_error[-1]:6.2f}  {moved[0]:.3f} / {moved[1]:.3f}")
@@ -110,8 +108,8 @@ def main() -> None:
                 print("    t   real ee xyz (cm)        imagined ee xyz (cm)    real scene          imagined scene")
                 for t in range(0, n, policy.cfg.execute):
                     print(f"    {t:3d} {np.round(real_states[t, :3] * 100, 1)} {np.round(imagined[t, :3] * 100, 1)} "
-                          f"{np.round(real_states[t, scene_at:], 3)} {np.round(imagined[t, scene_at:], 3)}")
-        joint = scene_at + SCENE_INDEX[OBJECT_JOINT[next(iter(SKILLS[skill].precondition))]]
+                          f"{np.round(real_states[t, scene], 3)} {np.round(imagined[t, scene], 3)}")
+        joint = scene.start + SCENE_INDEX[OBJECT_JOINT[next(iter(SKILLS[skill].precondition))]]
         print("  " + one_chunk_contacts(dynamics, np.stack(chunk_starts), np.stack(chunk_actions).astype(np.float32),
                                         np.stack(chunk_frames), joint))
 
