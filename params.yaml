@@ -171,6 +171,10 @@ finetune:
                        # (validation starts, 8 x 50): fine-tuned - base +3.0 pts with it, +3.0 with the classifier
   sample_latents: false   # the prior's modes. Measured (8 skills, validation starts 5000+): fine-tuned 60.5% with modes,
                           # 55.7% sampling the prior, base 61.7%; sampled futures predict better open loop (world_model.json)
+  execution_noise: 0.0  # std of N(0, s^2) the imagined env adds to every executed action (action units; PPO's log-probs
+                        # stay the chain's): only chunks that succeed with a margin pay. Measured (validation starts
+                        # 5000+, 8 x 50, the same base): fine-tuned - base +3.25 pts at 0.15, +3.75 at 0; imagined success
+                        # at the first iteration still .97-.99 on turn_off_led and turn_on_lightbulb
   dynamics: state      # state: imagine with the dynamics MLP (data/dynamics.pt), its frames filtered by the RSSM
                        # posterior (decoded_oracle then reads the imagined state's scene); rssm: with the world model's prior.
                        # Measured (validation starts 5000+, 8 x 50): fine-tuned - base +6.0 pts with state (no skill

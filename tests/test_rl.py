@@ -10,7 +10,7 @@ from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
-from diwa.rl.finetune import finetune
+from diwa.rl.finetune import finetune, perturb_chunk
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.rl.state_dream import StateDreamEnv, state_imagined_successes
 from diwa.world_model.train import build_world_model
@@ -99,6 +99,17 @@ def test_running_reward_scaler_gives_unit_scale_returns_and_resets_on_ends() -> 
 
 
 # ---------------------------------------------------------------- DPPO
+
+
+def test_execution_noise_is_off_at_zero_and_stays_inside_the_action_bounds() -> None:
+    chunk = torch.zeros(4000, 4, 2)  # (B, Te, A)
+    low, high = torch.tensor([-1.0, -0.1]), torch.tensor([1.0, 0.1])
+    assert perturb_chunk(chunk, 0.0, low, high) is chunk
+    noisy = perturb_chunk(chunk, 0.3, low, high, torch.Generator().manual_seed(0))
+    assert noisy.shape == chunk.shape
+    assert abs(float(noisy[..., 0].std()) - 0.3) < 0.01  # the wide dim is barely clipped
+    assert float(noisy[..., 1].abs().max()) == pytest.approx(0.1)  # the narrow one is clipped to its bounds
+    assert float((noisy[..., 1].abs() == 0.1).float().mean()) > 0.6  # P(|N(0, .3²)| > .1) = .74
 
 
 def test_clip_schedule_grows_from_base_to_clip() -> None:

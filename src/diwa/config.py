@@ -264,6 +264,8 @@ class FinetuneConfig(_Section):
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
                                 "successful for the reward (1: the chunk's last frame only).")
     sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
+    execution_noise: float = Field(0.0, ge=0.0, description="Std of Gaussian noise (action units) the imagined env "
+                                   "adds to every executed action: rewards chunks that succeed with a margin.")
     dynamics: Literal["rssm", "state"] = Field(
         "rssm", description="What steps imagination: the RSSM's prior, or the state dynamics MLP (data/dynamics.pt) "
                             "whose predicted frames the RSSM's posterior filters.")

@@ -12,15 +12,31 @@ from diwa.rl.dream import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 
 
+def perturb_chunk(chunk: torch.Tensor, noise: float, low: torch.Tensor, high: torch.Tensor,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """The chunk (B, Te, A) the env executes: plus N(0, noise²) per action (data units), clipped to [low, high] (A,)."""
+    if noise == 0.0:
+        return chunk
+    where = generator.device if generator is not None else chunk.device
+    drawn = torch.randn(chunk.shape, generator=generator, device=where).to(chunk)
+    return torch.maximum(torch.minimum(chunk + noise * drawn, high.to(chunk)), low.to(chunk))
+
+
 def collect_rollout(ppo: DiffusionPPO, env: DreamEnv, obs: torch.Tensor, steps: int, execute: int,
-                    generator: torch.Generator | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """`steps` chunk decisions in every imagined env; returns the rollout (S, B, ...) and the next condition."""
+                    generator: torch.Generator | None = None,
+                    execution_noise: float = 0.0) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """`steps` chunk decisions in every imagined env; returns the rollout (S, B, ...) and the next condition.
+
+    With `execution_noise`, the env executes each chunk plus Gaussian noise (part of the env: the PPO
+    log-probs stay those of the policy's own chain), so only chunks that succeed with a margin pay.
+    """
+    low, high = ppo.policy.action_norm.low, ppo.policy.action_norm.high
     keys = ("cond", "chain", "log_probs", "values", "next_values", "rewards", "success_prob", "terminated",
             "truncated")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     for _ in range(steps):
         decision = ppo.sample(obs, generator)
-        out = env.step(decision.actions[:, :execute])
+        out = env.step(perturb_chunk(decision.actions[:, :execute], execution_noise, low, high, generator))
         buf["cond"].append(obs)
         buf["chain"].append(decision.chain)
         buf["log_probs"].append(decision.log_probs)
@@ -44,7 +60,7 @@ def finetune(ppo: DiffusionPPO, env: DreamEnv, cfg: FinetuneConfig, *, execute: 
     for iteration in range(1, cfg.iterations + 1):
         start = time.perf_counter()
         ppo.policy.eval()
-        roll, obs = collect_rollout(ppo, env, obs, cfg.steps_per_iter, execute, generator)
+        roll, obs = collect_rollout(ppo, env, obs, cfg.steps_per_iter, execute, generator, cfg.execution_noise)
         ends = roll["terminated"] | roll["truncated"]
         rewards = roll["rewards"]
         if scaler is not None:
