@@ -141,7 +141,8 @@ finetune:
   steps_per_iter: 18   # chunk steps per env per iteration (paper: 36)
   max_episode_steps: 72
   iterations: 20
-  actor_lr: 1.0e-4     # paper: 1e-5 over many more iterations
+  actor_lr: 1.0e-4     # paper: 1e-5 over many more iterations. Measured (validation starts 5000+, 4 skills x 50): 3e-4
+                       # gave fine-tuned - base -3.0 pts where 1e-4 gave +2.0 (PPO's clip already binds on 28-31%)
   critic_lr: 1.0e-3
   critic_hidden: [256, 256, 256]
   gamma: 0.999
@@ -165,7 +166,8 @@ finetune:
                        # reset distribution, as evaluation's). Measured (validation starts 5000+, 8 x 50, state
                        # dynamics): fine-tuned - base +9.75 pts with 0 (no skill fell), +4.75 with 500 (those start
                        # the gripper mid-play, where the eval never starts it)
-  success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it
+  success_threshold: 0.5  # reward 1 and terminate when the classifier's P(success) at a chunk's end exceeds it. Measured
+                          # (validation starts 5000+, 8 x 50): fine-tuned - base +0.5 pts at 0.9, +3.75 at 0.5
   success_frames: 1    # the classifier must fire on the last N imagined frames of a chunk (<= policy.execute)
   reward: classifier   # decoded_oracle: the skill's oracle on the decoded imagined scene, a privileged ablation. Measured
                        # (validation starts, 8 x 50): fine-tuned - base +3.0 pts with it, +3.0 with the classifier
