@@ -148,7 +148,8 @@ finetune:
   gamma: 0.999
   gae_lambda: 0.95
   denoise_gamma: 0.99
-  ft_denoising_steps: 5    # fine-tune the last K' denoising steps (paper: 10 of 20)
+  ft_denoising_steps: 5    # fine-tune the last K' denoising steps (paper: 10 of 20). Measured (validation starts 5000+,
+                           # 8 x 50): fine-tuned - base -0.75 pts at 10 (and 1.7x the fine-tuning time), +3.75 at 5
   min_std: 0.1
   noise_clip: 3.0
   clip: 0.05           # PPO clip at the final denoising step (paper: ~0.01)
