@@ -110,7 +110,7 @@ def main() -> None:
                     print(f"    {t:3d} {np.round(real_states[t, :3] * 100, 1)} {np.round(imagined[t, :3] * 100, 1)} "
                           f"{np.round(real_states[t, scene], 3)} {np.round(imagined[t, scene], 3)}")
         joint = scene.start + SCENE_INDEX[OBJECT_JOINT[next(iter(SKILLS[skill].precondition))]]
-        print("  " + one_chunk_contacts(dynamics, np.stack(chunk_starts), np.stack(chunk_actions).astype(np.float32),
+        print("  " + one_chunk_contacts(dynamics, np.stack(chunk_starts), np.stack(chunk_actions),
                                         np.stack(chunk_frames), joint))
 
 

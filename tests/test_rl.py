@@ -10,7 +10,8 @@ from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
-from diwa.rl.finetune import finetune, perturb_chunk
+from diwa.evaluation.sensitivity import perturb_chunk
+from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.rl.state_dream import StateDreamEnv, state_imagined_successes
 from diwa.world_model.train import build_world_model

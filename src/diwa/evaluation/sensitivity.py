@@ -14,16 +14,22 @@ import torch
 ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> action chunk (B, Ta, A)
 
 
+def perturb_chunk(chunk: torch.Tensor, noise: float, low: torch.Tensor, high: torch.Tensor,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """The chunk (B, Ta, A) plus N(0, noise²) per action (data units; drawn on the generator's device, by default
+    torch's CPU RNG), clipped to [low, high] (A,) or scalars; the chunk itself at noise 0."""
+    if noise == 0.0:
+        return chunk
+    where = generator.device if generator is not None else "cpu"
+    drawn = torch.randn(chunk.shape, generator=generator, device=where).to(chunk)
+    return torch.clamp(chunk + noise * drawn, low.to(chunk), high.to(chunk))
+
+
 def with_action_noise(act_batch: ChunkFn, noise: float, low: np.ndarray | float,
                       high: np.ndarray | float) -> ChunkFn:
     """`act_batch` with N(0, noise²) added to every action (data units, drawn by torch's CPU RNG), clipped to [low, high]."""
     bounds = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
-
-    def noisy(cond: torch.Tensor) -> torch.Tensor:
-        chunk = act_batch(cond)  # (B, Ta, A)
-        lo, hi = (b.to(chunk) for b in bounds)
-        return torch.clamp(chunk + noise * torch.randn(chunk.shape).to(chunk), lo, hi)
-    return noisy
+    return lambda cond: perturb_chunk(act_batch(cond), noise, *bounds)
 
 
 def sensitivity_summary(base_real: float, base_imagined: float, real: float, imagined: float) -> dict[str, float | None]:

@@ -7,19 +7,10 @@ from typing import Callable
 import torch
 
 from diwa.config import FinetuneConfig
+from diwa.evaluation.sensitivity import perturb_chunk
 from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
-
-
-def perturb_chunk(chunk: torch.Tensor, noise: float, low: torch.Tensor, high: torch.Tensor,
-                  generator: torch.Generator | None = None) -> torch.Tensor:
-    """The chunk (B, Te, A) the env executes: plus N(0, noise²) per action (data units), clipped to [low, high] (A,)."""
-    if noise == 0.0:
-        return chunk
-    where = generator.device if generator is not None else chunk.device
-    drawn = torch.randn(chunk.shape, generator=generator, device=where).to(chunk)
-    return torch.maximum(torch.minimum(chunk + noise * drawn, high.to(chunk)), low.to(chunk))
 
 
 def collect_rollout(ppo: DiffusionPPO, env: DreamEnv, obs: torch.Tensor, steps: int, execute: int,
