@@ -162,6 +162,9 @@ finetune:
   update_epochs: 5
   minibatch: 3600      # (decision, denoising step) samples per PPO minibatch
   reward_scaling: true
+  norm_adv: true       # normalise advantages per minibatch (DPPO's default). Measured false (validation starts 5000+,
+                       # 4 skills x 50, the same base): fine-tuned - base +1.5 pts against +6.0; the policy moved half as
+                       # far (approx-KL ~1e-4 vs 2e-4), on the drawers and sliders as on the lights
   critic_warmup_iters: 2
   play_starts: 0       # play frames meeting the skill's precondition, added to the demos' first frames (the env's
                        # reset distribution, as evaluation's). Measured (validation starts 5000+, 8 x 50, state

@@ -184,6 +184,25 @@ def test_one_update_moves_actions_toward_the_rewarded_side() -> None:
     assert any(not torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), base_params))
 
 
+def test_normalised_advantages_ignore_their_scale_and_unnormalised_ones_do_not() -> None:
+    """norm_adv: advantages a and 1000 a give the same update; without it, tiny ones leave the policy to BC."""
+    cond = torch.randn(256, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
+    adv = torch.randn(256, generator=torch.Generator().manual_seed(3))
+
+    def drift(norm_adv: bool, scale: float) -> float:  # mean |tuned - base| action after one update
+        ppo = DiffusionPPO(_policy(), _ft(actor_lr=1e-3, bc_alpha=0.05, target_kl=None, minibatch=512,
+                                          clip=0.2, clip_base=0.1, norm_adv=norm_adv))
+        sample = ppo.sample(cond, torch.Generator().manual_seed(1))
+        ppo.update(cond, sample.chain, sample.log_probs, scale * adv, torch.ones(256),
+                   generator=torch.Generator().manual_seed(2))
+        tuned = ppo.sample(cond, torch.Generator().manual_seed(5)).actions  # common random numbers
+        base = ppo.sample(cond, torch.Generator().manual_seed(5), use_base=True).actions
+        return (tuned - base).abs().mean().item()
+
+    assert drift(True, 1e-3) == pytest.approx(drift(True, 1.0), rel=1e-3)
+    assert drift(False, 1e-3) < 0.7 * drift(False, 1.0)
+
+
 def test_critic_only_update_leaves_the_actor_alone() -> None:
     ppo = DiffusionPPO(_policy(), _ft(bc_alpha=0.05, critic_lr=1e-2))
     cond = torch.randn(16, 1, COND_DIM, generator=torch.Generator().manual_seed(0))

@@ -256,6 +256,8 @@ class FinetuneConfig(_Section):
     update_epochs: int = Field(5, ge=1, description="PPO epochs per iteration.")
     minibatch: int = Field(500, ge=1, description="Samples per PPO minibatch.")
     reward_scaling: bool = Field(True, description="Scale rewards by a running return std.")
+    norm_adv: bool = Field(True, description="Normalise advantages per minibatch (DPPO's default; false: keep "
+                           "their scale, so a reward with little signal moves the policy little).")
     critic_warmup_iters: int = Field(2, ge=0, description="Iterations training only the critic.")
     play_starts: int = Field(0, ge=0, description="Most play frames meeting the skill's precondition used as starts, "
                              "besides every demo's first frame.")

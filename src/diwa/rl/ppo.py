@@ -152,7 +152,8 @@ class DiffusionPPO:
                 if not actor:
                     continue
                 adv = advantages[sample]
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8) if len(adv) > 1 else adv
+                if cfg.norm_adv and len(adv) > 1:
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 adv = adv * self.denoise_discount[step]
                 new_logp, std = self.chain_log_probs(c, chain[sample], steps=step)
                 log_ratio = new_logp - old_log_probs[sample, step]
