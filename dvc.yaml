@@ -239,11 +239,16 @@ stages:
       - data/metrics/eval/${item.skill}/seed${item.seed}.json
       - src/diwa/rl
       - src/diwa/envs
+      - src/diwa/evaluation
       - stages/finetune_online.py
     params:
       - device
       - env
       - finetune
+      - evaluate.start_seed  # its final policy is evaluated from evaluate's starts
+      - evaluate.episodes
+      - evaluate.max_steps
+      - evaluate.num_envs
     outs:
       - data/policy/${item.skill}/seed${item.seed}/online.pt
     metrics:

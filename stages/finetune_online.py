@@ -5,18 +5,23 @@ simulator step, and reports how many it needed before its training-episode succe
 the success of the offline fine-tuned policy of the same seed in evaluation (data/metrics/eval/<skill>/seed<N>.json).
 One iteration's training episodes are few (about ten), so "reached" means the success rate pooled
 over the training episodes of the last MATCH_WINDOW iterations, all after the critic warm-up.
+Its final policy is then evaluated as `evaluate` evaluates (the same starts, sampling seed and
+step limit): with a budget as large as the offline one (finetune.online_envs = finetune.envs,
+online_iterations = iterations) that is the same PPO with a perfect world model and reward.
 """
 from __future__ import annotations
 
 import json
 import time
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 
-from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.config import EnvConfig, load_stage_params, params_hash, resolve_device
+from diwa.evaluation import evaluate_policy
 from diwa.policy import load_policy, policy_checkpoint
+from diwa.policy.diffusion import DiffusionPolicy
 from diwa.rl.finetune import finetune
 from diwa.rl.online import RealEnvBatch
 from diwa.rl.ppo import DiffusionPPO
@@ -31,7 +36,8 @@ MATCH_WINDOW = 3  # iterations whose training episodes are pooled before compari
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune online", seeded=True))
-    params = seeded_params(load_stage_params(args.params, ["env", "finetune", "tracking"], args.overrides), args.seed)
+    params = seeded_params(load_stage_params(args.params, ["env", "evaluate", "finetune", "tracking"],
+                                             args.overrides), args.seed)
     cfg, root, skill = params.finetune, repo_root(), args.skill
     key = run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
@@ -75,10 +81,27 @@ def main(argv: Sequence[str] | None = None) -> None:
                    "steps_to_match": reached[0] if reached else None, "curve": curve,
                    "seconds": time.perf_counter() - start}
         tuned = ppo.policy.eval()
+        metrics["evaluation"] = _evaluate(tuned, spec, env_cfg, featurizer, params, skill, bar)
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
                    root / f"data/policy/{key}/online.pt")
         write_json(root / online_metrics_path(skill, params.seed), metrics)
-        run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1})
+        run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1,
+                         "eval_success_rate": metrics["evaluation"]["success_rate"]})
+
+
+def _evaluate(policy: DiffusionPolicy, spec: Any, env_cfg: EnvConfig, featurizer: Featurizer, params: Any,
+              skill: str, bar: Any) -> dict[str, Any]:
+    """The policy in the real simulator from the evaluation starts, as the evaluate stage runs it."""
+    cfg = params.evaluate
+    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, cfg.episodes))]
+    seeds = [cfg.start_seed + i for i in range(cfg.episodes)]
+    task = bar.add_task(f"evaluate {skill} online", total=cfg.episodes)
+    torch.manual_seed(params.seed)  # the evaluate stage's sampling noise
+    result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds, max_steps=cfg.max_steps,
+                             execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
+                             on_batch=lambda n: bar.advance(task, n))
+    return {**result.summary(), "start_seeds": [seeds[0], seeds[-1]],
+            "per_episode_success": [bool(s) for s in result.successes]}
 
 
 if __name__ == "__main__":

@@ -115,6 +115,11 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     if any(o is not None for o in onlines):
         row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
         row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]
+        evaluated = [o["evaluation"] for o in onlines if o and "evaluation" in o]
+        if evaluated:  # its final policy on the evaluation starts, pooled over the seeds that have one
+            successes, episodes = sum(e["successes"] for e in evaluated), sum(e["episodes"] for e in evaluated)
+            row["online_success_rate"] = successes / episodes
+            row["online_evaluated_seeds"] = len(evaluated)
     return row
 
 
@@ -122,6 +127,9 @@ def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Means over skills (and the pooled difference interval) on top of the per-skill rows."""
     base = [r["base"]["success_rate"] for r in rows.values()]
     out: dict[str, Any] = {"skills": rows, "mean_base": float(np.mean(base))}
+    online = [r.get("online_success_rate") for r in rows.values()]
+    if all(v is not None for v in online):
+        out["mean_online_success_rate"] = float(np.mean(online))
     tuned = [r for r in rows.values() if "finetuned" in r]
     if len(tuned) == len(rows):
         out["mean_finetuned"] = float(np.mean([r["finetuned"]["success_rate"] for r in tuned]))
@@ -151,7 +159,8 @@ def markdown(summary: dict[str, Any]) -> str:
              "| imagined success from the evaluation starts (base → fine-tuned) "
              "| the reward on the base's real episodes, success if real success / failure: actions replayed in "
              "imagination · on the real filtered frames "
-             "| base + action noise σ: success drop real / imagined | env steps | online DPPO: env steps to match |",
+             "| base + action noise σ: success drop real / imagined | env steps "
+             "| online DPPO (real simulator, oracle reward): success · env steps to match the fine-tuned |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for skill, r in summary["skills"].items():
         b = r["base"]
@@ -178,6 +187,8 @@ def markdown(summary: dict[str, Any]) -> str:
             online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
             if "online_env_steps" in r:
                 online += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
+            if "online_success_rate" in r:
+                online = f"{_pct(r['online_success_rate'])} · {online}"
         lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {noisy} | {r.get('env_steps', '—')} "
                      f"| {online} |")
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
@@ -189,6 +200,8 @@ def markdown(summary: dict[str, Any]) -> str:
                     if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | | |")
     else:
         mean += f" — | — | | | | {_mean_sensitivity(summary)} | | |"
+    if "mean_online_success_rate" in summary:
+        mean = mean[:-2] + f" {_pct(summary['mean_online_success_rate'])} |"
     dynamics = sorted({r["imagination_dynamics"] for r in summary["skills"].values() if "imagination_dynamics" in r})
     note = []
     if dynamics:

@@ -122,6 +122,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
         assert [level["noise"] for level in row["sensitivity"]] == [0.5]
     online = summary["skills"]["turn_on_led"]
     assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
+    online_eval = json.loads((work / "data/metrics/finetune/turn_on_led/online-seed0.json").read_text())["evaluation"]
+    assert online_eval["episodes"] == 3 and online_eval["start_seeds"] == evaluation["start_seeds"]  # evaluate's starts
+    assert 0 <= online["online_success_rate"] <= 1 and online["online_evaluated_seeds"] == 2
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)

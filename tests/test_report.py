@@ -63,7 +63,13 @@ def test_online_baseline_steps_to_match_are_shown_per_seed(tmp_path: Path) -> No
     _eval(tmp_path, "a", 1, base=10, tuned=20)
     online = tmp_path / "data/metrics/finetune/a/online-seed0.json"
     online.parent.mkdir(parents=True, exist_ok=True)
-    online.write_text(json.dumps({"steps_to_match": 2880, "env_steps": 14400}))
+    online.write_text(json.dumps({"steps_to_match": 2880, "env_steps": 14400,
+                                  "evaluation": {"successes": 9, "episodes": 10, "success_rate": 0.9}}))
     row = skill_row(tmp_path, "a", [0, 1])
     assert row["online_steps_to_match"] == [2880, None] and row["online_env_steps"] == [14400, None]
-    assert "| 2,880, not reached (of 14,400, —) |" in markdown(summarise({"a": row}))
+    assert row["online_success_rate"] == 0.9 and row["online_evaluated_seeds"] == 1  # seed 1 was not run online
+    summary = summarise({"a": row})
+    assert summary["mean_online_success_rate"] == 0.9
+    table = markdown(summary)
+    assert "| 90% · 2,880, not reached (of 14,400, —) |" in table
+    assert next(line for line in table.splitlines() if line.startswith("| **mean**")).endswith("| | 90% |")

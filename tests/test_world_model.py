@@ -243,8 +243,9 @@ def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability()
         model.net[-1].bias.zero_()
         model.d_mean.copy_(torch.tensor([0.1, 0.05, 0.2, 0.1, 0.3, 0.15]))
     off = torch.zeros(20000, 2)
-    mean = model(off, torch.zeros(20000, 3, 1))
-    drawn = model.sample(off, torch.zeros(20000, 3, 1), torch.Generator().manual_seed(0))
+    with torch.no_grad():  # as imagination runs it
+        mean = model(off, torch.zeros(20000, 3, 1))
+        drawn = model.sample(off, torch.zeros(20000, 3, 1), torch.Generator().manual_seed(0))
     assert set(drawn[..., 0].unique().tolist()) == {0.0, 1.0}
     assert abs(float(drawn[:, -1, 0].mean()) - 0.3) < 0.02  # on at the chunk's end with P 0.3
     assert bool((drawn[:, 1:, 0] >= drawn[:, :-1, 0]).all())  # once on within the chunk, it stays on
