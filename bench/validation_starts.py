@@ -1,34 +1,43 @@
 """Diagnostic: policies in the real simulator and in imagination, from validation starts (not the evaluation ones).
 
-    python bench/validation_starts.py [--skills ...] [--policies base finetuned] [--start-seed 5000]
-                                      [--episodes 50] [--repeats 4] [--params params.yaml]
+    python bench/validation_starts.py [--skills ...] [--policies base finetuned '/path/{skill}/online.pt']
+                                      [--start-seed 5000] [--episodes 50] [--repeats 4] [--params params.yaml]
 
 For each skill and each policy file data/policy/<skill>/seed<N>/<name>.pt (or a path with {skill}),
 it runs `--episodes` real episodes from seeds start_seed + i, then imagines the same policy from the
-filtered first frame of each of them, `--repeats` times, through the prior's modes and through
-sampled latents, rewarded by the skill's classifier. It prints the real success rate, both imagined
-rates and P(imagined success | real success / failure). Comparing fine-tuning settings here leaves
-the evaluation starts (evaluate.start_seed, 1000+) for the final numbers only. Not a test.
+first frame of each of them, `--repeats` times, as fine-tuning imagines (the evaluate stage's
+imagination: finetune.dynamics, data/dynamics.pt, the skill's classifier reward). It prints the real
+and imagined success rates and P(imagined success | real success / failure), then, with two policies or
+more, whether imagination picks the policy that is best for real and how many policy pairs it orders as
+reality does (a tie in either counts as disagreement). A world model that fine-tuning can trust gets the
+order right: run it with a policy tuned in imagination (finetuned) and one tuned in the real simulator
+(finetune_online at the offline budget) to score a world-model change before screening fine-tuning with it.
+Comparing fine-tuning settings here leaves the evaluation starts (evaluate.start_seed, 1000+) for the
+final numbers only. Not a test.
 """
 from __future__ import annotations
 
 import argparse
+import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from diwa.config import load_stage_params, resolve_device
-from diwa.evaluation import evaluate_policy, imagination_calibration
-from diwa.policy import load_policy
-from diwa.reward import classifier_reward, load_classifier
-from diwa.rl.dream import imagined_successes
-from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
+
+from diwa.config import load_stage_params, resolve_device  # noqa: E402
+from diwa.evaluation import evaluate_policy, imagination_calibration  # noqa: E402
+from diwa.policy import load_policy  # noqa: E402
+from diwa.world_model.featurizer import Featurizer  # noqa: E402
+from diwa.world_model.train import load_world_model  # noqa: E402
+from stages.common import WORLD_MODEL, make_env, repo_root, reward_function, run_key, skill_spec  # noqa: E402
+from stages.evaluate import _imagination  # noqa: E402  the evaluate stage's imagination, unchanged
 
 
 def main() -> None:
-    """Print real and imagined success on validation starts per skill and policy."""
+    """Print real and imagined success on validation starts per skill and policy, and imagination's ranking."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
     parser.add_argument("--skills", nargs="*", default=None, help="default: demos.skills")
@@ -48,45 +57,52 @@ def main() -> None:
             args.start_seed + args.episodes > params.evaluate.start_seed:
         raise SystemExit(f"--start-seed {args.start_seed}: overlaps the evaluation starts "
                          f"({params.evaluate.start_seed}..{params.evaluate.start_seed + params.evaluate.episodes - 1})")
+    cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
+                                             "imagined_repeats": args.repeats})
     device = resolve_device(params.device)
     model, _ = load_world_model(str(root / WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     means: dict[str, list[float]] = {name: [] for name in args.policies}
-    print(f"{'skill':20s} {'policy':12s} {'real':>6s} {'im.modes':>9s} {'im.sampled':>11s} {'P(im|real ok)':>14s} "
-          f"{'P(im|real fail)':>16s}")
+    agree = pairs = picked = skills = 0
+    print(f"imagination: finetune.dynamics {params.finetune.dynamics}, reward {params.finetune.reward}")
+    print(f"{'skill':20s} {'policy':12s} {'real':>6s} {'imagined':>9s} {'P(im|real ok)':>14s} {'P(im|real fail)':>16s}")
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
-        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(params.evaluate.num_envs, args.episodes))]
-        classifier, _ = load_classifier(str(root / f"data/reward/{skill}.pt"), device)
+        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, args.episodes))]
+        reward_fn = reward_function(params.finetune, skill, spec, model, device)
+        real, imagined = {}, {}
         for name in args.policies:
             path = name.format(skill=skill) if "{skill}" in name else str(root / f"data/policy/{run_key(skill, seed)}/{name}.pt")
             policy = load_policy(path, device)
-            torch.manual_seed(0)
+            torch.manual_seed(seed)  # the evaluate stage's sampling noise
             result = evaluate_policy(envs, policy.act, featurizer, skill=skill,
                                      start_seeds=range(args.start_seed, args.start_seed + args.episodes),
-                                     max_steps=params.evaluate.max_steps, execute=policy.cfg.execute,
+                                     max_steps=cfg.max_steps, execute=policy.cfg.execute,
                                      obs_horizon=policy.cfg.obs_horizon)
-            starts = torch.from_numpy(np.stack(result.start_features)).to(device)
-            rates = {}
-            for sample in (False, True):
-                imagined = imagined_successes(model, classifier_reward(classifier, model), policy.act_batch, starts,
-                                              repeats=args.repeats, max_episode_steps=params.evaluate.max_steps,
-                                              execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
-                                              success_threshold=params.finetune.success_threshold,
-                                              sample_latents=sample, success_frames=params.finetune.success_frames)
-                rates[sample] = imagination_calibration(result.successes, imagined.cpu().numpy())
-            real = float(np.mean(result.successes))
-            means[name].append(real)
-            given = rates[params.finetune.sample_latents]  # the imagination fine-tuning uses
+            torch.manual_seed(seed)
+            imagine = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
+            rates = imagination_calibration(result.successes, imagine(policy.act_batch, result).cpu().numpy())
+            real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
+            means[name].append(real[name])
 
             def fmt(v: float | None) -> str:
                 return "—" if v is None else f"{v:.2f}"
 
-            print(f"{skill:20s} {name[-12:]:12s} {real:6.2f} {rates[False]['imagined_success_rate']:9.2f} "
-                  f"{rates[True]['imagined_success_rate']:11.2f} {fmt(given['given_real_success']):>14s} "
-                  f"{fmt(given['given_real_failure']):>16s}", flush=True)
-    print("mean real success:", {name: round(float(np.mean(v)), 3) for name, v in means.items()})
+            print(f"{skill:20s} {name[-12:]:12s} {real[name]:6.2f} {imagined[name]:9.2f} "
+                  f"{fmt(rates['given_real_success']):>14s} {fmt(rates['given_real_failure']):>16s}", flush=True)
+        if len(args.policies) > 1:
+            skills += 1
+            for a, b in itertools.combinations(args.policies, 2):
+                pairs += 1
+                agree += (real[a] - real[b]) * (imagined[a] - imagined[b]) > 0
+            chosen = max(args.policies, key=lambda n: imagined[n])
+            picked += real[chosen] == max(real.values())
+            print(f"{'':20s} imagination picks {chosen[-12:]} ({real[chosen]:.2f} real; best {max(real.values()):.2f})")
+    print("mean real success:", {name[-12:]: round(float(np.mean(v)), 3) for name, v in means.items()})
+    if pairs:
+        print(f"policy pairs imagination orders as reality does: {agree} of {pairs}; "
+              f"its pick is the real best on {picked} of {skills} skills")
 
 
 if __name__ == "__main__":
