@@ -278,7 +278,8 @@ def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_pat
     assert point["copy_last_error"][0] < point["copy_last_error"][-1]  # the baseline degrades with horizon
     assert errors["static"]["copy_last_error"] == [0.0, 0.0, 0.0]
     top = float(np.concatenate([s for s, _ in train])[:, 0].max())
-    pushed = model(torch.tensor([[top, 0.5]]), torch.full((1, 2, 1), 5.0))  # shoved into the wall, harder than seen
+    with torch.no_grad():  # as imagination runs it
+        pushed = model(torch.tensor([[top, 0.5]]), torch.full((1, 2, 1), 5.0))  # shoved into the wall, harder than seen
     assert float(pushed[..., 0].max()) <= top  # the forecast stays inside the training range
     torch.save(dynamics_checkpoint(model, ["point"]), tmp_path / "dyn.pt")
     loaded, keys = load_dynamics(str(tmp_path / "dyn.pt"))
