@@ -28,12 +28,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
 
 from diwa.config import load_stage_params, resolve_device  # noqa: E402
-from diwa.evaluation import evaluate_policy, imagination_calibration  # noqa: E402
+from diwa.evaluation import evaluate_from_starts, imagination_calibration  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
 from stages.common import WORLD_MODEL, make_env, repo_root, reward_function, run_key, skill_spec  # noqa: E402
-from stages.evaluate import _imagination  # noqa: E402  the evaluate stage's imagination, unchanged
+from stages.evaluate import imagination_fn  # noqa: E402  the evaluate stage's imagination, unchanged
 
 
 def main() -> None:
@@ -75,13 +75,9 @@ def main() -> None:
         for name in args.policies:
             path = name.format(skill=skill) if "{skill}" in name else str(root / f"data/policy/{run_key(skill, seed)}/{name}.pt")
             policy = load_policy(path, device)
-            torch.manual_seed(seed)  # the evaluate stage's sampling noise
-            result = evaluate_policy(envs, policy.act, featurizer, skill=skill,
-                                     start_seeds=range(args.start_seed, args.start_seed + args.episodes),
-                                     max_steps=cfg.max_steps, execute=policy.cfg.execute,
-                                     obs_horizon=policy.cfg.obs_horizon)
+            result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=seed)
             torch.manual_seed(seed)
-            imagine = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
+            imagine = imagination_fn(cfg, params, policy, model, reward_fn, skill, spec, device)
             rates = imagination_calibration(result.successes, imagine(policy.act_batch, result).cpu().numpy())
             real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
             means[name].append(real[name])

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from diwa.config import load_stage_params, params_hash, resolve_device
-from diwa.evaluation import evaluate_policy, imagination_calibration
+from diwa.evaluation import evaluate_from_starts, evaluate_policy, imagination_calibration
 from diwa.evaluation.branching import branch_episodes, branch_summary, supports_branching
 from diwa.evaluation.rollout import rollout_strip
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
@@ -80,17 +80,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         for name in present:
             policy = loaded[name] = load_policy(str(root / f"data/policy/{key}/{name}.pt"), device)
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
-            torch.manual_seed(params.seed)  # the same sampling noise for every policy compared
             start = time.perf_counter()
-            result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds,
-                                     max_steps=cfg.max_steps, execute=policy.cfg.execute,
-                                     obs_horizon=policy.cfg.obs_horizon,
-                                     render_episodes=cfg.render_episodes,
-                                     on_batch=lambda n, t=task: bar.advance(t, n))
+            result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=params.seed,
+                                          render_episodes=cfg.render_episodes,
+                                          on_batch=lambda n, t=task: bar.advance(t, n))
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
             if reward_fn is not None:
-                imagine = imagination[name] = _imagination(cfg, params, policy, model, reward_fn, skill, spec, device)
+                imagine = imagination[name] = imagination_fn(cfg, params, policy, model, reward_fn, skill, spec, device)
                 torch.manual_seed(params.seed)
                 imagined = imagine(policy.act_batch, result)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
@@ -140,7 +137,7 @@ def _imagination_rule(cfg, params, policy) -> dict:
                 success_frames=params.finetune.success_frames)
 
 
-def _imagination(cfg, params, policy, model, reward_fn, skill: str, spec, device):
+def imagination_fn(cfg, params, policy, model, reward_fn, skill: str, spec, device):
     """imagine(act, real result) -> imagined outcomes (repeats, N) from the real episodes' starts, in fine-tuning's
     imagination; act None replays each real episode's executed actions instead."""
     rule = _imagination_rule(cfg, params, policy)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from diwa.config import EnvConfig, load_stage_params, params_hash, resolve_device
-from diwa.evaluation import evaluate_policy
+from diwa.evaluation import evaluate_from_starts
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.policy.diffusion import DiffusionPolicy
 from diwa.rl.finetune import finetune
@@ -94,13 +94,10 @@ def _evaluate(policy: DiffusionPolicy, spec: Any, env_cfg: EnvConfig, featurizer
     """The policy in the real simulator from the evaluation starts, as the evaluate stage runs it."""
     cfg = params.evaluate
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, cfg.episodes))]
-    seeds = [cfg.start_seed + i for i in range(cfg.episodes)]
     task = bar.add_task(f"evaluate {skill} online", total=cfg.episodes)
-    torch.manual_seed(params.seed)  # the evaluate stage's sampling noise
-    result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds, max_steps=cfg.max_steps,
-                             execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
-                             on_batch=lambda n: bar.advance(task, n))
-    return {**result.summary(), "start_seeds": [seeds[0], seeds[-1]],
+    result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=params.seed,
+                                  on_batch=lambda n: bar.advance(task, n))
+    return {**result.summary(), "start_seeds": [result.seeds[0], result.seeds[-1]],
             "per_episode_success": [bool(s) for s in result.successes]}
 
 

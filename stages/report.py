@@ -191,17 +191,16 @@ def markdown(summary: dict[str, Any]) -> str:
                 online = f"{_pct(r['online_success_rate'])} · {online}"
         lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {noisy} | {r.get('env_steps', '—')} "
                      f"| {online} |")
+    online_mean = f" {_pct(summary['mean_online_success_rate'])}" if "mean_online_success_rate" in summary else ""
     mean = f"| **mean** | {_pct(summary['mean_base'])} |"
     if "mean_finetuned" in summary:
         lo, hi = summary["pooled_difference_ci"]
         mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
                  f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
                  + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-                    if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | | |")
+                    if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | |{online_mean} |")
     else:
-        mean += f" — | — | | | | {_mean_sensitivity(summary)} | | |"
-    if "mean_online_success_rate" in summary:
-        mean = mean[:-2] + f" {_pct(summary['mean_online_success_rate'])} |"
+        mean += f" — | — | | | | {_mean_sensitivity(summary)} | |{online_mean} |"
     dynamics = sorted({r["imagination_dynamics"] for r in summary["skills"].values() if "imagination_dynamics" in r})
     note = []
     if dynamics:

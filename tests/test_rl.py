@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
+from diwa.evaluation.sensitivity import perturb_chunk
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
 from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
-from diwa.evaluation.sensitivity import perturb_chunk
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
 from diwa.rl.state_dream import StateDreamEnv, state_imagined_successes

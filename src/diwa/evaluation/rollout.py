@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 
+from diwa.config import EvaluateConfig
 from diwa.evaluation.stats import success_summary
 from diwa.world_model.featurizer import Featurizer
 
@@ -119,6 +121,16 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         if on_batch is not None:
             on_batch(len(seeds))
     return result
+
+
+def evaluate_from_starts(envs: Sequence[Any], policy: Any, featurizer: Featurizer, *, skill: str, cfg: EvaluateConfig,
+                         seed: int, **kwargs: Any) -> EvalResult:
+    """`evaluate_policy` of a loaded policy from cfg's starts (start_seed + i) with torch seeded by `seed`: every
+    policy compared draws the same sampling noise. kwargs go to evaluate_policy (render_episodes, on_batch)."""
+    torch.manual_seed(seed)
+    return evaluate_policy(envs, policy.act, featurizer, skill=skill,
+                           start_seeds=[cfg.start_seed + i for i in range(cfg.episodes)], max_steps=cfg.max_steps,
+                           execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, **kwargs)
 
 
 def rollout_strip(frames: np.ndarray, columns: int = 8) -> np.ndarray:
