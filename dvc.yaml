@@ -229,8 +229,8 @@ stages:
           cache: false
 
   finetune_online:
-    matrix:  # finetune.online_skills is empty by default: the DPPO baseline is slow on a 2-core CPU
-      skill: ${finetune.online_skills}
+    matrix:  # online.skills: [] skips the DPPO baseline
+      skill: ${online.skills}
       seed: ${seeds}
     cmd: python -m stages.finetune_online --skill ${item.skill} --seed ${item.seed}
     deps:
@@ -244,7 +244,8 @@ stages:
     params:
       - device
       - env
-      - finetune
+      - finetune  # the PPO's settings
+      - online
       - evaluate.start_seed  # its final policy is evaluated from evaluate's starts
       - evaluate.episodes
       - evaluate.max_steps

@@ -189,13 +189,17 @@ finetune:
   binary_state: mean   # state dynamics: keep the regression's value of the lights (0/1 dims), or sample: draw them on/off
                        # with it as P(on). Measured (validation starts 5000+, 50 each): sample gave turn_off_led 58% and
                        # turn_on_led 66% against mean's 78% / 90% (base 78% / 82%): a drawn flip pays for uncertainty
-  online_skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
-                  turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # the DPPO baseline in the real sim (~1 min/skill here); [] to skip
-  online_iterations: 40  # x online_envs 10 x steps_per_iter 18 chunks of 4 actions: ~29k real env steps
-  online_envs: 10       # default: its final policy 77% mean on the evaluation starts, base 80%. At the offline budget
-                        # (-S finetune.online_envs=200 -S finetune.online_iterations=20, ~280k env steps, ~5.5 min per
-                        # skill on one thread) it is the same PPO with a perfect model and reward: base 80.5% -> 96.5%
-                        # (+16.0 pts) on the evaluation starts, 80.75% -> 93.75% (+13.0) on the validation starts 5000+
+
+# the online DPPO baseline: the finetune section's PPO (all its settings but envs and iterations) in the real
+# simulator, with the skill's oracle as the reward. Its own section, so `dvc exp run -S online.*` re-runs only it
+online:
+  skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
+           turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # ~1 min/skill here; [] to skip
+  iterations: 40       # x envs 10 x finetune.steps_per_iter 18 chunks of 4 actions: ~29k real env steps
+  envs: 10             # default: its final policy 77% mean on the evaluation starts, base 80%. At the offline budget
+                       # (-S online.envs=200 -S online.iterations=20, ~280k env steps, ~5.5 min per skill on one
+                       # thread) it is the same PPO with a perfect model and reward: base 80.5% -> 96.5% (+16.0 pts)
+                       # on the evaluation starts, 80.75% -> 93.75% (+13.0) on the validation starts 5000+
 
 # evaluation in the real simulator from fixed start states
 evaluate:

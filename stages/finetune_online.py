@@ -1,13 +1,13 @@
 """Stage finetune_online: the DPPO baseline, the same PPO in the real PlayTable with the oracle's reward.
 
-Off by default (finetune.online_skills: []). It starts from the same base policy, counts every
+For the skills in online.skills ([] skips it). It starts from the same base policy, counts every
 simulator step, and reports how many it needed before its training-episode success rate reached
 the success of the offline fine-tuned policy of the same seed in evaluation (data/metrics/eval/<skill>/seed<N>.json).
 One iteration's training episodes are few (about ten), so "reached" means the success rate pooled
 over the training episodes of the last MATCH_WINDOW iterations, all after the critic warm-up.
 Its final policy is then evaluated as `evaluate` evaluates (the same starts, sampling seed and
-step limit): with a budget as large as the offline one (finetune.online_envs = finetune.envs,
-online_iterations = iterations) that is the same PPO with a perfect world model and reward.
+step limit): with a budget as large as the offline one (online.envs = finetune.envs, online.iterations =
+finetune.iterations) that is the same PPO with a perfect world model and reward.
 """
 from __future__ import annotations
 
@@ -36,9 +36,9 @@ MATCH_WINDOW = 3  # iterations whose training episodes are pooled before compari
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to fine-tune online", seeded=True))
-    params = seeded_params(load_stage_params(args.params, ["env", "evaluate", "finetune", "tracking"],
+    params = seeded_params(load_stage_params(args.params, ["env", "evaluate", "finetune", "online", "tracking"],
                                              args.overrides), args.seed)
-    cfg, root, skill = params.finetune, repo_root(), args.skill
+    cfg, online, root, skill = params.finetune, params.online, repo_root(), args.skill
     key = run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
@@ -48,15 +48,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
     target = json.loads((root / f"data/metrics/eval/{key}.json").read_text())["finetuned"]["success_rate"]
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
-    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(cfg.online_envs)]
+    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(online.envs)]
     env = RealEnvBatch(envs, featurizer, skill=skill, max_episode_steps=cfg.max_episode_steps,
                        obs_horizon=policy.cfg.obs_horizon, seed=params.seed + 7919)  # not the evaluation starts
-    run_cfg = cfg.model_copy(update={"iterations": cfg.online_iterations, "envs": cfg.online_envs})
+    run_cfg = cfg.model_copy(update={"iterations": online.iterations, "envs": online.envs})
     ppo = DiffusionPPO(policy, run_cfg, device)
     curve: list[dict[str, float]] = []
-    section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), "target": target}
+    section = {"seed": params.seed, "device": params.device, "finetune": cfg.model_dump(), "online": online.model_dump(),
+               "target": target}
     with stage_run("finetune_online", repo_root=root, cfg=params.tracking, params=section, skill=skill,
-                   seed=params.seed, params_hash=params_hash(params, ["finetune"])) as run, progress() as bar:
+                   seed=params.seed, params_hash=params_hash(params, ["finetune", "online"])) as run, progress() as bar:
         task = bar.add_task(f"online DPPO {skill}", total=run_cfg.iterations)
         start = time.perf_counter()
 

@@ -69,6 +69,17 @@ def test_cross_field_constraints() -> None:
         load_params(REPO_PARAMS, ["policy.execute=8"])
     with pytest.raises(ConfigError, match="ft_denoising_steps .* must be <= policy.denoising_steps"):
         load_params(REPO_PARAMS, ["policy.denoising_steps=5", "finetune.ft_denoising_steps=8"])
+    with pytest.raises(ConfigError, match=r"online.skills \['stack_blocks'\] are not in demos.skills"):
+        load_params(REPO_PARAMS, ["online.skills=[open_drawer, stack_blocks]"])
+
+
+def test_online_keys_of_the_finetune_section_point_to_their_new_section(tmp_path: Path) -> None:
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["finetune"]["online_envs"] = data["online"].pop("envs")  # a params.yaml from before the online section
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match="online_envs moved to their own section: online.skills"):
+        load_params(path)
 
 
 @pytest.mark.parametrize("device", ["cpu", "auto", "cuda", "cuda:1", "mps"])

@@ -28,7 +28,8 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
                      "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1,
-                     "play_starts": 10, "online_skills": ["turn_on_led"], "online_iterations": 3, "online_envs": 2},
+                     "play_starts": 10},
+        "online": {"skills": ["turn_on_led"], "iterations": 3, "envs": 2},
         "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1, "sensitivity_noise": [0.5]}}
 
 

@@ -277,15 +277,30 @@ class FinetuneConfig(_Section):
     reward: Literal["classifier", "decoded_oracle"] = Field(
         "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
                                   "ablation, never offline-learnable) the skill's oracle on the decoded scene.")
-    online_skills: list[str] = Field([], description="Skills that also get the online DPPO baseline (real env).")
-    online_iterations: int = Field(20, ge=1, description="PPO iterations of the online baseline.")
-    online_envs: int = Field(10, ge=1, description="Real envs stepped in parallel by the online baseline.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_online_keys(cls, data: Any) -> Any:
+        moved = [k for k in ("online_skills", "online_iterations", "online_envs") if isinstance(data, dict) and k in data]
+        if moved:
+            raise ValueError(f"{', '.join(moved)} moved to their own section: online.skills, online.iterations, "
+                             f"online.envs")
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> FinetuneConfig:
         if self.clip_base > self.clip:
             raise ValueError(f"clip_base ({self.clip_base}) must be <= clip ({self.clip})")
         return self
+
+
+class OnlineConfig(_Section):
+    """The online DPPO baseline: the finetune section's PPO in the real simulator, with the skill's oracle reward."""
+
+    skills: list[str] = Field([], description="Skills that get the online baseline (empty: none).")
+    iterations: int = Field(20, ge=1, description="PPO iterations (the finetune section's other settings apply).")
+    envs: int = Field(10, ge=1, description="Real envs stepped in parallel: envs x finetune.steps_per_iter chunks "
+                      "per iteration.")
 
 
 class EvaluateConfig(_Section):
@@ -326,6 +341,7 @@ class Params(_Section):
     classifier: ClassifierConfig = Field(description="Reward classifier.")
     policy: PolicyConfig = Field(description="Diffusion policy.")
     finetune: FinetuneConfig = Field(description="Fine-tuning in imagination.")
+    online: OnlineConfig = Field(default_factory=OnlineConfig, description="The online DPPO baseline.")
     evaluate: EvaluateConfig = Field(description="Evaluation.")
     tracking: TrackingConfig = Field(description="MLflow tracking.")
 
@@ -344,6 +360,10 @@ class Params(_Section):
         if self.finetune.ft_denoising_steps > self.policy.denoising_steps:
             raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "
                              f"policy.denoising_steps ({self.policy.denoising_steps})")
+        outside = [s for s in self.online.skills if s not in self.demos.skills]
+        if outside:
+            raise ValueError(f"online.skills {outside} are not in demos.skills: the online baseline starts from "
+                             f"a skill's base policy and compares with its offline fine-tuned one")
         return self
 
 
