@@ -86,6 +86,10 @@ dynamics:
   batch: 1024
   lr: 1.0e-3
   eval_chunks: 8       # held-out forecast, chained chunk by chunk
+  members: 1           # >1: an ensemble (member i at seed + i); imagination steps each chunk with a random member
+                       # (MBPO). Measured (validation starts 5000+, 8 x 50, the same base): 3 members fine-tuned - base
+                       # +4.0 pts, 1 member +3.75; imagined success at the first iteration still .97-.98 on
+                       # turn_on_lightbulb and turn_off_led: the members share the error fine-tuning exploits
 
 # reward classifier on world-model latents: NT-Xent + cross-entropy (paper: [512, 512] + [512, 512])
 classifier:

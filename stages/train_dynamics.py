@@ -3,7 +3,9 @@
 It predicts every frame of a policy chunk (policy.execute actions) from the state before it. The
 play episodes the world model holds out are held out here too; the metrics are their forecast
 errors one to dynamics.eval_chunks chunks ahead (chained), beside copy-last, in units of each
-dimension's play std. Fine-tuning uses it when finetune.dynamics is `state`.
+dimension's play std. Fine-tuning uses it when finetune.dynamics is `state`. With dynamics.members > 1
+it trains that many (member i at seed + i) and saves them as one DynamicsEnsemble; the forecast is
+then the members' mean.
 """
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
 from diwa.errors import ConfigError
 from diwa.tracking import stage_run
-from diwa.dynamics import dynamics_checkpoint, forecast_errors, stack_state, state_slices, train_chunk_dynamics
+from diwa.dynamics import (DynamicsEnsemble, dynamics_checkpoint, forecast_errors, stack_state, state_slices,
+                           train_chunk_dynamics)
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
 PLAY = "data/play.hdf5"
@@ -44,23 +47,27 @@ def main(argv: Sequence[str] | None = None) -> None:
     section = {"seed": params.seed, "dynamics": cfg.model_dump(), "chunk": chunk}
     with stage_run("train_dynamics", repo_root=root, cfg=params.tracking, params=section,
                    params_hash=params_hash(params, ["dynamics"])) as run, progress() as bar:
-        task = bar.add_task("dynamics", total=cfg.steps)
+        task = bar.add_task("dynamics", total=cfg.steps * cfg.members)
 
-        def on_step(step: int, loss: float) -> None:
+        def on_step(member: int, step: int, loss: float) -> None:
             bar.advance(task)
             if step % params.tracking.log_every == 0:
-                run.log_metrics({"train/loss": loss}, step=step)
+                run.log_metrics({"train/loss" if member == 0 else f"train/loss_member{member}": loss}, step=step)
 
         start = time.perf_counter()
-        model = train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
-                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
-                                     layers=cfg.layers, seed=params.seed, on_step=on_step)
+        members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
+                                        steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
+                                        layers=cfg.layers, seed=params.seed + m,
+                                        on_step=lambda step, loss, m=m: on_step(m, step, loss))
+                   for m in range(cfg.members)]
+        model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)
         seconds = time.perf_counter() - start
         std = np.concatenate([states[i] for i in train_ids]).std(0).clip(1e-6)  # (S,) play std per dim
         errors = forecast_errors(model, [states[i] for i in val_ids], [actions[i] for i in val_ids], key_slices,
                                  std, cfg.eval_chunks)
         save_torch(dynamics_checkpoint(model, cfg.keys), root / OUT)
-        metrics = {"chunk": chunk, "steps": cfg.steps, "seconds": seconds, "train_episodes": len(train_ids),
+        metrics = {"chunk": chunk, "steps": cfg.steps, "members": cfg.members, "seconds": seconds,
+                   "train_episodes": len(train_ids),
                    "val_episodes": len(val_ids), "horizons_in_chunks": list(range(1, cfg.eval_chunks + 1)),
                    "forecast": errors}
         write_json(root / METRICS, metrics)

@@ -23,7 +23,7 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
                         "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
                         "eval_horizons": [1, 2, 4, 8], "eval_windows": 8},
-        "dynamics": {"hidden": 32, "layers": 2, "steps": 20, "batch": 64, "eval_chunks": 2},
+        "dynamics": {"hidden": 32, "layers": 2, "steps": 20, "batch": 64, "eval_chunks": 2, "members": 2},
         "classifier": {"embed": [32], "head": [32], "embed_dim": 16, "steps": 30, "batch": 32},
         "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
@@ -80,6 +80,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert play["frames"] == 180 and play["episodes"] == 3 and "drawer" in play["object_motion_fraction"]
     dynamics = json.loads((work / "data/metrics/dynamics.json").read_text())
     assert dynamics["horizons_in_chunks"] == [1, 2] and set(dynamics["forecast"]) == {"proprio", "scene"}
+    assert dynamics["members"] == 2  # an ensemble: fine-tuning and evaluation imagine with a member per chunk
     assert all(len(errs["model_error"]) == 2 for errs in dynamics["forecast"].values())
     wm = json.loads((work / "data/metrics/world_model.json").read_text())
     assert wm["open_loop"]["horizons"] == [1, 2, 4, 8] and len(wm["open_loop"]["model_error"]) == 4

@@ -537,3 +537,29 @@ def test_state_imagined_successes_replays_each_real_episode_and_runs_the_policy(
     with pytest.raises(ValueError, match="action sequences"):
         state_imagined_successes(kwargs, None, feats, states, repeats=1, max_episode_steps=8, execute=2,
                                  replay=replay[:2])
+
+
+def test_state_dream_env_with_an_ensemble_steps_each_env_with_a_member_drawn_per_chunk() -> None:
+    from diwa.dynamics import ChunkDynamics, DynamicsEnsemble
+
+    def constant_step(step: float) -> ChunkDynamics:  # every action moves every state dim by `step`
+        member = ChunkDynamics(5, 2, ACTION_DIM, hidden=8, layers=1)
+        with torch.no_grad():
+            member.net[-1].weight.zero_()
+            member.net[-1].bias.zero_()
+            member.d_mean.copy_(torch.tensor([step] * 5 + [2 * step] * 5))
+        return member.eval()
+
+    model = _state_world_model()
+    states = torch.zeros(1, 5)
+    feats = model.rssm.initial(1, torch.device("cpu")).features()
+    env = StateDreamEnv(model, DynamicsEnsemble([constant_step(1.0), constant_step(-1.0)]), feats, states,
+                        num_envs=64, max_episode_steps=100, state_reward=lambda now, start: torch.zeros(len(now)),
+                        generator=torch.Generator().manual_seed(0))
+    env.reset()
+    env.step(torch.zeros(64, 2, ACTION_DIM))
+    first = env.states[:, 0].clone()
+    assert set(first.tolist()) == {2.0, -2.0}  # every env moved by one member or the other, both drawn
+    env.step(torch.zeros(64, 2, ACTION_DIM))
+    assert set((env.states[:, 0] - first).tolist()) == {2.0, -2.0}
+    assert 0 < int(((env.states[:, 0] - first) != first).sum()) < 64  # drawn again per chunk, not per episode

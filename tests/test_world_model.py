@@ -8,6 +8,7 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
+from diwa.dynamics import ChunkDynamics, DynamicsEnsemble, dynamics_checkpoint, load_dynamics
 from diwa.world_model.evaluate import filtering_errors, open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.rssm import WorldModel
@@ -286,3 +287,34 @@ def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_pat
     state, actions = torch.zeros(4, 2), torch.ones(4, 2, 1)
     assert keys == ["point"] and loaded(state, actions).shape == (4, 2, 2)
     torch.testing.assert_close(loaded(state, actions), model(state, actions))
+
+
+def _constant_step_dynamics(step: float) -> ChunkDynamics:
+    """A ChunkDynamics (state 2, chunk 2, action 1) whose every frame moves every dim by `step` per action."""
+    model = ChunkDynamics(2, 2, 1, hidden=8, layers=1)
+    with torch.no_grad():
+        model.net[-1].weight.zero_()
+        model.net[-1].bias.zero_()
+        model.d_mean.copy_(torch.tensor([step, step, 2 * step, 2 * step]))
+    return model.eval()
+
+
+def test_dynamics_ensemble_steps_each_env_with_its_member_and_round_trips(tmp_path) -> None:
+    up, down = _constant_step_dynamics(1.0), _constant_step_dynamics(-1.0)
+    ensemble = DynamicsEnsemble([up, down])
+    state, actions = torch.zeros(3, 2), torch.zeros(3, 2, 1)
+    with torch.no_grad():
+        frames = ensemble(state, actions, torch.tensor([0, 1, 0]))  # (3, 2, 2)
+        assert frames[:, -1, 0].tolist() == [2.0, -2.0, 2.0]  # env 1 from the member going down
+        torch.testing.assert_close(ensemble(state, actions), torch.zeros(3, 2, 2))  # no member: their mean
+        assert ensemble.rollout(state, torch.zeros(3, 4, 1)).shape == (3, 4, 2)
+    drawn = ensemble.draw_member(1000, torch.Generator().manual_seed(0))
+    assert set(drawn.tolist()) == {0, 1} and abs(float(drawn.float().mean()) - 0.5) < 0.05
+    torch.save(dynamics_checkpoint(ensemble, ["point"]), tmp_path / "ensemble.pt")
+    loaded, keys = load_dynamics(str(tmp_path / "ensemble.pt"))
+    assert keys == ["point"] and isinstance(loaded, DynamicsEnsemble) and len(loaded) == 2
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(state, actions, torch.tensor([1, 1, 0])),
+                                   ensemble(state, actions, torch.tensor([1, 1, 0])))
+    with pytest.raises(ValueError, match="disagree"):
+        DynamicsEnsemble([up, ChunkDynamics(3, 2, 1, hidden=8, layers=1)])

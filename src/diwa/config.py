@@ -155,6 +155,8 @@ class DynamicsConfig(_Section):
     batch: int = Field(1024, ge=1, description="Windows per batch.")
     lr: float = Field(1e-3, gt=0.0, description="Adam learning rate (cosine decay to lr/100).")
     eval_chunks: int = Field(8, ge=1, description="Held-out forecast horizon in chunks (chained predictions).")
+    members: int = Field(1, ge=1, description="Models trained (member i at seed + i): more than one makes an "
+                         "ensemble, and imagination steps each chunk with a member drawn at random.")
 
 
 class ClassifierConfig(_Section):

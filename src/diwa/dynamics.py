@@ -89,13 +89,54 @@ class ChunkDynamics(nn.Module):
         light half-lit and feed that unseen value back in. One uniform per env and dim holds for the
         whole chunk, so a light switched on within a chunk stays on to its end.
         """
-        frames = self(state, actions)  # (B, Ta, S)
-        if not bool(self.binary.any()):
-            return frames
-        p_on = frames[..., self.binary].clamp(0.0, 1.0)  # (B, Ta, K)
-        u = torch.rand(len(state), 1, p_on.shape[-1], generator=generator).to(frames.device)  # (B, 1, K)
-        frames[..., self.binary] = (p_on > u).to(frames.dtype)
+        return draw_binary(self(state, actions), self.binary, generator)
+
+
+def draw_binary(frames: torch.Tensor, binary: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """frames (B, Ta, S) with each `binary` dim drawn on or off once per env, its predicted value as P(on)."""
+    if not bool(binary.any()):
         return frames
+    p_on = frames[..., binary].clamp(0.0, 1.0)  # (B, Ta, K)
+    u = torch.rand(len(frames), 1, p_on.shape[-1], generator=generator).to(frames.device)  # (B, 1, K)
+    frames[..., binary] = (p_on > u).to(frames.dtype)
+    return frames
+
+
+class DynamicsEnsemble(nn.Module):
+    """Several ChunkDynamics of one state; an imagined env steps each chunk with a member drawn at random.
+
+    MBPO's random member: a policy gains from a model error only where every member makes it, so
+    the errors one member makes alone are not worth exploiting. Without `member` the members' mean.
+    """
+
+    def __init__(self, members: Sequence[ChunkDynamics]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        shapes = {(m.state_dim, m.chunk, m.action_dim) for m in members}
+        if len(shapes) > 1:
+            raise ValueError(f"members disagree on (state_dim, chunk, action_dim): {sorted(shapes)}")
+        self.members = nn.ModuleList(members)
+        self.state_dim, self.chunk, self.action_dim = members[0].state_dim, members[0].chunk, members[0].action_dim
+        self.register_buffer("binary", torch.stack([m.binary for m in members]).all(0))
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
+        """Each env's frames (B, Ta, S) from its member (B,) long, or the members' mean when None."""
+        preds = torch.stack([m(state, actions) for m in self.members])  # (M, B, Ta, S)
+        if member is None:
+            return preds.mean(0)
+        return preds[member, torch.arange(len(state), device=state.device)]
+
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """ChunkDynamics.rollout with the members' mean: the states (B, L, S) after actions (B, L, A)."""
+        return ChunkDynamics.rollout(self, state, actions)  # type: ignore[arg-type]
+
+    def draw_member(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A random member index per env (n,), on the members' device."""
+        return torch.randint(len(self.members), (n,), generator=generator).to(self.binary.device)
 
 
 def stack_state(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
@@ -151,8 +192,9 @@ def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndar
 
 
 @torch.no_grad()
-def forecast_errors(model: ChunkDynamics, states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
-                    key_slices: Mapping[str, slice], std: np.ndarray, chunks: int) -> dict[str, dict[str, list[float]]]:
+def forecast_errors(model: ChunkDynamics | DynamicsEnsemble, states: Sequence[np.ndarray],
+                    actions: Sequence[np.ndarray], key_slices: Mapping[str, slice], std: np.ndarray,
+                    chunks: int) -> dict[str, dict[str, list[float]]]:
     """Held-out episodes: per key, MSE (per-dim std units) of chained chunk forecasts and of copy-last, 1..chunks ahead.
 
     Every window of chunks * model.chunk actions is predicted chunk by chunk from its first real state.
@@ -170,15 +212,24 @@ def forecast_errors(model: ChunkDynamics, states: Sequence[np.ndarray], actions:
                   for name, g in guess.items()} for key, sl in key_slices.items()}
 
 
-def dynamics_checkpoint(model: ChunkDynamics, keys: Sequence[str]) -> dict:
-    """What torch.save writes: the architecture, the state keys, and the weights."""
+def dynamics_checkpoint(model: ChunkDynamics | DynamicsEnsemble, keys: Sequence[str]) -> dict:
+    """What torch.save writes: the architecture, the state keys, and the weights (each member's, for an ensemble)."""
+    if isinstance(model, DynamicsEnsemble):
+        return {"keys": list(keys), "members": [dynamics_checkpoint(m, keys) for m in model.members]}
     return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
             "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict()}
 
 
-def load_dynamics(path: str, device: torch.device | str = "cpu") -> tuple[ChunkDynamics, list[str]]:
-    """A saved ChunkDynamics (eval mode, on `device`) and the obs keys its state is made of."""
+def load_dynamics(path: str, device: torch.device | str = "cpu") -> tuple[ChunkDynamics | DynamicsEnsemble, list[str]]:
+    """A saved ChunkDynamics or DynamicsEnsemble (eval mode, on `device`) and the obs keys its state is made of."""
     ckpt = torch.load(path, map_location=device, weights_only=True)
+    if "members" in ckpt:
+        ensemble = DynamicsEnsemble([_from_checkpoint(c) for c in ckpt["members"]])
+        return ensemble.to(device).eval(), list(ckpt["keys"])
+    return _from_checkpoint(ckpt).to(device).eval(), list(ckpt["keys"])
+
+
+def _from_checkpoint(ckpt: dict) -> ChunkDynamics:
     model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"])
     model.load_state_dict(ckpt["state_dict"])
-    return model.to(device).eval(), list(ckpt["keys"])
+    return model

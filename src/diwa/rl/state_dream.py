@@ -3,7 +3,8 @@
 Like DreamEnv, nothing here touches a simulator. Each env carries the imagined low-dimensional state
 (proprio, scene) and the RSSM's filter state: a chunk is predicted frame by frame by the dynamics
 model, every predicted frame is filtered by the RSSM's posterior as a real frame would be, and the
-policy is conditioned on those features. With `sample_binary` the dynamics' binary dims (the lights)
+policy is conditioned on those features. A DynamicsEnsemble predicts each env's chunk with a member drawn
+at random for that chunk. With `sample_binary` the dynamics' binary dims (the lights)
 are drawn on or off from its predicted P(on) instead of kept at that value (fine-tuning got worse
 with it: params.yaml, finetune.binary_state). The reward reads either the features (the classifier)
 or the imagined state itself (`state_reward`, e.g. the skill's oracle on the imagined scene).
@@ -15,7 +16,7 @@ from typing import Callable
 import torch
 
 from diwa.rl.dream import ChunkFn, DreamStep, RewardFn, imagine_episodes, replay_chunks
-from diwa.dynamics import ChunkDynamics, state_slices
+from diwa.dynamics import ChunkDynamics, DynamicsEnsemble, draw_binary, state_slices
 from diwa.world_model.rssm import WorldModel
 
 StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (B, S), start states (B, S) -> P (B,)
@@ -24,7 +25,7 @@ StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (
 class StateDreamEnv:
     """`num_envs` imagined episodes from paired start (features (N, D), states (N, S)); one step executes a chunk."""
 
-    def __init__(self, model: WorldModel, dynamics: ChunkDynamics, start_feats: torch.Tensor,
+    def __init__(self, model: WorldModel, dynamics: ChunkDynamics | DynamicsEnsemble, start_feats: torch.Tensor,
                  start_states: torch.Tensor, *, num_envs: int, max_episode_steps: int,
                  reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
                  obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
@@ -70,10 +71,12 @@ class StateDreamEnv:
     @torch.no_grad()
     def step(self, chunk: torch.Tensor) -> DreamStep:
         """Predict the chunk's frames (B, Te, S), filter each through the RSSM posterior; reward at the chunk's end."""
-        if self.sample_binary:  # lights on or off, never half-lit
-            frames = self.dynamics.sample(self.states, chunk, self.generator)  # (B, Te, S)
+        if isinstance(self.dynamics, DynamicsEnsemble) and len(self.dynamics) > 1:  # a random member per env
+            frames = self.dynamics(self.states, chunk, self.dynamics.draw_member(len(chunk), self.generator))
         else:
             frames = self.dynamics(self.states, chunk)  # (B, Te, S)
+        if self.sample_binary:  # lights on or off, never half-lit
+            frames = draw_binary(frames, self.dynamics.binary, self.generator)
         embeds = self.model.embed(self._split(frames))  # (B, Te, E)
         not_first = torch.zeros(len(chunk), dtype=torch.bool, device=self.device)
         state = self.model.rssm.split_features(self.feats)
