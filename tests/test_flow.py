@@ -107,7 +107,7 @@ stages:
 '''
 
 TINY_PLAY = {"episodes": 2, "steps_per_episode": 60}
-TINY_SET = ["demos.episodes=2", "demos.skills=[open_drawer,turn_on_led]"]
+TINY_SET = ["demos.episodes=2", "demos.skills=[open_drawer,turn_on_led]", "online.skills=[turn_on_led]"]
 
 
 def _git_env() -> dict[str, str]:

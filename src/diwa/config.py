@@ -365,7 +365,8 @@ class Params(_Section):
         outside = [s for s in self.online.skills if s not in self.demos.skills]
         if outside:
             raise ValueError(f"online.skills {outside} are not in demos.skills: the online baseline starts from "
-                             f"a skill's base policy and compares with its offline fine-tuned one")
+                             f"a skill's base policy and compares with its offline fine-tuned one (narrowing "
+                             f"demos.skills? set online.skills too, e.g. online.skills=[])")
         return self
 
 
