@@ -475,6 +475,9 @@ class _Drift(torch.nn.Module):
     def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return state[:, None] + actions.sum(-1, keepdim=True).cumsum(1)
 
+    def predict(self, state: torch.Tensor, actions: torch.Tensor, generator=None) -> torch.Tensor:
+        return self(state, actions)
+
 
 def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_state() -> None:
     model = _state_world_model()

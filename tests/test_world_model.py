@@ -8,7 +8,8 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
-from diwa.dynamics import ChunkDynamics, DynamicsEnsemble, dynamics_checkpoint, load_dynamics
+from diwa.dynamics import (ChunkDynamics, DynamicsEnsemble, draw_binary, dynamics_checkpoint, forecast_errors,
+                           load_dynamics, train_chunk_dynamics)
 from diwa.world_model.evaluate import filtering_errors, open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.rssm import WorldModel
@@ -232,8 +233,6 @@ def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> 
 
 
 def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability() -> None:
-    from diwa.dynamics import ChunkDynamics
-
     model = ChunkDynamics(2, 3, 1, hidden=8, layers=1)  # state: a light (0/1) and a position
     state = torch.tensor([[0.0, 0.2], [1.0, 0.7], [0.0, 0.4]])
     frames = torch.stack([state + torch.tensor([0.0, 0.1 * j]) for j in range(1, 4)], 1)  # (3, 3, 2)
@@ -246,7 +245,7 @@ def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability()
     off = torch.zeros(20000, 2)
     with torch.no_grad():  # as imagination runs it
         mean = model(off, torch.zeros(20000, 3, 1))
-        drawn = model.sample(off, torch.zeros(20000, 3, 1), torch.Generator().manual_seed(0))
+        drawn = draw_binary(model(off, torch.zeros(20000, 3, 1)), model.binary, torch.Generator().manual_seed(0))
     assert set(drawn[..., 0].unique().tolist()) == {0.0, 1.0}
     assert abs(float(drawn[:, -1, 0].mean()) - 0.3) < 0.02  # on at the chunk's end with P 0.3
     assert bool((drawn[:, 1:, 0] >= drawn[:, :-1, 0]).all())  # once on within the chunk, it stays on
@@ -254,9 +253,6 @@ def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability()
 
 
 def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_path) -> None:
-    from diwa.dynamics import (dynamics_checkpoint, forecast_errors, load_dynamics,
-                                                 train_chunk_dynamics)
-
     rng = np.random.default_rng(0)
 
     def episode(length: int = 40) -> tuple[np.ndarray, np.ndarray]:  # a point pushed by its action inside walls

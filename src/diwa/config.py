@@ -283,7 +283,9 @@ class FinetuneConfig(_Section):
     @model_validator(mode="before")
     @classmethod
     def _moved_online_keys(cls, data: Any) -> Any:
-        moved = [k for k in ("online_skills", "online_iterations", "online_envs") if isinstance(data, dict) and k in data]
+        if not isinstance(data, dict):
+            return data  # pydantic reports the wrong type
+        moved = [k for k in ("online_skills", "online_iterations", "online_envs") if k in data]
         if moved:
             raise ValueError(f"{', '.join(moved)} moved to their own section: online.skills, online.iterations, "
                              f"online.envs")

@@ -81,19 +81,19 @@ class ChunkDynamics(nn.Module):
             state = frames[-1][:, -1]
         return torch.cat(frames, 1)
 
-    def sample(self, state: torch.Tensor, actions: torch.Tensor,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """forward's frames (B, Ta, S), each binary dim drawn on or off with its prediction as P(on).
-
-        The regression's mean of a 0/1 dim estimates P(on); keeping the mean instead would leave a
-        light half-lit and feed that unseen value back in. One uniform per env and dim holds for the
-        whole chunk, so a light switched on within a chunk stays on to its end.
-        """
-        return draw_binary(self(state, actions), self.binary, generator)
+    def predict(self, state: torch.Tensor, actions: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+        """The frames (B, Ta, S) imagination steps with: forward's (one model has nothing to draw)."""
+        return self(state, actions)
 
 
 def draw_binary(frames: torch.Tensor, binary: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """frames (B, Ta, S) with each `binary` dim drawn on or off once per env, its predicted value as P(on)."""
+    """frames (B, Ta, S) with each `binary` dim drawn on or off, its predicted value as P(on).
+
+    The regression's mean of a 0/1 dim estimates P(on); keeping the mean instead would leave a
+    light half-lit and feed that unseen value back in. One uniform per env and dim holds for the
+    whole chunk, so a light switched on within a chunk stays on to its end.
+    """
     if not bool(binary.any()):
         return frames
     p_on = frames[..., binary].clamp(0.0, 1.0)  # (B, Ta, K)
@@ -125,10 +125,21 @@ class DynamicsEnsemble(nn.Module):
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor, member: torch.Tensor | None = None) -> torch.Tensor:
         """Each env's frames (B, Ta, S) from its member (B,) long, or the members' mean when None."""
-        preds = torch.stack([m(state, actions) for m in self.members])  # (M, B, Ta, S)
         if member is None:
-            return preds.mean(0)
-        return preds[member, torch.arange(len(state), device=state.device)]
+            return torch.stack([m(state, actions) for m in self.members]).mean(0)  # (B, Ta, S)
+        frames = state.new_empty(len(state), self.chunk, self.state_dim)
+        for i, m in enumerate(self.members):  # each member on its own envs only
+            rows = member == i
+            if bool(rows.any()):
+                frames[rows] = m(state[rows], actions[rows])
+        return frames
+
+    def predict(self, state: torch.Tensor, actions: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+        """The frames (B, Ta, S) imagination steps with: each env's from a member drawn for it (MBPO)."""
+        if len(self.members) == 1:
+            return self.members[0](state, actions)
+        return self(state, actions, self.draw_member(len(state), generator))
 
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """ChunkDynamics.rollout with the members' mean: the states (B, L, S) after actions (B, L, A)."""

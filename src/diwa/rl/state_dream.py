@@ -71,10 +71,7 @@ class StateDreamEnv:
     @torch.no_grad()
     def step(self, chunk: torch.Tensor) -> DreamStep:
         """Predict the chunk's frames (B, Te, S), filter each through the RSSM posterior; reward at the chunk's end."""
-        if isinstance(self.dynamics, DynamicsEnsemble) and len(self.dynamics) > 1:  # a random member per env
-            frames = self.dynamics(self.states, chunk, self.dynamics.draw_member(len(chunk), self.generator))
-        else:
-            frames = self.dynamics(self.states, chunk)  # (B, Te, S)
+        frames = self.dynamics.predict(self.states, chunk, self.generator)  # (B, Te, S)
         if self.sample_binary:  # lights on or off, never half-lit
             frames = draw_binary(frames, self.dynamics.binary, self.generator)
         embeds = self.model.embed(self._split(frames))  # (B, Te, E)
