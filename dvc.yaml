@@ -69,7 +69,7 @@ stages:
     cmd: python -m stages.train_dynamics
     deps:
       - data/play.hdf5
-      - src/diwa/dynamics.py
+      - src/diwa/world_model/dynamics.py
       - src/diwa/data/sequences.py
       - stages/train_dynamics.py
     params:
@@ -173,10 +173,9 @@ stages:
       - data/reward/${item.skill}.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/latents/${item.skill}.hdf5
-      - data/latents/play.hdf5
       - data/demos/${item.skill}.hdf5
-      - data/play.hdf5
-      - src/diwa/dynamics.py
+      - src/diwa/imagination
+      - src/diwa/world_model
       - src/diwa/rl
       - src/diwa/policy
       - src/diwa/reward
@@ -184,6 +183,7 @@ stages:
       - stages/common.py
     params:
       - device
+      - imagination
       - finetune
     outs:
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
@@ -208,22 +208,16 @@ stages:
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/policy
-      - src/diwa/rl/dream.py
-      - src/diwa/rl/state_dream.py
-      - src/diwa/dynamics.py
+      - src/diwa/imagination
+      - src/diwa/world_model
       - src/diwa/reward
       - stages/evaluate.py
       - stages/common.py
     params:
       - device
       - env
+      - imagination
       - evaluate
-      - finetune.success_threshold
-      - finetune.sample_latents
-      - finetune.success_frames
-      - finetune.reward
-      - finetune.dynamics
-      - finetune.binary_state
     metrics:
       - data/metrics/eval/${item.skill}/seed${item.seed}.json:
           cache: false
@@ -238,6 +232,7 @@ stages:
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/metrics/eval/${item.skill}/seed${item.seed}.json
       - src/diwa/rl
+      - src/diwa/imagination/base.py
       - src/diwa/envs
       - src/diwa/evaluation
       - stages/finetune_online.py

@@ -9,7 +9,7 @@ could: an MLP is fitted on the play data's true low-dimensional state (proprio, 
 state one chunk (policy.execute actions) later, a residual, with the same episode split as the world
 model. It is then compared with the RSSM on two things:
 
-The MLP is diwa.dynamics.ChunkDynamics (what `finetune.dynamics: state` imagines with).
+The MLP is diwa.world_model.dynamics.ChunkDynamics (what `imagination.dynamics: state` imagines with).
 
 1. held-out play windows: the scene's error one chunk ahead and eight chunks ahead (chained), in the
    world model's own units (mean squared error over dims, in units of each dim's play std);
@@ -38,9 +38,10 @@ from diwa.data.hdf5 import EpisodeReader  # noqa: E402
 from diwa.data.sequences import split_episodes  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.dynamics import ChunkDynamics, load_dynamics, stack_state, train_chunk_dynamics  # noqa: E402
+from diwa.world_model.dynamics import ChunkDynamics, load_dynamics, stack_state, train_chunk_dynamics  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
-from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec  # noqa: E402
+from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
+from stages.common import make_env, repo_root, skill_spec  # noqa: E402
 
 KEYS = ("proprio", "scene")
 

@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
 
 from diwa.config import load_stage_params  # noqa: E402
-from diwa.dynamics import load_dynamics, stack_state, state_slices  # noqa: E402
+from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices  # noqa: E402
 from diwa.envs.play import OBJECT_JOINT  # noqa: E402
 from diwa.envs.playtable import SCENE_INDEX  # noqa: E402
 from diwa.envs.skills import SKILLS  # noqa: E402
@@ -33,7 +33,8 @@ from diwa.evaluation import evaluate_policy  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
-from stages.common import WORLD_MODEL, make_env, repo_root, run_key, skill_spec  # noqa: E402
+from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
+from stages.common import make_env, repo_root, skill_spec  # noqa: E402
 
 
 @torch.no_grad()

@@ -28,7 +28,7 @@ from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
 from diwa.policy import build_policy
 from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
-from diwa.rl.dream import DreamEnv
+from diwa.imagination import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 from diwa.world_model.train import build_world_model
 
@@ -97,7 +97,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["world_model", "policy", "classifier", "finetune"])
+    params = load_stage_params(args.params, ["world_model", "policy", "classifier", "imagination", "finetune"])
     wm_cfg, pol_cfg, ft_cfg = params.world_model, params.policy, params.finetune
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
@@ -140,7 +140,7 @@ def main() -> None:
     for envs in args.envs:
         env = DreamEnv(model, reward_fn, feats, num_envs=envs,
                        max_episode_steps=ft_cfg.max_episode_steps, obs_horizon=pol_cfg.obs_horizon,
-                       success_threshold=ft_cfg.success_threshold, sample_latents=ft_cfg.sample_latents,
+                       success_threshold=params.imagination.success_threshold,
                        generator=torch.Generator().manual_seed(params.seed))
         with torch.inference_mode():
             obs = env.reset()

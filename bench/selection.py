@@ -28,7 +28,10 @@ from diwa.config import load_stage_params  # noqa: E402
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
-from stages.common import WORLD_MODEL, make_env, repo_root, reward_function, run_key, skill_spec  # noqa: E402
+from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
+from diwa.imagination import build_reward  # noqa: E402
+from diwa.paths import classifier  # noqa: E402
+from stages.common import make_env, repo_root, skill_spec  # noqa: E402
 
 
 def _filter(featurizers: list[Featurizer], states: list, obs: dict, action: np.ndarray,
@@ -88,7 +91,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_grad_enabled(False)
     root = repo_root()
-    params = load_stage_params(args.params, ["env", "demos", "finetune", "evaluate"])
+    params = load_stage_params(args.params, ["env", "demos", "evaluate"])
     featurizers = [Featurizer(load_world_model(str(root / WORLD_MODEL))[0])]
     modes = list(args.rewards)
     if args.second_world_model:
@@ -100,8 +103,8 @@ def main() -> None:
         spec = skill_spec(params.env.name, skill)
         env = make_env(spec, env_cfg, skill=skill)
         policy = load_policy(str(root / f"data/policy/{run_key(skill, 0)}/base.pt"))
-        rewards = {name: reward_function(params.finetune.model_copy(update={"reward": name}), skill, spec,
-                                         featurizers[0].model, "cpu") for name in args.rewards}
+        rewards = {name: build_reward(name, featurizers[0].model, spec.skills[skill].success,
+                                      str(root / classifier(skill)), "cpu") for name in args.rewards}
         cells = []
         for mode in modes:
             for m in args.candidates:

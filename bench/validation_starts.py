@@ -6,7 +6,7 @@
 For each skill and each policy file data/policy/<skill>/seed<N>/<name>.pt (or a path with {skill}),
 it runs `--episodes` real episodes from seeds start_seed + i, then imagines the same policy from the
 first frame of each of them, `--repeats` times, as fine-tuning imagines (the evaluate stage's
-imagination: finetune.dynamics, data/dynamics.pt, the skill's classifier reward). It prints the real
+imagination: imagination.dynamics, data/dynamics.pt, the skill's classifier reward). It prints the real
 and imagined success rates and P(imagined success | real success / failure), then, with two policies or
 more, whether imagination picks the policy that is best for real and how many policy pairs it orders as
 reality does (a tie in either counts as disagreement). A world model that fine-tuning can trust gets the
@@ -32,8 +32,11 @@ from diwa.evaluation import evaluate_from_starts, imagination_calibration  # noq
 from diwa.policy import load_policy  # noqa: E402
 from diwa.world_model.featurizer import Featurizer  # noqa: E402
 from diwa.world_model.train import load_world_model  # noqa: E402
-from stages.common import WORLD_MODEL, make_env, repo_root, reward_function, run_key, skill_spec  # noqa: E402
-from stages.evaluate import imagination_fn  # noqa: E402  the evaluate stage's imagination, unchanged
+from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
+from diwa.imagination import build_imagination  # noqa: E402
+from diwa.paths import DYNAMICS, classifier  # noqa: E402
+from stages.common import make_env, repo_root, skill_spec  # noqa: E402
+from stages.evaluate import imagine_from_real_starts  # noqa: E402  the evaluate stage's imagination, unchanged
 
 
 def main() -> None:
@@ -51,7 +54,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "finetune"])
+    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
     root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
     if args.start_seed < params.evaluate.start_seed + params.evaluate.episodes and \
             args.start_seed + args.episodes > params.evaluate.start_seed:
@@ -65,20 +68,23 @@ def main() -> None:
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     means: dict[str, list[float]] = {name: [] for name in args.policies}
     agree = pairs = picked = skills = 0
-    print(f"imagination: finetune.dynamics {params.finetune.dynamics}, reward {params.finetune.reward}")
+    print(f"imagination: dynamics {params.imagination.dynamics}, reward {params.imagination.reward}")
     print(f"{'skill':20s} {'policy':12s} {'real':>6s} {'imagined':>9s} {'P(im|real ok)':>14s} {'P(im|real fail)':>16s}")
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
         envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, args.episodes))]
-        reward_fn = reward_function(params.finetune, skill, spec, model, device)
         real, imagined = {}, {}
         for name in args.policies:
             path = name.format(skill=skill) if "{skill}" in name else str(root / f"data/policy/{run_key(skill, seed)}/{name}.pt")
             policy = load_policy(path, device)
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=seed)
             torch.manual_seed(seed)
-            imagine = imagination_fn(cfg, params, policy, model, reward_fn, skill, spec, device)
-            rates = imagination_calibration(result.successes, imagine(policy.act_batch, result).cpu().numpy())
+            imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
+                                            classifier_path=str(root / classifier(skill)),
+                                            dynamics_path=str(root / DYNAMICS), execute=policy.cfg.execute,
+                                            obs_horizon=policy.cfg.obs_horizon, device=device)
+            imagined = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
+            rates = imagination_calibration(result.successes, imagined.cpu().numpy())
             real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
             means[name].append(real[name])
 

@@ -14,8 +14,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from diwa.atomic_files import replaced_atomically
 from diwa.errors import DiwaError
 
-WORLD_MODEL = "data/world_model.pt"  # the frozen world model every downstream stage reads
-DYNAMICS = "data/dynamics.pt"  # the state dynamics MLP imagination steps with when finetune.dynamics is `state`
 
 
 def repo_root() -> Path:
@@ -90,16 +88,6 @@ def seeded_params(params: Any, seed: int | None) -> Any:
     return params.model_copy(update={"seed": params.seeds[0] if seed is None else seed})
 
 
-def run_key(skill: str, seed: int) -> str:
-    """The folder of one policy run in data/policy, and the stem of its metrics and plots: `<skill>/seed<N>`."""
-    return f"{skill}/seed{seed}"
-
-
-def online_metrics_path(skill: str, seed: int) -> str:
-    """The online DPPO baseline's metrics: beside the offline ones, inside report's data/metrics/finetune dependency."""
-    return f"data/metrics/finetune/{skill}/online-seed{seed}.json"
-
-
 def skill_spec(env_name: str, skill: str) -> Any:
     """The registered env's spec, after checking that it defines `skill` (a one-line error otherwise)."""
     from diwa.envs import check_skills, get_env_spec
@@ -107,43 +95,6 @@ def skill_spec(env_name: str, skill: str) -> Any:
     spec = get_env_spec(env_name)
     check_skills(spec, [skill])
     return spec
-
-
-def reward_function(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, device: Any) -> Callable:
-    """Fine-tuning's reward (features, starts) -> P(success): the skill's classifier, or finetune.reward's oracle."""
-    if finetune_cfg.reward == "decoded_oracle":
-        from diwa.reward.oracle import DecodedSceneOracle
-
-        return DecodedSceneOracle(world_model, spec.skills[skill].success).probability
-    from diwa.reward import classifier_reward, load_classifier
-
-    classifier, _ = load_classifier(str(repo_root() / f"data/reward/{skill}.pt"), device)
-    return classifier_reward(classifier.requires_grad_(False), world_model)
-
-
-def state_dream_kwargs(finetune_cfg: Any, skill: str, spec: Any, world_model: Any, reward_fn: Callable,
-                       execute: int, device: Any) -> dict:
-    """StateDreamEnv's model, dynamics, keys and reward for finetune.dynamics `state`, checked against the policy."""
-    from diwa.dynamics import load_dynamics, state_slices
-    from diwa.errors import ConfigError
-    from diwa.reward.oracle import StateSceneOracle
-
-    dynamics, keys = load_dynamics(str(repo_root() / DYNAMICS), device)
-    if set(keys) != set(world_model.obs_shapes):
-        raise ConfigError(f"{DYNAMICS} models {keys}, the world model filters {list(world_model.obs_shapes)}: "
-                          "set dynamics.keys to the world model's obs_keys")
-    if dynamics.chunk != execute:
-        raise ConfigError(f"{DYNAMICS} predicts chunks of {dynamics.chunk} actions, the policy executes "
-                          f"{execute}: re-run train_dynamics")
-    kwargs = dict(model=world_model, dynamics=dynamics, obs_keys=tuple(keys), reward_fn=reward_fn,
-                  success_threshold=finetune_cfg.success_threshold,
-                  sample_binary=finetune_cfg.binary_state == "sample")
-    if finetune_cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
-        if "scene" not in keys:
-            raise ConfigError("finetune.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
-        scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]
-        kwargs.update(reward_fn=None, state_reward=StateSceneOracle(spec.skills[skill].success, scene).probability)
-    return kwargs
 
 
 def save_figure(fig: Any, path: Path) -> None:

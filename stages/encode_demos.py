@@ -15,7 +15,8 @@ from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import WORLD_MODEL, parse_args, progress, repo_root, run_main, skill_argument, write_json
+from diwa.paths import WORLD_MODEL
+from stages.common import parse_args, progress, repo_root, run_main, skill_argument, write_json
 
 
 

@@ -28,8 +28,9 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, make_env, online_metrics_path, parse_args, progress, repo_root, run_key,
-                           run_main, save_torch, seeded_params, skill_argument, skill_spec, write_json)
+from diwa.paths import WORLD_MODEL, online_metrics, run_key
+from stages.common import (make_env, parse_args, progress, repo_root, run_main, save_torch, seeded_params,
+                           skill_argument, skill_spec, write_json)
 
 MATCH_WINDOW = 3  # iterations whose training episodes are pooled before comparing with the target
 
@@ -85,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         metrics["evaluation"] = _evaluate(tuned, spec, env_cfg, featurizer, params, skill, bar)
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
                    root / f"data/policy/{key}/online.pt")
-        write_json(root / online_metrics_path(skill, params.seed), metrics)
+        write_json(root / online_metrics(skill, params.seed), metrics)
         run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1,
                          "eval_success_rate": metrics["evaluation"]["success_rate"]})
 

@@ -11,7 +11,8 @@ from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
-from stages.common import (parse_args, progress, repo_root, run_key, run_main, save_figure, save_torch, seeded_params,
+from diwa.paths import run_key
+from stages.common import (parse_args, progress, repo_root, run_main, save_figure, save_torch, seeded_params,
                            skill_argument, write_json)
 
 

@@ -18,8 +18,8 @@ import numpy as np
 from diwa.config import load_stage_params
 from diwa.evaluation import difference_interval, wilson_interval
 from diwa.tracking import stage_run
-from stages.common import (online_metrics_path, parse_args, repo_root, run_key, run_main, save_figure, write_json,
-                           write_text)
+from diwa.paths import online_metrics, run_key
+from stages.common import parse_args, repo_root, run_main, save_figure, write_json, write_text
 
 SUCCESS_PLOT = "data/plots/report_success.png"
 IMAGINED_PLOT = "data/plots/report_imagined_vs_real.png"
@@ -111,7 +111,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
     classifier = _read(root / f"data/metrics/classifier/{skill}.json")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
-    onlines = [_read(root / online_metrics_path(skill, seed)) for seed in seeds]
+    onlines = [_read(root / online_metrics(skill, seed)) for seed in seeds]
     if any(o is not None for o in onlines):
         row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
         row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]

@@ -36,8 +36,9 @@ from diwa.reward.imagined import imagined_frames, window_starts
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (WORLD_MODEL, parse_args, progress, repo_root, run_main, save_torch,
-                           skill_argument, skill_spec, write_json)
+from diwa.paths import WORLD_MODEL
+from stages.common import (parse_args, progress, repo_root, run_main, save_torch, skill_argument, skill_spec,
+                           write_json)
 
 PLAY_LATENTS = "data/latents/play.hdf5"
 

@@ -3,7 +3,7 @@
 It predicts every frame of a policy chunk (policy.execute actions) from the state before it. The
 play episodes the world model holds out are held out here too; the metrics are their forecast
 errors one to dynamics.eval_chunks chunks ahead (chained), beside copy-last, in units of each
-dimension's play std. Fine-tuning uses it when finetune.dynamics is `state`. With dynamics.members > 1
+dimension's play std. Fine-tuning uses it when imagination.dynamics is `state`. With dynamics.members > 1
 it trains that many (member i at seed + i) and saves them as one DynamicsEnsemble; the forecast is
 then the members' mean.
 """
@@ -19,7 +19,7 @@ from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
 from diwa.errors import ConfigError
 from diwa.tracking import stage_run
-from diwa.dynamics import (DynamicsEnsemble, dynamics_checkpoint, forecast_errors, stack_state, state_slices,
+from diwa.world_model.dynamics import (DynamicsEnsemble, dynamics_checkpoint, forecast_errors, stack_state, state_slices,
                            train_chunk_dynamics)
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 

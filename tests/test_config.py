@@ -78,7 +78,24 @@ def test_online_keys_of_the_finetune_section_point_to_their_new_section(tmp_path
     data["finetune"]["online_envs"] = data["online"].pop("envs")  # a params.yaml from before the online section
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(data))
-    with pytest.raises(ConfigError, match="online_envs moved to their own section: online.skills"):
+    with pytest.raises(ConfigError, match="finetune: online_envs moved to online.envs"):
+        load_params(path)
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("finetune", "dynamics", "state", "finetune: dynamics moved to imagination.dynamics"),
+    ("finetune", "success_threshold", 0.5, "finetune: success_threshold moved to imagination.success_threshold"),
+    ("finetune", "execution_noise", 0.0, r"finetune: execution_noise was removed \(measured worse"),
+    ("world_model", "overshoot_horizon", 4, "world_model: overshoot_horizon was removed"),
+    ("evaluate", "branch_episodes", 10, "evaluate: branch_episodes moved to bench/probes/imagination_fidelity.py"),
+])
+def test_keys_of_an_older_params_file_say_where_they_went(tmp_path: Path, section: str, key: str, value: object,
+                                                          message: str) -> None:
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data[section][key] = value
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=message):
         load_params(path)
 
 
@@ -222,3 +239,27 @@ def test_seeds_must_be_a_non_empty_list_of_distinct_seeds(tmp_path: Path, seeds:
         load_params(path)
     assert "seeds" in str(e.value)
     assert load_params(REPO_PARAMS).seeds == [0]
+
+
+def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
+    """params.yaml is the default run: every section model carries the same defaults, and no key is left out."""
+    from pydantic_core import PydanticUndefined
+
+    from diwa.config import SECTIONS, Params
+
+    data = yaml.safe_load((Path(__file__).resolve().parents[1] / "params.yaml").read_text())
+    differ = []
+    fields = [(None, name, info) for name, info in Params.model_fields.items() if name not in SECTIONS]
+    fields += [(section, name, info) for section, model in SECTIONS.items() for name, info in model.model_fields.items()]
+    for section, name, info in fields:
+        where = data if section is None else data[section]
+        key = name if section is None else f"{section}.{name}"
+        assert name in where, f"{key} has no value in params.yaml"
+        if info.default is PydanticUndefined and info.default_factory is None:
+            continue  # required: params.yaml alone says it
+        default = info.default_factory() if info.default_factory is not None else info.default
+        if default != where[name]:
+            differ.append(f"{key}: pydantic {default!r}, params.yaml {where[name]!r}")
+    assert not differ, "\n".join(differ)
+    for section, model in SECTIONS.items():  # and nothing in params.yaml that no model reads
+        assert set(data[section]) <= set(model.model_fields), section

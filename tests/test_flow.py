@@ -241,7 +241,7 @@ def test_params_set_validates_then_edits_in_place_keeping_comments(tmp_path: Pat
     loaded = load_params(params)
     assert loaded.demos.episodes == 2 and loaded.demos.skills == ["open_drawer", "turn_on_led"]
     text = params.read_text()
-    assert "skills: [open_drawer, turn_on_led]" in text and "# std of Gaussian noise added to expert actions" in text
+    assert "skills: [open_drawer, turn_on_led]" in text and "# std of Gaussian noise on expert actions" in text
 
 
 def test_flow_cli_rejects_bad_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -27,10 +27,9 @@ TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "classifier": {"embed": [32], "head": [32], "embed_dim": 16, "steps": 30, "batch": 32},
         "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
         "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
-                     "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1,
-                     "play_starts": 10},
+                     "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1},
         "online": {"skills": ["turn_on_led"], "iterations": 3, "envs": 2},
-        "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1, "sensitivity_noise": [0.5]}}
+        "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1}}
 
 
 def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -109,8 +108,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
                 e = evaluation[name]
                 assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
                 assert 0 <= e["imagination"]["imagined_success_rate"] <= 1 and e["imagination"]["repeats"] == 4
-            (noisy,) = evaluation["sensitivity"]  # the base with action noise 0.5, real and imagined
-            assert noisy["noise"] == 0.5 and noisy["real_drop"] == evaluation["base"]["success_rate"] - noisy["real_success_rate"]
             assert (work / f"data/policy/{key}/finetuned.pt").exists()
         base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
         base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
@@ -121,7 +118,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     for skill, row in summary["skills"].items():
         assert row["seeds"] == [0, 1] and row["base"]["episodes"] == 6  # 3 episodes x 2 seeds, pooled
         assert set(row["by_seed"]) == {"0", "1"} and "seed_sd" in row["difference"]
-        assert [level["noise"] for level in row["sensitivity"]] == [0.5]
     online = summary["skills"]["turn_on_led"]
     assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
     online_eval = json.loads((work / "data/metrics/finetune/turn_on_led/online-seed0.json").read_text())["evaluation"]
@@ -133,10 +129,10 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert "Data and pipelines are up to date" in second.stdout
     assert "Running stage" not in second.stdout
 
-    # the other imagination (finetune.dynamics) through the same stage, outside the DAG
-    other = "rssm" if params["finetune"]["dynamics"] == "state" else "state"
+    # the other imagination (imagination.dynamics) through the same stage, outside the DAG
+    other = "rssm" if params["imagination"]["dynamics"] == "state" else "state"
     _sh([sys.executable, "-m", "stages.finetune", "--skill", "turn_on_led", "--seed", "0", "--set",
-         f"finetune.dynamics={other}"], work, env)
+         f"imagination.dynamics={other}"], work, env)
     again = json.loads((work / "data/metrics/finetune/turn_on_led/seed0.json").read_text())
     assert again["env_steps"] == 0 and len(again["history"]) == 2
 

@@ -14,7 +14,9 @@ from diwa.reward import (BalancedSampler, auroc, build_classifier, build_dataset
 from diwa.reward.oracle import DecodedSceneOracle
 from diwa.world_model.train import build_world_model
 
-TINY = ClassifierConfig(embed=[32], head=[32], embed_dim=16, steps=150, batch=64, lr=3e-3)
+# the paper's latent classifier (the default run reads the decoded scene against the start: tests below opt in)
+TINY = ClassifierConfig(embed=[32], head=[32], embed_dim=16, steps=150, batch=64, lr=3e-3, decoded_keys=None,
+                        condition_on_start=False)
 
 
 @pytest.fixture(autouse=True)

@@ -10,10 +10,10 @@ from diwa.config import FinetuneConfig, PolicyConfig, WorldModelConfig
 from diwa.evaluation.sensitivity import perturb_chunk
 from diwa.policy import build_policy
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.dream import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
+from diwa.imagination import DreamEnv, filtered_successes, imagine_episodes, imagined_successes, replayed_successes
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO, clip_schedule
-from diwa.rl.state_dream import StateDreamEnv, state_imagined_successes
+from diwa.imagination import StateDreamEnv, state_imagined_successes
 from diwa.world_model.train import build_world_model
 
 torch.set_num_threads(1)
@@ -102,7 +102,7 @@ def test_running_reward_scaler_gives_unit_scale_returns_and_resets_on_ends() -> 
 # ---------------------------------------------------------------- DPPO
 
 
-def test_execution_noise_is_off_at_zero_and_stays_inside_the_action_bounds() -> None:
+def test_action_noise_is_off_at_zero_and_stays_inside_the_action_bounds() -> None:
     chunk = torch.zeros(4000, 4, 2)  # (B, Te, A)
     low, high = torch.tensor([-1.0, -0.1]), torch.tensor([1.0, 0.1])
     assert perturb_chunk(chunk, 0.0, low, high) is chunk
@@ -184,14 +184,14 @@ def test_one_update_moves_actions_toward_the_rewarded_side() -> None:
     assert any(not torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), base_params))
 
 
-def test_normalised_advantages_ignore_their_scale_and_unnormalised_ones_do_not() -> None:
-    """norm_adv: advantages a and 1000 a give the same update; without it, tiny ones leave the policy to BC."""
+def test_normalised_advantages_ignore_their_scale() -> None:
+    """Advantages are normalised per minibatch: a and 1000 a give the same update."""
     cond = torch.randn(256, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
     adv = torch.randn(256, generator=torch.Generator().manual_seed(3))
 
-    def drift(norm_adv: bool, scale: float) -> float:  # mean |tuned - base| action after one update
+    def drift(scale: float) -> float:  # mean |tuned - base| action after one update
         ppo = DiffusionPPO(_policy(), _ft(actor_lr=1e-3, bc_alpha=0.05, target_kl=None, minibatch=512,
-                                          clip=0.2, clip_base=0.1, norm_adv=norm_adv))
+                                          clip=0.2, clip_base=0.1))
         sample = ppo.sample(cond, torch.Generator().manual_seed(1))
         ppo.update(cond, sample.chain, sample.log_probs, scale * adv, torch.ones(256),
                    generator=torch.Generator().manual_seed(2))
@@ -199,8 +199,9 @@ def test_normalised_advantages_ignore_their_scale_and_unnormalised_ones_do_not()
         base = ppo.sample(cond, torch.Generator().manual_seed(5), use_base=True).actions
         return (tuned - base).abs().mean().item()
 
-    assert drift(True, 1e-3) == pytest.approx(drift(True, 1.0), rel=1e-3)
-    assert drift(False, 1e-3) < 0.7 * drift(False, 1.0)
+    moved = drift(1.0)
+    assert moved > 0  # the update moved the policy at all
+    assert drift(1e-3) == pytest.approx(moved, rel=1e-3)
 
 
 def test_critic_only_update_leaves_the_actor_alone() -> None:
@@ -493,7 +494,7 @@ def test_state_dream_env_filters_the_dynamics_frames_and_rewards_the_imagined_st
         return (now[:, 3] - start[:, 3] > 1.0).float()
 
     env = StateDreamEnv(model, _Drift(), feats, states, num_envs=2, max_episode_steps=4, state_reward=reached,
-                        sample_binary=False, generator=torch.Generator().manual_seed(1))
+                        generator=torch.Generator().manual_seed(1))
     obs = env.reset(torch.tensor([0, 1]))
     torch.testing.assert_close(obs[:, 0], feats[:2])
     chunk = torch.tensor([[[0.5, 0.5], [0.5, 0.5]], [[0.0, 0.0], [0.1, 0.0]]])  # env 0 drifts +2, env 1 +0.1
@@ -543,7 +544,7 @@ def test_state_imagined_successes_replays_each_real_episode_and_runs_the_policy(
 
 
 def test_state_dream_env_with_an_ensemble_steps_each_env_with_a_member_drawn_per_chunk() -> None:
-    from diwa.dynamics import ChunkDynamics, DynamicsEnsemble
+    from diwa.world_model.dynamics import ChunkDynamics, DynamicsEnsemble
 
     def constant_step(step: float) -> ChunkDynamics:  # every action moves every state dim by `step`
         member = ChunkDynamics(5, 2, ACTION_DIM, hidden=8, layers=1)

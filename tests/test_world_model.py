@@ -8,7 +8,7 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler, split_episodes
-from diwa.dynamics import (ChunkDynamics, DynamicsEnsemble, draw_binary, dynamics_checkpoint, forecast_errors,
+from diwa.world_model.dynamics import (ChunkDynamics, DynamicsEnsemble, dynamics_checkpoint, forecast_errors,
                            load_dynamics, train_chunk_dynamics)
 from diwa.world_model.evaluate import filtering_errors, open_loop_errors, predict_open_loop
 from diwa.world_model.featurizer import Featurizer
@@ -116,7 +116,8 @@ def test_embed_initial_first_state_depends_on_the_first_observation() -> None:
         assert same_h != embed_initial  # zeros: one h for every first frame; embed: h carries the frame
     with pytest.raises(RuntimeError):  # a zeros-start checkpoint has no initial_net weights to load into
         build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY.model_copy(update={"embed_initial": True})
-                          ).load_state_dict(build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY).state_dict())
+                          ).load_state_dict(build_world_model({"proprio": (2,), "scene": (3,)}, 2,
+                                                              TINY.model_copy(update={"embed_initial": False})).state_dict())
 
 
 def _model_and_batch() -> tuple[WorldModel, tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]]:
@@ -193,63 +194,6 @@ def test_vision_variant_trains_and_featurizes() -> None:
     assert feats.shape == (30, 48)
     decoded = Featurizer(model).decode(feats[:2])
     assert decoded["rgb_static"].shape == (2, 32, 32, 3)
-
-
-def test_overshooting_scores_open_loop_frames_inside_one_episode_only() -> None:
-    model = build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY)
-    fit_normalizers(model, _episodes(n=2))
-    torch.manual_seed(1)
-    obs = {"proprio": torch.randn(2, 8, 2), "scene": torch.randn(2, 8, 3)}
-    actions, first = torch.randn(2, 8, 2), torch.zeros(2, 8, dtype=torch.bool)
-    first[:, 0] = first[:, 3] = True  # a new episode at frame 3: from start 0, frames 1 and 2 are scored
-
-    def terms(obs: dict[str, torch.Tensor], horizon: int) -> dict[str, torch.Tensor]:
-        torch.manual_seed(0)  # the same latent draws
-        return model.loss(obs, actions, first, kl_balance=0.8, kl_scale=0.5, free_nats=0.0, overshoot_horizon=horizon,
-                          overshoot_stride=4)[1]
-
-    base = terms(obs, 4)  # starts 0 only (8 - 4 frames, stride 4), imagining frames 1..4
-    assert base["overshoot_proprio"] > 0 and "overshoot_proprio" not in terms(obs, 0)
-    after = {k: v.clone() for k, v in obs.items()}
-    after["proprio"][:, 3:] += 100.0  # the next episode's frames
-    torch.testing.assert_close(terms(after, 4)["overshoot_proprio"], base["overshoot_proprio"])
-    inside = {k: v.clone() for k, v in obs.items()}
-    inside["proprio"][:, 2] += 100.0  # an imagined frame of the start's own episode
-    assert terms(inside, 4)["overshoot_proprio"] > 5 * base["overshoot_proprio"]
-
-
-def test_overshooting_weights_open_loop_error_and_trains_the_prior_with_it() -> None:
-    model, args = _model_and_batch()
-    losses = {}
-    for scale in (0.0, 2.0):
-        torch.manual_seed(0)
-        losses[scale] = model.loss(*args, kl_balance=0.8, kl_scale=0.5, free_nats=0.0, recon_scale=3.0,
-                                   overshoot_horizon=4, overshoot_scale=scale)
-    open_loop = losses[2.0][1]["overshoot_proprio"] + losses[2.0][1]["overshoot_scene"]
-    torch.testing.assert_close(losses[2.0][0] - losses[0.0][0], 3.0 * 2.0 * open_loop)
-    open_loop.backward()
-    grad = model.rssm.prior_net[-1].weight.grad
-    assert grad is not None and grad.abs().sum() > 0  # one-step KL is no longer the prior's only teacher
-
-
-def test_chunk_dynamics_draws_a_light_on_or_off_with_its_predicted_probability() -> None:
-    model = ChunkDynamics(2, 3, 1, hidden=8, layers=1)  # state: a light (0/1) and a position
-    state = torch.tensor([[0.0, 0.2], [1.0, 0.7], [0.0, 0.4]])
-    frames = torch.stack([state + torch.tensor([0.0, 0.1 * j]) for j in range(1, 4)], 1)  # (3, 3, 2)
-    model.fit_normalisers(state, torch.zeros(3, 3, 1), frames)
-    assert model.binary.tolist() == [True, False]
-    with torch.no_grad():  # every prediction is the residual mean: the light's P(on) 0.1, 0.2, 0.3 along the chunk
-        model.net[-1].weight.zero_()
-        model.net[-1].bias.zero_()
-        model.d_mean.copy_(torch.tensor([0.1, 0.05, 0.2, 0.1, 0.3, 0.15]))
-    off = torch.zeros(20000, 2)
-    with torch.no_grad():  # as imagination runs it
-        mean = model(off, torch.zeros(20000, 3, 1))
-        drawn = draw_binary(model(off, torch.zeros(20000, 3, 1)), model.binary, torch.Generator().manual_seed(0))
-    assert set(drawn[..., 0].unique().tolist()) == {0.0, 1.0}
-    assert abs(float(drawn[:, -1, 0].mean()) - 0.3) < 0.02  # on at the chunk's end with P 0.3
-    assert bool((drawn[:, 1:, 0] >= drawn[:, :-1, 0]).all())  # once on within the chunk, it stays on
-    torch.testing.assert_close(drawn[..., 1], mean[..., 1])  # the position keeps the regression's value
 
 
 def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_path) -> None:

@@ -30,6 +30,8 @@ def _unique(values: list[Any]) -> list[Any]:
 
 
 ObsKey = Literal["proprio", "scene", "blocks", "rgb_static", "rgb_gripper"]
+SKILLS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb",
+          "turn_off_lightbulb", "turn_on_led", "turn_off_led"]  # PlayTable's eight, the default of every skill list
 Unique = AfterValidator(_unique)
 Layers = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
 
@@ -45,6 +47,17 @@ SeedList = Annotated[list[int], AfterValidator(_check_seed_list)]  # shared by P
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+def _reject_moved(data: Any, moved: dict[str, str], removed: Sequence[str] = ()) -> Any:
+    """One clear error for keys of an older params.yaml: where a moved key lives now, or that a key was removed."""
+    if not isinstance(data, dict):
+        return data  # pydantic reports the wrong type
+    problems = [f"{k} moved to {moved[k]}" for k in moved if k in data]
+    problems += [f"{k} was removed (measured worse: docs/experiments.md)" for k in removed if k in data]
+    if problems:
+        raise ValueError("; ".join(problems))
+    return data
 
 
 class EnvConfig(_Section):
@@ -70,11 +83,12 @@ class EnvConfig(_Section):
 class PlayConfig(_Section):
     """Task-agnostic play data collection."""
 
-    episodes: int = Field(24, ge=1, description="Number of play episodes.")
-    steps_per_episode: int = Field(500, ge=10, description="Env steps per play episode.")
+    episodes: int = Field(240, ge=1, description="Number of play episodes.")
+    steps_per_episode: int = Field(150, ge=10, description="Env steps per play episode.")
     noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to the play agent's actions.")
     agent_options: dict[str, float | int | bool | list[float]] = Field(
-        {}, description="Keyword settings of the env's play agent (playtable: abandon_prob, fumble_prob, "
+        {"fumble_prob": 0.3, "tilt_prob": 0.3, "jitter_prob": 0.3, "jitter_std": 0.3},
+        description="Keyword settings of the env's play agent (playtable: abandon_prob, fumble_prob, "
                         "fumble_offset, tilt_prob, tilt_max, jitter_prob, jitter_std).")
 
 
@@ -83,7 +97,7 @@ class DemosConfig(_Section):
     """Scripted expert demonstrations per skill."""
 
     skills: Annotated[list[Annotated[str, Field(min_length=1)]], Unique] = Field(
-        ["open_drawer"], min_length=1, description="Skills to demonstrate (checked against the env registry later).")
+        SKILLS, min_length=1, description="Skills to demonstrate (checked against the env registry later).")
     episodes: int = Field(50, ge=1, description="Demonstrations per skill.")
     max_steps: int = Field(72, ge=1, description="Env step limit of one demonstration.")
     expert_noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to expert actions.")
@@ -108,17 +122,12 @@ class WorldModelConfig(_Section):
     classes: int = Field(16, ge=2, description="Classes per categorical latent.")
     hidden: int = Field(256, ge=1, description="Hidden width of the MLPs.")
     kl_balance: float = Field(0.8, ge=0.0, le=1.0, description="Weight of the prior side of the KL loss.")
-    kl_scale: float = Field(1.0, gt=0.0, description="Scale of the KL loss.")
+    kl_scale: float = Field(0.6, gt=0.0, description="Scale of the KL loss.")
     free_nats: float = Field(1.0, ge=0.0, description="KL below this many nats is not penalised.")
-    recon_scale: float = Field(1.0, gt=0.0, description=(
+    recon_scale: float = Field(100.0, gt=0.0, description=(
         "Weight of the reconstruction terms (MSE in per-dimension std units): 1 is a unit-variance Gaussian decoder; "
         "k is a decoder std of 1/sqrt(k), so the state keeps detail finer than 1/sqrt(k) std."))
-    overshoot_horizon: int = Field(0, ge=0, description=(
-        "Open-loop reconstruction ('overshooting'): roll the prior this many steps from posterior states with the "
-        "real actions and score its decoded frames too; 0: off (one-step KL only trains the prior)."))
-    overshoot_stride: int = Field(4, ge=1, description="Frames between overshooting starts in a training sequence.")
-    overshoot_scale: float = Field(1.0, ge=0.0, description="Weight of the open-loop terms relative to reconstruction.")
-    lr: float = Field(3e-4, gt=0.0, description="AdamW learning rate.")
+    lr: float = Field(1e-3, gt=0.0, description="AdamW learning rate.")
     lr_final: float = Field(1e-4, gt=0.0, description="Learning rate reached by the cosine decay at the last step.")
     eps: float = Field(1e-5, gt=0.0, description="AdamW epsilon.")
     weight_decay: float = Field(0.05, ge=0.0, description="AdamW weight decay.")
@@ -126,11 +135,11 @@ class WorldModelConfig(_Section):
     batch: int = Field(16, ge=1, description="Sequences per batch.")
     seq_len: int = Field(32, ge=2, description="Steps per training sequence.")
     reset_prob: float = Field(0.01, ge=0.0, le=1.0, description="Probability of resetting the recurrent state.")
-    steps: int = Field(2000, ge=1, description="Training steps.")
+    steps: int = Field(3500, ge=1, description="Training steps.")
     obs_keys: Annotated[list[ObsKey], Unique] = Field(
         ["proprio", "scene"], min_length=1, description="Recorded observation keys the world model sees.")
     unimix: float = Field(0.01, ge=0.0, lt=1.0, description="Uniform mix into the latent categoricals.")
-    embed_initial: bool = Field(False, description=(
+    embed_initial: bool = Field(True, description=(
         "An episode's first deterministic state from its first observation's embedding, not zeros."))
     cnn_depth: int = Field(16, ge=1, description="Channels of the first image-encoder conv (images only).")
     val_fraction: float = Field(0.1, gt=0.0, lt=1.0, description="Share of play episodes held out.")
@@ -143,9 +152,15 @@ class WorldModelConfig(_Section):
     eval_windows: int = Field(128, ge=1, description="Held-out windows for open-loop errors.")
     eval_samples: int = Field(8, ge=1, description="Sampled futures averaged into the open-loop point forecast.")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        return _reject_moved(data, {},
+                             removed=("overshoot_horizon", "overshoot_stride", "overshoot_scale"))
+
 
 class DynamicsConfig(_Section):
-    """A dynamics MLP on the observed vector state (diwa.dynamics.ChunkDynamics), an alternative to the RSSM prior."""
+    """A dynamics MLP on the observed vector state (diwa.world_model.dynamics.ChunkDynamics), an alternative to the RSSM prior."""
 
     keys: Annotated[list[ObsKey], Unique] = Field(
         ["proprio", "scene"], min_length=1, description="Vector observation keys that make the state (in this order).")
@@ -177,15 +192,15 @@ class ClassifierConfig(_Section):
     play_negatives: int | None = Field(
         20000, ge=0, description="Most play frames labelled failure that are kept (null: all).")
     imagined_stride: int | None = Field(
-        18, ge=1, description="Also train on open-loop imagined windows of training play starting every N frames, "
+        None, ge=1, description="Also train on open-loop imagined windows of training play starting every N frames, "
                               "and on imagined training demos, labelled by the real frames (null: posterior only).")
     imagined_latents: Annotated[list[Literal["modes", "samples"]], Unique] = Field(
         ["modes", "samples"], min_length=1, description="How those windows are imagined: prior modes, sampled latents.")
     decoded_keys: list[str] | None = Field(
-        None, description="Read the world model's decoded predictions of these observation keys (e.g. [scene]) "
+        ["scene"], description="Read the world model's decoded predictions of these observation keys (e.g. [scene]) "
                           "instead of its latent features (null: the latent features, as in the paper).")
     condition_on_start: bool = Field(
-        False, description="Also read the episode's start feature: the oracles judge a scene against its start "
+        True, description="Also read the episode's start feature: the oracles judge a scene against its start "
                            "(play frames are paired with the frames 0..window-1 before them, every imagined_stride).")
 
     @model_validator(mode="after")
@@ -207,7 +222,7 @@ class PolicyConfig(_Section):
     execute: int = Field(4, ge=1, description="Actions of a chunk executed before replanning.")
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
     ema_start_epoch: int = Field(20, ge=0, description="Epoch from which the EMA is updated.")
-    lr: float = Field(1e-4, gt=0.0, description="AdamW initial learning rate.")
+    lr: float = Field(1e-3, gt=0.0, description="AdamW initial learning rate.")
     lr_final: float = Field(1e-5, ge=0.0, description="Learning rate at the end of the cosine schedule.")
     weight_decay: float = Field(1e-6, ge=0.0, description="AdamW weight decay.")
     batch: int = Field(256, ge=1, description="Samples per batch.")
@@ -237,59 +252,37 @@ class PolicyConfig(_Section):
 class FinetuneConfig(_Section):
     """PPO fine-tuning of the diffusion policy inside the world model."""
 
-    envs: int = Field(50, ge=1, description="Parallel imagined environments.")
-    steps_per_iter: int = Field(36, ge=1, description="Chunk steps per env per iteration.")
+    envs: int = Field(200, ge=1, description="Parallel imagined environments.")
+    steps_per_iter: int = Field(18, ge=1, description="Chunk steps per env per iteration.")
     max_episode_steps: int = Field(72, ge=1, description="Env step limit of an imagined episode.")
     iterations: int = Field(20, ge=1, description="PPO iterations.")
-    actor_lr: float = Field(1e-5, gt=0.0, description="Actor learning rate.")
+    actor_lr: float = Field(1e-4, gt=0.0, description="Actor learning rate.")
     critic_lr: float = Field(1e-3, gt=0.0, description="Critic learning rate.")
     critic_hidden: Layers = Field([256, 256, 256], description="Hidden widths of the critic.")
     gamma: float = Field(0.999, ge=0.0, le=1.0, description="Environment discount.")
     gae_lambda: float = Field(0.95, ge=0.0, le=1.0, description="GAE lambda.")
     denoise_gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount over denoising steps.")
-    ft_denoising_steps: int = Field(10, ge=1, description="Last K' denoising steps that are fine-tuned.")
+    ft_denoising_steps: int = Field(5, ge=1, description="Last K' denoising steps that are fine-tuned.")
     min_std: float = Field(0.1, gt=0.0, description="Minimum sampling std of a denoising step.")
     noise_clip: float = Field(3.0, gt=0.0, description="Clip of the sampled noise, in stds.")
-    clip: float = Field(0.01, gt=0.0, description="PPO ratio clip at the final denoising step.")
-    clip_base: float = Field(0.001, gt=0.0, description="PPO ratio clip at the first fine-tuned step.")
+    clip: float = Field(0.05, gt=0.0, description="PPO ratio clip at the final denoising step.")
+    clip_base: float = Field(0.005, gt=0.0, description="PPO ratio clip at the first fine-tuned step.")
     clip_rate: float = Field(3.0, ge=0.0, description="Exponential growth rate of the clip over steps.")
     bc_alpha: float = Field(0.05, ge=0.0, description="Weight of the BC regulariser.")
     target_kl: float | None = Field(0.1, gt=0.0, description="Stop an update early above this KL (null: never).")
     update_epochs: int = Field(5, ge=1, description="PPO epochs per iteration.")
-    minibatch: int = Field(500, ge=1, description="Samples per PPO minibatch.")
+    minibatch: int = Field(3600, ge=1, description="Samples per PPO minibatch.")
     reward_scaling: bool = Field(True, description="Scale rewards by a running return std.")
-    norm_adv: bool = Field(True, description="Normalise advantages per minibatch (DPPO's default; false: keep "
-                           "their scale, so a reward with little signal moves the policy little).")
     critic_warmup_iters: int = Field(2, ge=0, description="Iterations training only the critic.")
-    play_starts: int = Field(0, ge=0, description="Most play frames meeting the skill's precondition used as starts, "
-                             "besides every demo's first frame.")
-    success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
-                                     description="Classifier probability above which an imagined chunk succeeds.")
-    success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be classified "
-                                "successful for the reward (1: the chunk's last frame only).")
-    sample_latents: bool = Field(False, description="Sample the prior's latents in imagination (false: their modes).")
-    execution_noise: float = Field(0.0, ge=0.0, description="Std of Gaussian noise (action units) the imagined env "
-                                   "adds to every executed action: rewards chunks that succeed with a margin.")
-    dynamics: Literal["rssm", "state"] = Field(
-        "rssm", description="What steps imagination: the RSSM's prior, or the state dynamics MLP (data/dynamics.pt) "
-                            "whose predicted frames the RSSM's posterior filters.")
-    binary_state: Literal["sample", "mean"] = Field(
-        "mean", description="With state dynamics: draw each 0/1 state dim (the lights) on or off with the "
-                              "dynamics' prediction as P(on), or keep the regression's mean.")
-    reward: Literal["classifier", "decoded_oracle"] = Field(
-        "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
-                                  "ablation, never offline-learnable) the skill's oracle on the decoded scene.")
 
     @model_validator(mode="before")
     @classmethod
-    def _moved_online_keys(cls, data: Any) -> Any:
-        if not isinstance(data, dict):
-            return data  # pydantic reports the wrong type
-        moved = [k for k in ("online_skills", "online_iterations", "online_envs") if k in data]
-        if moved:
-            raise ValueError(f"{', '.join(moved)} moved to their own section: online.skills, online.iterations, "
-                             f"online.envs")
-        return data
+    def _moved_keys(cls, data: Any) -> Any:
+        return _reject_moved(data, {
+            "online_skills": "online.skills", "online_iterations": "online.iterations", "online_envs": "online.envs",
+            "dynamics": "imagination.dynamics", "reward": "imagination.reward",
+            "success_threshold": "imagination.success_threshold", "success_frames": "imagination.success_frames"},
+            removed=("play_starts", "sample_latents", "execution_noise", "binary_state", "norm_adv"))
 
     @model_validator(mode="after")
     def _check(self) -> FinetuneConfig:
@@ -298,11 +291,26 @@ class FinetuneConfig(_Section):
         return self
 
 
+class ImaginationConfig(_Section):
+    """What fine-tuning imagines in, and evaluation checks imagination with: the dynamics, the reward, its rule."""
+
+    dynamics: Literal["state", "rssm"] = Field(
+        "state", description="What steps imagination: the state dynamics MLP (data/dynamics.pt) whose predicted "
+                             "frames the RSSM's posterior filters, or the RSSM's prior (the paper's).")
+    reward: Literal["classifier", "decoded_oracle"] = Field(
+        "classifier", description="Reward on imagined states: the skill's latent classifier, or (a privileged "
+                                  "ablation, never offline-learnable) the skill's oracle on the imagined scene.")
+    success_threshold: float = Field(0.5, gt=0.0, lt=1.0,
+                                     description="P(success) above which an imagined chunk succeeds (reward 1, end).")
+    success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be successful "
+                                "(1: the chunk's last frame only; the RSSM prior only).")
+
+
 class OnlineConfig(_Section):
     """The online DPPO baseline: the finetune section's PPO in the real simulator, with the skill's oracle reward."""
 
-    skills: list[str] = Field([], description="Skills that get the online baseline (empty: none).")
-    iterations: int = Field(20, ge=1, description="PPO iterations (the finetune section's other settings apply).")
+    skills: list[str] = Field(SKILLS, description="Skills that get the online baseline (empty: none).")
+    iterations: int = Field(40, ge=1, description="PPO iterations (the finetune section's other settings apply).")
     envs: int = Field(10, ge=1, description="Real envs stepped in parallel: envs x finetune.steps_per_iter chunks "
                       "per iteration.")
 
@@ -318,25 +326,22 @@ class EvaluateConfig(_Section):
     register_policy: bool = Field(True, description="Register the fine-tuned policy in the MLflow model registry.")
     imagined_repeats: int = Field(4, ge=0, description="Imagined episodes per real start, to measure how well "
                                   "imagination predicts real success (0: skip).")
-    sensitivity_noise: list[Annotated[float, Field(gt=0.0)]] = Field([], description=(
-        "Std of Gaussian noise added to every action of the base policy (data units, clipped to the action bounds): "
-        "each level is evaluated for real and in imagination, to see whether imagination ranks a worse policy "
-        "below the base (needs imagined_repeats > 0; empty: skip)."))
-    branch_episodes: int = Field(0, ge=0, description=(
-        "Real base-policy episodes (the first start seeds) branched at every decision: the policy's chunk and the "
-        "same chunk plus branch_noise, each followed by branch_follow_chunks policy chunks, for real (the simulator "
-        "state restored) and in imagination; does imagination see what a different action does? (0: skip)."))
-    branch_noise: float = Field(0.3, gt=0.0, description="Std of the Gaussian noise on the branched chunk.")
-    branch_follow_chunks: int = Field(2, ge=0, description="Policy chunks after the branched one, before comparing.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        probes = "bench/probes/imagination_fidelity.py"
+        return _reject_moved(data, {k: probes for k in (
+            "sensitivity_noise", "branch_episodes", "branch_noise", "branch_follow_chunks")})
 
 
 class Params(_Section):
     """The whole params.yaml."""
 
-    seed: int = Field(ge=0, description="The seed of the data and world-model stages (and the default elsewhere).")
+    seed: int = Field(0, ge=0, description="The seed of the data and world-model stages (and the default elsewhere).")
     seeds: SeedList = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
                              "evaluate, finetune_online) fans out over, per skill; the report averages over them.")
-    device: str = Field(description="Torch device: cpu, auto, cuda, cuda:N or mps.")
+    device: str = Field("cpu", description="Torch device: cpu, auto, cuda, cuda:N or mps.")
     env: EnvConfig = Field(description="Environment.")
     play: PlayConfig = Field(description="Play data collection.")
     demos: DemosConfig = Field(description="Expert demonstrations.")
@@ -344,6 +349,7 @@ class Params(_Section):
     dynamics: DynamicsConfig = Field(default_factory=DynamicsConfig, description="State dynamics model.")
     classifier: ClassifierConfig = Field(description="Reward classifier.")
     policy: PolicyConfig = Field(description="Diffusion policy.")
+    imagination: ImaginationConfig = Field(description="Imagination (shared by finetune and evaluate).")
     finetune: FinetuneConfig = Field(description="Fine-tuning in imagination.")
     online: OnlineConfig = Field(default_factory=OnlineConfig, description="The online DPPO baseline.")
     evaluate: EvaluateConfig = Field(description="Evaluation.")
@@ -358,8 +364,8 @@ class Params(_Section):
 
     @model_validator(mode="after")
     def _check(self) -> Params:
-        if self.finetune.success_frames > self.policy.execute:
-            raise ValueError(f"finetune.success_frames ({self.finetune.success_frames}) must be <= policy.execute "
+        if self.imagination.success_frames > self.policy.execute:
+            raise ValueError(f"imagination.success_frames ({self.imagination.success_frames}) must be <= policy.execute "
                              f"({self.policy.execute}): only the executed frames of a chunk are imagined")
         if self.finetune.ft_denoising_steps > self.policy.denoising_steps:
             raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "

@@ -63,36 +63,19 @@ def _offset_phases(phases: list[Phase], rng: np.random.Generator, offset: tuple[
     return [dataclasses.replace(p, target=p.target + shift) for p in phases]
 
 
-def _shortened_phases(phases: list[Phase], rng: np.random.Generator, shortfall: tuple[float, float]) -> list[Phase]:
-    """The same phases with the first contact motion cut short by a random fraction of it, drawn from `shortfall`.
-
-    The phases after it move back by the same vector, so the arm releases and retreats from where it stopped.
-    """
-    first = next((i for i, p in enumerate(phases) if p.contact), None)
-    if first is None or first == 0:
-        return phases
-    motion = phases[first].target - phases[first - 1].target  # (3,) the push, pull or press
-    back = -motion * rng.uniform(*shortfall)
-    return phases[:first] + [dataclasses.replace(p, target=p.target + back) for p in phases[first:]]
-
-
 class PlayAgent:
     """Chains segments (skill attempts, some abandoned midway; block play; free motion) forever."""
 
     def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2,
                  fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06),
-                 tilt_prob: float = 0.0, tilt_max: float = 0.6, jitter_prob: float = 0.0, jitter_std: float = 0.3,
-                 partial_prob: float = 0.0, partial_shortfall: tuple[float, float] = (0.05, 0.5)):
+                 tilt_prob: float = 0.0, tilt_max: float = 0.6, jitter_prob: float = 0.0, jitter_std: float = 0.3):
         probs = {"abandon_prob": abandon_prob, "fumble_prob": fumble_prob, "tilt_prob": tilt_prob,
-                 "jitter_prob": jitter_prob, "partial_prob": partial_prob}
+                 "jitter_prob": jitter_prob}
         bad = {k: v for k, v in probs.items() if not 0.0 <= v <= 1.0}
         if bad:
             raise ValueError(f"probabilities must be in [0, 1], got {bad}")
         if jitter_std < 0:
             raise ValueError(f"jitter_std must be >= 0, got {jitter_std}")
-        if len(partial_shortfall) != 2 or not 0.0 <= partial_shortfall[0] <= partial_shortfall[1] <= 1.0:
-            raise ValueError("partial_shortfall must be [low, high] with 0 <= low <= high <= 1, "
-                             f"got {partial_shortfall}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
         # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
         # shallow presses. The world model learns from them that getting close is not the same as succeeding.
@@ -103,9 +86,6 @@ class PlayAgent:
         # A jittered segment adds N(0, jitter_std^2) to every action dimension, rotation and gripper included:
         # the shaky, half-released attempts a noisy learned policy makes, and what they do to the task.
         self.jitter_prob, self.jitter_std, self.jitter = jitter_prob, jitter_std, 0.0
-        # A partial attempt cuts its push, pull or press short (a fraction in partial_shortfall) and lets go there:
-        # the half-moved sliders and half-pressed buttons a learned policy leaves, and that objects stop with the arm.
-        self.partial_prob, self.partial_shortfall = partial_prob, tuple(partial_shortfall)
         self.current: WaypointExpert | None = None
         self.budget = 0
         self.segments: list[str] = []
@@ -133,15 +113,11 @@ class PlayAgent:
             self.current = make_expert(skill, env, rng, self.noise, CONTACT_SPEED, APPROACH_SPEED)
             abandoned = rng.random() < self.abandon_prob
             fumbled = not abandoned and self.fumble_prob > 0 and rng.random() < self.fumble_prob  # no draw at 0
-            partial = (not (abandoned or fumbled) and self.partial_prob > 0
-                       and rng.random() < self.partial_prob)  # no draw at 0
             if fumbled:
                 self.current.phases = _offset_phases(self.current.phases, rng, self.fumble_offset)
-            if partial:
-                self.current.phases = _shortened_phases(self.current.phases, rng, self.partial_shortfall)
-            self._finished_object = None if abandoned or fumbled or partial else obj
+            self._finished_object = None if abandoned or fumbled else obj
             self.budget = int(rng.integers(5, 25)) if abandoned else 90
-            tag = " (abandoned)" if abandoned else " (fumbled)" if fumbled else " (partial)" if partial else ""
+            tag = " (abandoned)" if abandoned else " (fumbled)" if fumbled else ""
             self.segments.append(skill + tag)
         elif kind == "block":
             self.current, self.budget = _block_expert(env, rng, self.noise), 80

@@ -7,27 +7,20 @@ from typing import Callable
 import torch
 
 from diwa.config import FinetuneConfig
-from diwa.evaluation.sensitivity import perturb_chunk
+from diwa.imagination.base import ImaginedEnv
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.dream import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 
 
-def collect_rollout(ppo: DiffusionPPO, env: DreamEnv, obs: torch.Tensor, steps: int, execute: int,
-                    generator: torch.Generator | None = None,
-                    execution_noise: float = 0.0) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """`steps` chunk decisions in every imagined env; returns the rollout (S, B, ...) and the next condition.
-
-    With `execution_noise`, the env executes each chunk plus Gaussian noise (part of the env: the PPO
-    log-probs stay those of the policy's own chain), so only chunks that succeed with a margin pay.
-    """
-    low, high = ppo.policy.action_norm.low, ppo.policy.action_norm.high
+def collect_rollout(ppo: DiffusionPPO, env: ImaginedEnv, obs: torch.Tensor, steps: int, execute: int,
+                    generator: torch.Generator | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """`steps` chunk decisions in every env; returns the rollout (S, B, ...) and the next condition."""
     keys = ("cond", "chain", "log_probs", "values", "next_values", "rewards", "success_prob", "terminated",
             "truncated")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     for _ in range(steps):
         decision = ppo.sample(obs, generator)
-        out = env.step(perturb_chunk(decision.actions[:, :execute], execution_noise, low, high, generator))
+        out = env.step(decision.actions[:, :execute])
         buf["cond"].append(obs)
         buf["chain"].append(decision.chain)
         buf["log_probs"].append(decision.log_probs)
@@ -41,7 +34,7 @@ def collect_rollout(ppo: DiffusionPPO, env: DreamEnv, obs: torch.Tensor, steps: 
     return {k: torch.stack(v) for k, v in buf.items()}, obs
 
 
-def finetune(ppo: DiffusionPPO, env: DreamEnv, cfg: FinetuneConfig, *, execute: int, seed: int,
+def finetune(ppo: DiffusionPPO, env: ImaginedEnv, cfg: FinetuneConfig, *, execute: int, seed: int,
              on_iteration: Callable[[int, dict[str, float]], None] | None = None) -> list[dict[str, float]]:
     """`cfg.iterations` PPO iterations in imagination (the first `critic_warmup_iters` train the critic only)."""
     generator = torch.Generator(device="cpu").manual_seed(seed)
@@ -51,7 +44,7 @@ def finetune(ppo: DiffusionPPO, env: DreamEnv, cfg: FinetuneConfig, *, execute: 
     for iteration in range(1, cfg.iterations + 1):
         start = time.perf_counter()
         ppo.policy.eval()
-        roll, obs = collect_rollout(ppo, env, obs, cfg.steps_per_iter, execute, generator, cfg.execution_noise)
+        roll, obs = collect_rollout(ppo, env, obs, cfg.steps_per_iter, execute, generator)
         ends = roll["terminated"] | roll["truncated"]
         rewards = roll["rewards"]
         if scaler is not None:

@@ -12,7 +12,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from diwa.rl.dream import DreamStep
+from diwa.imagination.base import DreamStep
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.rssm import State
 

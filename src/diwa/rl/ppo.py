@@ -152,7 +152,7 @@ class DiffusionPPO:
                 if not actor:
                     continue
                 adv = advantages[sample]
-                if cfg.norm_adv and len(adv) > 1:
+                if len(adv) > 1:  # normalised per minibatch (DPPO's default)
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 adv = adv * self.denoise_discount[step]
                 new_logp, std = self.chain_log_probs(c, chain[sample], steps=step)

@@ -161,31 +161,20 @@ class WorldModel(nn.Module):
 
     def loss(self, obs: Mapping[str, torch.Tensor], actions: torch.Tensor, is_first: torch.Tensor, *,
              kl_balance: float, kl_scale: float, free_nats: float,
-             recon_scale: float = 1.0, overshoot_horizon: int = 0, overshoot_stride: int = 4,
-             overshoot_scale: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor], State]:
-        """World-model loss on a batch of sequences; returns (loss, terms, posterior states).
-
-        overshoot_horizon H > 0 adds open-loop reconstruction ("observation overshooting", PlaNet): from the
-        posterior every `overshoot_stride` frames the prior is rolled H steps with the real actions and its
-        decoded frames are scored like the filtered ones, weighted `overshoot_scale` relative to them.
-        """
+             recon_scale: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor], State]:
+        """World-model loss on a batch of sequences; returns (loss, terms, posterior states)."""
         post, prior = self.rssm.observe(self.embed(obs), actions, is_first)
         feat = post.features()
         targets = self._targets(obs)
         terms: dict[str, torch.Tensor] = {}
         for k, err in self._recon_errors(feat, targets).items():
             terms[f"recon_{k}"] = err.mean()
-        overshoot = (self._overshoot_errors(post, targets, actions, is_first, overshoot_horizon, overshoot_stride)
-                     if overshoot_horizon > 0 else {})
-        terms.update({f"overshoot_{k}": err for k, err in overshoot.items()})
         dyn = categorical_kl(post.logits.detach(), prior.logits)  # trains the prior
         rep = categorical_kl(post.logits, prior.logits.detach())  # keeps the posterior predictable
         terms["kl_dyn"] = dyn.mean()
         terms["kl_rep"] = rep.mean()
         kl = kl_balance * dyn.clamp_min(free_nats).mean() + (1 - kl_balance) * rep.clamp_min(free_nats).mean()
         recon = sum(v for k, v in terms.items() if k.startswith("recon_"))
-        if overshoot:
-            recon = recon + overshoot_scale * sum(overshoot.values())
         loss = recon_scale * recon + kl_scale * kl
         terms["loss"] = loss
         return loss, terms, post
@@ -201,20 +190,3 @@ class WorldModel(nn.Module):
         out = {k: (dec(feat) - targets[k]).pow(2).sum(-1) for k, dec in self.vector_decoders.items()}
         out.update({k: (dec(feat) - targets[k]).pow(2).sum((-3, -2, -1)) for k, dec in self.image_decoders.items()})
         return out
-
-    def _overshoot_errors(self, post: State, targets: Mapping[str, torch.Tensor], actions: torch.Tensor,
-                          is_first: torch.Tensor, horizon: int, stride: int) -> dict[str, torch.Tensor]:
-        """Mean open-loop reconstruction error per key, over the imagined steps that stay inside one episode."""
-        batch, steps = actions.shape[:2]
-        horizon = min(horizon, steps - 1)
-        starts = torch.arange(0, steps - horizon, stride, device=actions.device)  # (S,)
-        offsets = torch.arange(horizon, device=actions.device)
-        act_idx = starts[:, None] + offsets[None]  # (S, H): actions a_t .. a_{t+H-1}
-        n = batch * len(starts)
-        start = State(post.h[:, starts].reshape(n, -1), post.z[:, starts].reshape(n, -1))
-        imagined = self.rssm.imagine(start, actions[:, act_idx].reshape(n, horizon, -1))
-        feat = imagined.features()  # (B*S, H, F): frames t+1 .. t+H
-        # a step counts while no new episode began between the start and it
-        valid = (is_first[:, act_idx + 1].cumsum(-1) == 0).reshape(n, horizon).to(feat.dtype)  # (B*S, H)
-        shifted = {k: v[:, act_idx + 1].reshape(n, horizon, *v.shape[2:]) for k, v in targets.items()}
-        return {k: (err * valid).sum() / valid.sum().clamp_min(1.0) for k, err in self._recon_errors(feat, shifted).items()}

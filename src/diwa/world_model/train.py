@@ -47,9 +47,7 @@ class WorldModelTrainer:
     def _loss(self, batch: SequenceBatch):
         obs, actions, is_first = batch_to_torch(batch, self.device)
         return self.model.loss(obs, actions, is_first, kl_balance=self.cfg.kl_balance, kl_scale=self.cfg.kl_scale,
-                               free_nats=self.cfg.free_nats, recon_scale=self.cfg.recon_scale,
-                               overshoot_horizon=self.cfg.overshoot_horizon,
-                               overshoot_stride=self.cfg.overshoot_stride, overshoot_scale=self.cfg.overshoot_scale)
+                               free_nats=self.cfg.free_nats, recon_scale=self.cfg.recon_scale)
 
     def train_step(self, batch: SequenceBatch) -> dict[str, float]:
         """One gradient step; returns the loss terms and the gradient norm."""

@@ -1,32 +1,16 @@
-"""The Dream Diffusion MDP's environment part: a batch of imagined episodes in the world model's latent space.
+"""Imagination in the world model's prior: a batch of imagined episodes in the RSSM's latent space (the paper's).
 
 Nothing here touches a simulator: start states are features of real frames taken from the
-datasets, a chunk of actions is executed by rolling the world model's prior, and the reward is the
-latent success classifier's verdict on the state at the end of the chunk, given the episode's start
-state (a start-conditioned classifier reads it; others ignore it).
+datasets, a chunk of actions is executed by rolling the world model's prior (its latents' modes), and
+the reward is the latent success classifier's verdict on the state at the end of the chunk, given
+the episode's start state (a start-conditioned classifier reads it; others ignore it).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Callable
-
 import torch
 
+from diwa.imagination.base import ChunkFn, DreamStep, RewardFn, imagine_episodes, replay_chunks
 from diwa.world_model.rssm import WorldModel
-
-RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # features (B, D), episode starts (B, D) -> P (B,)
-
-
-@dataclass
-class DreamStep:
-    """What one chunk step of the imagined envs returns; all tensors (B, ...)."""
-
-    obs: torch.Tensor  # (B, To, D) the policy's condition for the next decision (fresh starts where episodes ended)
-    final_obs: torch.Tensor  # (B, To, D) the condition the chunk reached, before any reset (for bootstrapping)
-    reward: torch.Tensor  # (B,) 1.0 where the classifier says success at the chunk's end
-    success_prob: torch.Tensor  # (B,) the classifier's probability
-    terminated: torch.Tensor  # (B,) bool: success
-    truncated: torch.Tensor  # (B,) bool: episode step limit reached without success
 
 
 class DreamEnv:
@@ -34,16 +18,15 @@ class DreamEnv:
 
     def __init__(self, model: WorldModel, reward_fn: RewardFn, start_feats: torch.Tensor, *, num_envs: int,
                  max_episode_steps: int, obs_horizon: int = 1, success_threshold: float = 0.5,
-                 sample_latents: bool = False, success_frames: int = 1,
-                 generator: torch.Generator | None = None) -> None:
+                 success_frames: int = 1, generator: torch.Generator | None = None) -> None:
         if start_feats.ndim != 2 or len(start_feats) == 0:
             raise ValueError(f"start_feats must be (N, D) with N >= 1, got shape {tuple(start_feats.shape)}")
+        if success_frames < 1:
+            raise ValueError(f"success_frames must be >= 1, got {success_frames}")
         self.model, self.reward_fn = model.eval(), reward_fn
         self.start_feats = start_feats
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
-        if success_frames < 1:
-            raise ValueError(f"success_frames must be >= 1, got {success_frames}")
-        self.success_threshold, self.sample_latents = success_threshold, sample_latents
+        self.success_threshold = success_threshold
         self.success_frames = success_frames  # success must hold on the last this-many imagined frames of a chunk
         self.generator = generator
         self.device = start_feats.device
@@ -74,7 +57,7 @@ class DreamEnv:
         state = rssm.split_features(self.history[:, -1])
         visited = []
         for j in range(chunk.shape[1]):
-            state = rssm.img_step(state, chunk[:, j], self.sample_latents)
+            state = rssm.img_step(state, chunk[:, j], False)  # the latents' modes (sampling them fine-tuned worse)
             visited.append(state.features())
         self.elapsed += chunk.shape[1]
         # P(success) on the last `success_frames` frames (B, k); the weakest of them decides (k = 1: the chunk's end)
@@ -96,70 +79,22 @@ class DreamEnv:
                          terminated=terminated, truncated=truncated)
 
 
-ChunkFn = Callable[[torch.Tensor], torch.Tensor]  # condition (B, To, D) -> action chunk (B, Ta, A)
-
-
-@torch.no_grad()
-def imagine_episodes(env: Any, act: ChunkFn, starts: torch.Tensor, execute: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """One imagined episode per start (what env.reset takes: DreamEnv start features (B, D), StateDreamEnv start
-    indices (B,)), run to success or the step limit; returns success (B,) and length (B,)."""
-    obs = env.reset(starts)
-    success = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
-    done = torch.zeros_like(success)
-    length = torch.full((env.num_envs,), env.max_episode_steps, dtype=torch.long, device=env.device)
-    steps = 0
-    while not done.all():
-        out = env.step(act(obs)[:, :execute])
-        steps += execute
-        newly = out.terminated & ~done
-        success |= newly
-        length[newly] = steps
-        done |= out.terminated | out.truncated
-        obs = out.obs
-    return success, length
-
-
 @torch.no_grad()
 def imagined_successes(model: WorldModel, reward_fn: RewardFn, act: ChunkFn, starts: torch.Tensor, *, repeats: int,
                        max_episode_steps: int, execute: int, obs_horizon: int = 1, success_threshold: float = 0.5,
-                       sample_latents: bool = False, success_frames: int = 1) -> torch.Tensor:
+                       success_frames: int = 1) -> torch.Tensor:
     """Imagined outcomes (repeats, N) of `act` from each of N start features (N, D), every start `repeats` times."""
     tiled = starts.repeat(repeats, 1)  # (R*N, D), start i at rows i, N+i, ...
     env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
-                   obs_horizon=obs_horizon, success_threshold=success_threshold, sample_latents=sample_latents,
-                   success_frames=success_frames)
+                   obs_horizon=obs_horizon, success_threshold=success_threshold, success_frames=success_frames)
     success, _ = imagine_episodes(env, act, tiled, execute)
     return success.view(repeats, len(starts))
-
-
-def replay_chunks(actions: list[torch.Tensor], *, repeats: int, max_episode_steps: int, execute: int,
-                  device: torch.device | str) -> ChunkFn:
-    """A ChunkFn replaying each episode's actions (L_i, A), tiled `repeats` times, then zeros to the step limit.
-
-    One shared clock: an env that ended is auto-reset by its env, and imagine_episodes ignores it after.
-    """
-    action_dim = actions[0].shape[-1]
-    padded = torch.zeros(len(actions), max_episode_steps, action_dim, device=device)  # (N, L, A)
-    for i, a in enumerate(actions):
-        padded[i, : len(a)] = a[:max_episode_steps].to(device)
-    tiled_actions = padded.repeat(repeats, 1, 1)  # (R*N, L, A)
-    position = {"step": 0}
-
-    def replay(_: torch.Tensor) -> torch.Tensor:
-        lo = position["step"]
-        position["step"] += execute
-        chunk = tiled_actions[:, lo: lo + execute]
-        if chunk.shape[1] < execute:
-            chunk = torch.cat([chunk, chunk.new_zeros(len(chunk), execute - chunk.shape[1], action_dim)], 1)
-        return chunk
-
-    return replay
 
 
 @torch.no_grad()
 def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Tensor, actions: list[torch.Tensor], *,
                        repeats: int, max_episode_steps: int, execute: int, success_threshold: float = 0.5,
-                       sample_latents: bool = False, success_frames: int = 1) -> torch.Tensor:
+                       success_frames: int = 1) -> torch.Tensor:
     """Imagined outcomes (repeats, N) of replaying each real episode's executed actions (L_i, A) from its start (N, D).
 
     The same success rule as fine-tuning (the classifier at chunk ends); after a real episode's last
@@ -169,27 +104,8 @@ def replayed_successes(model: WorldModel, reward_fn: RewardFn, starts: torch.Ten
         raise ValueError(f"{len(starts)} starts but {len(actions)} action sequences")
     tiled = starts.repeat(repeats, 1)
     env = DreamEnv(model, reward_fn, tiled, num_envs=len(tiled), max_episode_steps=max_episode_steps,
-                   success_threshold=success_threshold, sample_latents=sample_latents, success_frames=success_frames)
+                   success_threshold=success_threshold, success_frames=success_frames)
     replay = replay_chunks(actions, repeats=repeats, max_episode_steps=max_episode_steps, execute=execute,
                            device=starts.device)
     success, _ = imagine_episodes(env, replay, tiled, execute)
     return success.view(repeats, len(starts))
-
-
-@torch.no_grad()
-def filtered_successes(reward_fn: RewardFn, episodes: list[torch.Tensor], *, execute: int,
-                       success_threshold: float = 0.5, success_frames: int = 1) -> torch.Tensor:
-    """Fine-tuning's success rule on real episodes' filtered frames (L_i+1, D): does it fire at a chunk end? (N,) bool.
-
-    The chunk ends are frames execute, 2*execute, ... and the episode's last frame (where a real
-    success ended it); frame 0 is each episode's start. A reward that is right on real states fires
-    on the episodes that succeeded for real and on no others.
-    """
-    fired = torch.zeros(len(episodes), dtype=torch.bool)
-    for i, feats in enumerate(episodes):
-        ends = sorted({*range(execute, len(feats), execute), len(feats) - 1} - {0})
-        if not ends:
-            continue
-        probs = reward_fn(feats, feats[:1].expand_as(feats))  # (L+1,) every frame, against the episode's start
-        fired[i] = any(bool(probs[max(t - success_frames + 1, 1): t + 1].min() > success_threshold) for t in ends)
-    return fired

@@ -31,7 +31,6 @@ class ChunkDynamics(nn.Module):
         self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
         self.register_buffer("d_std", torch.ones(chunk * state_dim))
-        self.register_buffer("binary", torch.zeros(state_dim, dtype=torch.bool))  # dims that only take 0 and 1
         self.register_buffer("low", torch.full((state_dim,), -torch.inf))  # the training states' range per dim
         self.register_buffer("high", torch.full((state_dim,), torch.inf))
 
@@ -40,10 +39,9 @@ class ChunkDynamics(nn.Module):
 
     def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
         """Per-dim mean and std of inputs and of residuals frames - state (a floor keeps static dims finite),
-        the states' range, and which dims are binary (only 0 and 1 seen, both of them: latches such as a light)."""
+        and the states' range."""
         x = torch.cat([state, actions.flatten(1)], -1)
         seen = torch.cat([state, frames.flatten(0, 1)])  # (N + N*Ta, S)
-        self.binary.copy_(((seen == 0) | (seen == 1)).all(0) & (seen.amax(0) > seen.amin(0)))
         self.low.copy_(seen.amin(0))
         self.high.copy_(seen.amax(0))
         delta = (frames - state[:, None]).flatten(1)
@@ -87,21 +85,6 @@ class ChunkDynamics(nn.Module):
         return self(state, actions)
 
 
-def draw_binary(frames: torch.Tensor, binary: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """frames (B, Ta, S) with each `binary` dim drawn on or off, its predicted value as P(on).
-
-    The regression's mean of a 0/1 dim estimates P(on); keeping the mean instead would leave a
-    light half-lit and feed that unseen value back in. One uniform per env and dim holds for the
-    whole chunk, so a light switched on within a chunk stays on to its end.
-    """
-    if not bool(binary.any()):
-        return frames
-    p_on = frames[..., binary].clamp(0.0, 1.0)  # (B, Ta, K)
-    u = torch.rand(len(frames), 1, p_on.shape[-1], generator=generator).to(frames.device)  # (B, 1, K)
-    frames[..., binary] = (p_on > u).to(frames.dtype)
-    return frames
-
-
 class DynamicsEnsemble(nn.Module):
     """Several ChunkDynamics of one state; an imagined env steps each chunk with a member drawn at random.
 
@@ -118,7 +101,6 @@ class DynamicsEnsemble(nn.Module):
             raise ValueError(f"members disagree on (state_dim, chunk, action_dim): {sorted(shapes)}")
         self.members = nn.ModuleList(members)
         self.state_dim, self.chunk, self.action_dim = members[0].state_dim, members[0].chunk, members[0].action_dim
-        self.register_buffer("binary", torch.stack([m.binary for m in members]).all(0))
 
     def __len__(self) -> int:
         return len(self.members)
@@ -147,7 +129,7 @@ class DynamicsEnsemble(nn.Module):
 
     def draw_member(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """A random member index per env (n,), on the members' device."""
-        return torch.randint(len(self.members), (n,), generator=generator).to(self.binary.device)
+        return torch.randint(len(self.members), (n,), generator=generator).to(self.members[0].x_mean.device)
 
 
 def stack_state(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:

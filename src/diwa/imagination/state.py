@@ -1,12 +1,10 @@
-"""Imagined envs whose dynamics are a state-space model (ChunkDynamics), filtered by the RSSM's posterior.
+"""Imagination in the state dynamics model (ChunkDynamics), its frames filtered by the RSSM's posterior (the default).
 
-Like DreamEnv, nothing here touches a simulator. Each env carries the imagined low-dimensional state
+Like the prior's DreamEnv, nothing here touches a simulator. Each env carries the imagined low-dimensional state
 (proprio, scene) and the RSSM's filter state: a chunk is predicted frame by frame by the dynamics
 model, every predicted frame is filtered by the RSSM's posterior as a real frame would be, and the
 policy is conditioned on those features. A DynamicsEnsemble predicts each env's chunk with a member drawn
-at random for that chunk. With `sample_binary` the dynamics' binary dims (the lights)
-are drawn on or off from its predicted P(on) instead of kept at that value (fine-tuning got worse
-with it: params.yaml, finetune.binary_state). The reward reads either the features (the classifier)
+at random for that chunk. The reward reads either the features (the classifier)
 or the imagined state itself (`state_reward`, e.g. the skill's oracle on the imagined scene).
 """
 from __future__ import annotations
@@ -15,8 +13,8 @@ from typing import Callable
 
 import torch
 
-from diwa.rl.dream import ChunkFn, DreamStep, RewardFn, imagine_episodes, replay_chunks
-from diwa.dynamics import ChunkDynamics, DynamicsEnsemble, draw_binary, state_slices
+from diwa.imagination.base import ChunkFn, DreamStep, RewardFn, imagine_episodes, replay_chunks
+from diwa.world_model.dynamics import ChunkDynamics, DynamicsEnsemble, state_slices
 from diwa.world_model.rssm import WorldModel
 
 StateRewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # states (B, S), start states (B, S) -> P (B,)
@@ -29,7 +27,7 @@ class StateDreamEnv:
                  start_states: torch.Tensor, *, num_envs: int, max_episode_steps: int,
                  reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
                  obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
-                 sample_binary: bool = False, generator: torch.Generator | None = None) -> None:
+                 generator: torch.Generator | None = None) -> None:
         if (reward_fn is None) == (state_reward is None):
             raise ValueError("give exactly one of reward_fn (on features) and state_reward (on imagined states)")
         if len(start_feats) != len(start_states) or len(start_feats) == 0:
@@ -39,7 +37,7 @@ class StateDreamEnv:
         self.reward_fn, self.state_reward = reward_fn, state_reward
         self.start_feats, self.start_states = start_feats, start_states
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
-        self.success_threshold, self.sample_binary, self.generator = success_threshold, sample_binary, generator
+        self.success_threshold, self.generator = success_threshold, generator
         self.device = start_feats.device
         self.slices = state_slices({k: model.obs_shapes[k][0] for k in obs_keys}, obs_keys)
         self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
@@ -72,8 +70,6 @@ class StateDreamEnv:
     def step(self, chunk: torch.Tensor) -> DreamStep:
         """Predict the chunk's frames (B, Te, S), filter each through the RSSM posterior; reward at the chunk's end."""
         frames = self.dynamics.predict(self.states, chunk, self.generator)  # (B, Te, S)
-        if self.sample_binary:  # lights on or off, never half-lit
-            frames = draw_binary(frames, self.dynamics.binary, self.generator)
         embeds = self.model.embed(self._split(frames))  # (B, Te, E)
         not_first = torch.zeros(len(chunk), dtype=torch.bool, device=self.device)
         state = self.model.rssm.split_features(self.feats)
