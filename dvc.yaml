@@ -258,6 +258,7 @@ stages:
       - data/metrics/eval
       - data/metrics/finetune
       - data/metrics/classifier
+      - data/metrics/world_model.json
       - stages/report.py
       - src/diwa/evaluation/stats.py
     params:

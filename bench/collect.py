@@ -1,6 +1,6 @@
 """Benchmark: PlayTable env steps per second with and without rendering, and env overhead vs physics.
 
-    python bench/collect.py [--steps N]
+    python -m bench.collect [--steps N]
 
 Prints measured rates and the ratio of a full env step to the raw physics steps it contains
 (mj_step x frame_skip from the same states). Not a test: numbers depend on the machine.

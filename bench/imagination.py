@@ -1,6 +1,6 @@
 """Benchmark: imagined env steps per second with the whole denoising chain, against the machine's matmul rate.
 
-    python bench/imagination.py [--params params.yaml] [--envs 50 1024] [--iters N] [--threads N]
+    python -m bench.imagination [--params params.yaml] [--envs 50 1024] [--iters N] [--threads N]
 
 Untrained models at the params' sizes (world model on proprio + scene, action dim 7; diffusion
 policy conditioned on the world model's features; success classifier), normalisers fitted on
@@ -26,9 +26,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
+from diwa.imagination import DreamEnv
 from diwa.policy import build_policy
 from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
-from diwa.imagination import DreamEnv
 from diwa.rl.ppo import DiffusionPPO
 from diwa.world_model.train import build_world_model
 

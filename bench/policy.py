@@ -1,6 +1,6 @@
 """Benchmark: diffusion-policy sampling latency per chunk (DDPM over K steps and DDIM) for the three backbones.
 
-    python bench/policy.py [--params params.yaml] [--cond-dim 512] [--ddim 5] [--repeats 5] [--threads N]
+    python -m bench.policy [--params params.yaml] [--cond-dim 512] [--ddim 5] [--repeats 5] [--threads N]
 
 Sizes come from the params' policy section (only the backbone is varied). Prints, per backbone and
 batch (1 and 50), the median wall time of one `sample` call (one chunk for every batch element),

@@ -1,6 +1,6 @@
 """Benchmark: world-model training throughput and imagination speed at the default (or given) sizes.
 
-    python bench/world_model.py [--params params.yaml] [--steps N] [--images]
+    python -m bench.world_model [--params params.yaml] [--steps N] [--images]
 
 Prints training sequence-steps per second (batch x seq_len frames per gradient step) and
 imagination latent steps per second (prior steps x batch) at batch 50 and 1024. With --images

@@ -26,7 +26,6 @@ from prefect.futures import PrefectFuture
 from prefect.runtime import flow_run as flow_run_ctx
 from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
-from diwa.cli_orchestration import add_runner_arguments, check_runner_arguments
 from diwa.config import TrackingConfig
 from diwa.errors import DiwaError
 from pipelines.dag import DagStage, changed_stages, data_fingerprint, find_root, load_dag, select_stages
@@ -36,7 +35,7 @@ from pipelines.stage import Outcome, run_stage_process
 
 FLOW_NAME = "diwa-pipeline"
 LOCK_FILE = ".dvc/tmp/diwa-flow.lock"
-TASK_RUNNERS = ("threads", "dask")  # the choices of diwa.cli_orchestration.add_runner_arguments
+TASK_RUNNERS = ("threads", "dask")
 
 
 class PipelineFailed(RuntimeError):
@@ -193,6 +192,29 @@ def make_task_runner(kind: str = "threads", max_workers: int | None = None,
         return DaskTaskRunner(cluster_kwargs={"n_workers": max_workers or 2, "threads_per_worker": 1,
                                               "processes": False, "dashboard_address": None})
     raise DiwaError(f"unknown task runner {kind!r} (choose from: {', '.join(TASK_RUNNERS)})")
+
+
+def add_runner_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags shared by `python -m pipelines.flow` and `python -m pipelines.schedule`: task runner, retries, repo."""
+    parser.add_argument("--task-runner", choices=TASK_RUNNERS, default="threads",
+                        help="threads (default) or dask (a local cluster, or the one at --dask-address)")
+    parser.add_argument("--max-workers", type=int,
+                        help="parallel stages with threads (default: CPU count), or local Dask workers (default 2)")
+    parser.add_argument("--dask-address", help="scheduler of a running Dask cluster, e.g. tcp://10.0.0.5:8786")
+    parser.add_argument("--retries", type=int, default=2, help="retries of a failed stage (default 2)")
+    parser.add_argument("--retry-delay", type=float, default=5.0,
+                        help="seconds before the first retry, doubling after each (default 5)")
+    parser.add_argument("--repo", help="the DVC repository (default: the one containing the current directory)")
+
+
+def check_runner_arguments(args: argparse.Namespace) -> None:
+    """One-line errors for bad --max-workers / --retries / --retry-delay values."""
+    if args.max_workers is not None and args.max_workers < 1:
+        raise DiwaError("--max-workers: must be at least 1")
+    if args.retries < 0:
+        raise DiwaError("--retries: must not be negative")
+    if args.retry_delay < 0:
+        raise DiwaError("--retry-delay: must not be negative")
 
 
 def build_flow(task_runner: str = "threads", max_workers: int | None = None,

@@ -1,5 +1,8 @@
 """Scheduled retraining: serve the pipeline flow as Prefect deployments against a real Prefect API.
 
+  python -m pipelines.schedule [--cron "0 3 * * *"] [--timezone ZONE] [--poll-interval 600] [--port 4200]
+                               [--stages NAME ...] [--task-runner threads|dask] [--retries N] ...
+
 Two deployments of the one flow `diwa-pipeline`:
   diwa-pipeline/scheduled  on a cron schedule (default 03:00 every day, UTC unless a timezone is given);
   diwa-pipeline/new-data   every `poll_interval_s`, with only_if_new_data=True: it compares the data
@@ -11,6 +14,7 @@ on loopback, waits until it is healthy, serves, and stops the server on exit (SI
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import signal
@@ -18,11 +22,12 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from diwa.errors import DiwaError
+from pipelines.flow import add_runner_arguments, build_flow, check_inputs, check_runner_arguments
 
 DEFAULT_CRON = "0 3 * * *"
 DEFAULT_PORT = 4200
@@ -172,3 +177,44 @@ def serve_pipeline(flow: Any, root: Path, cron: str = DEFAULT_CRON, poll_interva
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `python -m pipelines.schedule`."""
+    parser = argparse.ArgumentParser(prog="python -m pipelines.schedule", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cron", default=DEFAULT_CRON,
+                        help=f"cron schedule of the pipeline (default {DEFAULT_CRON!r})")
+    parser.add_argument("--timezone", help="IANA timezone of the cron schedule, e.g. Europe/Berlin (default UTC)")
+    parser.add_argument("--poll-interval", type=float, default=float(DEFAULT_POLL_S),
+                        help=f"seconds between new-data checks (default {DEFAULT_POLL_S}; 0 turns the trigger off)")
+    parser.add_argument("--stages", nargs="+", metavar="NAME", help="schedule only these stages and their upstream")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="host of the Prefect server started here (default loopback)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                        help=f"port of the Prefect server started here (default {DEFAULT_PORT})")
+    parser.add_argument("--server-timeout", type=float, default=120.0,
+                        help="seconds to wait for that server to become healthy (default 120)")
+    add_runner_arguments(parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: check every flag, serve until SIGINT/SIGTERM; exit 0, or 2 on bad input or no Prefect API."""
+    args = build_parser().parse_args(argv)
+    try:
+        check_runner_arguments(args)
+        check_cron(args.cron, args.timezone)
+        root = check_inputs(args.repo, args.stages, None)
+        flow = build_flow(args.task_runner, args.max_workers, args.dask_address)
+        parameters = {"stages": args.stages, "retries": args.retries, "retry_delay_s": args.retry_delay}
+        serve_pipeline(flow, root, cron=args.cron, poll_interval_s=args.poll_interval, timezone=args.timezone,
+                       parameters=parameters, host=args.host, port=args.port, server_timeout_s=args.server_timeout)
+    except DiwaError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -5,6 +5,7 @@ from typing import Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import DemoStats, demo_episodes
 from diwa.data.hdf5 import EpisodeWriter
@@ -26,7 +27,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                    params_hash=phash) as run:
         stats, lengths = DemoStats(), []
         attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
-        with EpisodeWriter(root / f"data/demos/{args.skill}.hdf5", kind="demos", env_name=spec.name,
+        with EpisodeWriter(root / paths.demos(args.skill), kind="demos", env_name=spec.name,
                            skill=args.skill, params_hash=phash, attrs=attrs) as writer, progress() as bar:
             task = bar.add_task(f"demos {args.skill}", total=cfg.episodes)
             for episode in demo_episodes(spec, env, args.skill, episodes=cfg.episodes, max_steps=cfg.max_steps,
@@ -38,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 bar.advance(task)
         metrics = {"episodes": cfg.episodes, "expert_success_rate": stats.success_rate, "attempts": stats.attempts,
                    "mean_length": float(np.mean(lengths)), "max_length": int(np.max(lengths))}
-        write_json(root / f"data/metrics/demos/{args.skill}.json", metrics)
+        write_json(root / paths.metrics("demos", args.skill), metrics)
         run.log_metrics(metrics)
 
 

@@ -5,16 +5,13 @@ from typing import Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash
 from diwa.data.collect import motion_fraction, play_episodes
 from diwa.data.hdf5 import EpisodeWriter
 from diwa.envs import get_env_spec
 from diwa.tracking import stage_run
 from stages.common import make_env, parse_args, progress, repo_root, run_main, save_figure, write_json
-
-OUT = "data/play.hdf5"
-METRICS = "data/metrics/play.json"
-PLOT = "data/plots/play_motion.png"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -29,8 +26,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         tracked_keys = {key for key, _ in spec.tracked_objects.values()}
         tracked_obs: list[dict[str, np.ndarray]] = []  # vector keys only, for the motion statistics
         attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
-        with EpisodeWriter(root / OUT, kind="play", env_name=spec.name, params_hash=phash, attrs=attrs) as writer, \
-                progress() as bar:
+        with EpisodeWriter(root / paths.PLAY, kind="play", env_name=spec.name, params_hash=phash,
+                           attrs=attrs) as writer, progress() as bar:
             task = bar.add_task("play episodes", total=params.play.episodes)
             episodes = play_episodes(spec, env, episodes=params.play.episodes, steps=params.play.steps_per_episode,
                                      seed=params.seed, noise=params.play.noise,
@@ -43,11 +40,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         frames = params.play.episodes * params.play.steps_per_episode
         motion = motion_fraction(tracked_obs, spec.tracked_objects)
         metrics = {"frames": frames, "episodes": params.play.episodes, "object_motion_fraction": motion}
-        write_json(root / METRICS, metrics)
+        write_json(root / paths.metrics("play"), metrics)
         run.log_metrics(metrics)
         if motion:
-            save_figure(_motion_plot(motion), root / PLOT)
-            run.log_artifact(root / PLOT)
+            plot = root / paths.plot("play_motion")
+            save_figure(_motion_plot(motion), plot)
+            run.log_artifact(plot)
 
 
 def _motion_plot(motion: dict[str, float]):

@@ -10,12 +10,12 @@ from typing import Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from diwa.paths import WORLD_MODEL
 from stages.common import parse_args, progress, repo_root, run_main, skill_argument, write_json
 
 
@@ -26,17 +26,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
     device = resolve_device(params.device)
-    model, ckpt = load_world_model(str(root / WORLD_MODEL), device)
+    model, ckpt = load_world_model(str(root / paths.WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
-    source = root / f"data/demos/{args.skill}.hdf5"
+    source = root / paths.demos(args.skill)
     phash = params_hash(params, ["env"])
     section = {"seed": params.seed, "device": params.device, "skill": args.skill}
     with stage_run("encode_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
                    params_hash=phash) as run, \
             EpisodeReader(source, kind="demos", required_obs=list(model.obs_shapes)) as reader:
-        attrs = {"world_model_digest": file_digest(root / WORLD_MODEL), "feat_dim": featurizer.feat_dim,
+        attrs = {"world_model_digest": file_digest(root / paths.WORLD_MODEL), "feat_dim": featurizer.feat_dim,
                  "source": str(source.relative_to(root))}
-        out = root / f"data/latents/{args.skill}.hdf5"
+        out = root / paths.latents(args.skill)
         starts, lengths = [], []
         with EpisodeWriter(out, kind="latents", env_name=reader.attrs["env_name"], skill=args.skill,
                            params_hash=phash, attrs=attrs) as writer, progress() as bar:
@@ -50,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 bar.advance(task)
             writer.add_array("start_features", np.stack(starts))  # (N, D)
         metrics = {"episodes": len(lengths), "frames": int(sum(lengths)), "feat_dim": featurizer.feat_dim}
-        write_json(root / f"data/metrics/latents/{args.skill}.json", metrics)
+        write_json(root / paths.metrics("latents", args.skill), metrics)
         run.log_metrics(metrics)
 
 

@@ -1,8 +1,7 @@
 """Stage encode_play: play episodes through the frozen world model → data/latents/play.hdf5.
 
 Each play episode becomes obs/features (T, D) with its scene states (obs/scene) kept beside them:
-the reward classifier labels play frames with the skill oracles on those scene states, and
-fine-tuning draws imagined start states from play frames where a skill's precondition holds.
+the reward classifier labels play frames with the skill oracles on those scene states.
 """
 from __future__ import annotations
 
@@ -10,16 +9,14 @@ from typing import Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from diwa.paths import WORLD_MODEL
 from stages.common import parse_args, progress, repo_root, run_main, write_json
 
-PLAY = "data/play.hdf5"
-OUT = "data/latents/play.hdf5"
 BATCH = 16  # episodes filtered at once
 
 
@@ -28,17 +25,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
     device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
     keys = list(model.obs_shapes)
     phash = params_hash(params, ["env"])
     with stage_run("encode_play", repo_root=root, cfg=params.tracking, params={"seed": params.seed},
                    params_hash=phash) as run, \
-            EpisodeReader(root / PLAY, kind="play", required_obs=sorted(set(keys) | {"scene"})) as reader:
-        attrs = {"world_model_digest": file_digest(root / WORLD_MODEL), "feat_dim": featurizer.feat_dim,
-                 "source": PLAY}
+            EpisodeReader(root / paths.PLAY, kind="play", required_obs=sorted(set(keys) | {"scene"})) as reader:
+        attrs = {"world_model_digest": file_digest(root / paths.WORLD_MODEL), "feat_dim": featurizer.feat_dim,
+                 "source": paths.PLAY}
         frames = 0
-        with EpisodeWriter(root / OUT, kind="latents", env_name=reader.attrs["env_name"], skill="play",
+        with EpisodeWriter(root / paths.PLAY_LATENTS, kind="latents", env_name=reader.attrs["env_name"], skill="play",
                            params_hash=phash, attrs=attrs) as writer, progress() as bar:
             task = bar.add_task("encode play", total=reader.num_episodes)
             for lo in range(0, reader.num_episodes, BATCH):
@@ -53,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                         frames += e.length
                 bar.advance(task, len(episodes))
         metrics = {"episodes": reader.num_episodes, "frames": frames, "feat_dim": featurizer.feat_dim}
-        write_json(root / "data/metrics/latents/play.json", metrics)
+        write_json(root / paths.metrics("latents", "play"), metrics)
         run.log_metrics(metrics)
 
 

@@ -18,6 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from diwa import paths
 from diwa.config import EnvConfig, load_stage_params, params_hash, resolve_device
 from diwa.evaluation import evaluate_from_starts
 from diwa.policy import load_policy, policy_checkpoint
@@ -28,7 +29,6 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from diwa.paths import WORLD_MODEL, online_metrics, run_key
 from stages.common import (make_env, parse_args, progress, repo_root, run_main, save_torch, seeded_params,
                            skill_argument, skill_spec, write_json)
 
@@ -40,14 +40,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = seeded_params(load_stage_params(args.params, ["env", "evaluate", "finetune", "online", "tracking"],
                                              args.overrides), args.seed)
     cfg, online, root, skill = params.finetune, params.online, repo_root(), args.skill
-    key = run_key(skill, params.seed)
+    key = paths.run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
-    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
-    policy = load_policy(str(root / f"data/policy/{key}/base.pt"), device)
-    target = json.loads((root / f"data/metrics/eval/{key}.json").read_text())["finetuned"]["success_rate"]
+    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device)
+    target = json.loads((root / paths.metrics("eval", key)).read_text())["finetuned"]["success_rate"]
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(online.envs)]
     env = RealEnvBatch(envs, featurizer, skill=skill, max_episode_steps=cfg.max_episode_steps,
@@ -85,8 +85,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         tuned = ppo.policy.eval()
         metrics["evaluation"] = _evaluate(tuned, spec, env_cfg, featurizer, params, skill, bar)
         save_torch(policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim),
-                   root / f"data/policy/{key}/online.pt")
-        write_json(root / online_metrics(skill, params.seed), metrics)
+                   root / paths.policy(skill, params.seed, "online"))
+        write_json(root / paths.online_metrics(skill, params.seed), metrics)
         run.log_metrics({"env_steps_total": env.env_steps, "steps_to_match": metrics["steps_to_match"] or -1,
                          "eval_success_rate": metrics["evaluation"]["success_rate"]})
 

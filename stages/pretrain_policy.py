@@ -7,11 +7,11 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
-from diwa.paths import run_key
 from stages.common import (parse_args, progress, repo_root, run_main, save_figure, save_torch, seeded_params,
                            skill_argument, write_json)
 
@@ -37,9 +37,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to clone", seeded=True))
     params = seeded_params(load_stage_params(args.params, ["policy", "tracking"], args.overrides), args.seed)
     cfg, root, skill = params.policy, repo_root(), args.skill
-    key = run_key(skill, params.seed)
+    key = paths.run_key(skill, params.seed)
     device = resolve_device(params.device)
-    with EpisodeReader(root / f"data/latents/{skill}.hdf5", kind="latents", required_obs=["features"]) as reader:
+    with EpisodeReader(root / paths.latents(skill), kind="latents", required_obs=["features"]) as reader:
         demos = list(reader)
     cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
                                 cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)
@@ -56,13 +56,14 @@ def main(argv: Sequence[str] | None = None) -> None:
                 run.log_metrics({"train/loss": loss}, step=epoch)
 
             summary = train_policy(policy, cond, actions, cfg, seed=params.seed, device=device, on_epoch=on_epoch)
-        save_torch(policy_checkpoint(policy, cfg, cond_dim, action_dim), root / f"data/policy/{key}/base.pt")
+        save_torch(policy_checkpoint(policy, cfg, cond_dim, action_dim),
+                   root / paths.policy(skill, params.seed, "base"))
         metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
                    "samples": int(len(cond)), "demos": len(demos), "backbone": cfg.backbone,
                    "parameters": sum(p.numel() for p in policy.parameters())}
-        write_json(root / f"data/metrics/pretrain/{key}.json", metrics)
+        write_json(root / paths.metrics("pretrain", key), metrics)
         run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
-        plot = root / f"data/plots/pretrain/{key}.png"
+        plot = root / paths.plot(f"pretrain/{key}")
         save_figure(_loss_plot(summary["losses"], skill), plot)
         run.log_artifact(plot)
 

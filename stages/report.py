@@ -15,18 +15,56 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params
+from diwa.errors import DataError
 from diwa.evaluation import difference_interval, wilson_interval
 from diwa.tracking import stage_run
-from diwa.paths import online_metrics, run_key
 from stages.common import parse_args, repo_root, run_main, save_figure, write_json, write_text
 
-SUCCESS_PLOT = "data/plots/report_success.png"
-IMAGINED_PLOT = "data/plots/report_imagined_vs_real.png"
+SUCCESS_PLOT = paths.plot("report_success")
+IMAGINED_PLOT = paths.plot("report_imagined_vs_real")
+_COUNTS = ("success_rate", "successes", "episodes")  # what pooling needs of an evaluated policy
 
 
-def _read(path: Path) -> dict[str, Any] | None:
-    return json.loads(path.read_text()) if path.exists() else None
+def _read(root: Path, rel: str, stage: str) -> dict[str, Any] | None:
+    """A metrics JSON (None when absent); a one-line DataError naming the stage to re-run when it is unreadable."""
+    path = root / rel
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise DataError(f"{rel}: not valid JSON (empty or cut short); re-run stage {stage}") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{rel}: not a JSON object; re-run stage {stage}")
+    return data
+
+
+def _require(data: dict[str, Any], keys: Sequence[str], rel: str, stage: str) -> dict[str, Any]:
+    """`data` itself, after checking it has every dotted key (a one-line DataError naming the first one missing)."""
+    for key in keys:
+        node: Any = data
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise DataError(f"{rel}: incomplete, no {key!r}; re-run stage {stage}")
+            node = node[part]
+    return data
+
+
+def _evaluation(root: Path, skill: str, seed: int) -> dict[str, Any]:
+    """One seed's evaluation metrics, checked for the counts the report pools."""
+    rel, stage = paths.metrics("eval", paths.run_key(skill, seed)), f"evaluate@{skill}-{seed}"
+    evaluation = _read(root, rel, stage)
+    if evaluation is None:
+        raise DataError(f"{rel}: no evaluation of {skill} with seed {seed} (run stage {stage})")
+    names = ["base", *(["finetuned"] if "finetuned" in evaluation else [])]
+    _require(evaluation, [f"{name}.{k}" for name in names for k in _COUNTS], rel, stage)
+    for name in names:
+        k, n = evaluation[name]["successes"], evaluation[name]["episodes"]
+        if not (isinstance(k, int) and isinstance(n, int) and 0 <= k <= n and n > 0):
+            raise DataError(f"{rel}: {name} has {k!r} successes in {n!r} episodes; re-run stage {stage}")
+    return evaluation
 
 
 def _pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -41,31 +79,9 @@ def _mean_of(values: list[Any]) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
-def _mean_levels(runs: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
-    """Per action-noise level, the mean real and imagined success drops over several runs' sensitivity blocks."""
-    return [{"noise": group[0]["noise"], **{k: _mean_of([g[k] for g in group]) for k in ("real_drop", "imagined_drop")}}
-            for group in zip(*runs)]
-
-
-def _mean_branching(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Several seeds' branching blocks: decision and flip counts summed, rates and correlations averaged."""
-    keys = runs[0]["by_key"]
-    return {"points": sum(r["points"] for r in runs), "real_flips": sum(r["real_flips"] for r in runs),
-            "by_key": {k: {m: _mean_of([r["by_key"].get(k, {}).get(m) for r in runs])
-                           for m in ("real", "imagined", "correlation")} for k in keys},
-            **{m: _mean_of([r[m] for r in runs])
-               for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")}}
-
-
 def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, Any]:
     """The report's numbers for one skill: every seed's metrics files, pooled over seeds."""
-    evaluations = []
-    for seed in seeds:
-        evaluation = _read(root / f"data/metrics/eval/{run_key(skill, seed)}.json")
-        if evaluation is None or "base" not in evaluation:
-            raise FileNotFoundError(f"data/metrics/eval/{run_key(skill, seed)}.json: no evaluation of {skill} "
-                                    f"with seed {seed} (run evaluate)")
-        evaluations.append(evaluation)
+    evaluations = [_evaluation(root, skill, seed) for seed in seeds]
     row: dict[str, Any] = {"seeds": list(seeds), "base": _pooled([e["base"] for e in evaluations])}
     by_seed: dict[str, dict[str, Any]] = {str(s): {"base": e["base"]["success_rate"]} for s, e in zip(seeds, evaluations)}
     if all("finetuned" in e for e in evaluations):
@@ -81,47 +97,49 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
         if len(diffs) > 1:
             row["difference"]["seed_sd"] = float(np.std(diffs, ddof=1))
     dynamics = {e.get("imagination_dynamics") for e in evaluations} - {None}
-    if dynamics:  # what stepped imagination in the evaluation's imagined columns (finetune.dynamics)
+    if dynamics:  # what stepped imagination in the evaluation's imagined columns (imagination.dynamics)
         row["imagination_dynamics"] = "/".join(sorted(dynamics))
     for name in ("base", "finetuned"):  # imagination from the evaluation starts (evaluate.imagined_repeats)
         imagined = _mean_of([e.get(name, {}).get("imagination", {}).get("imagined_success_rate") for e in evaluations])
         if imagined is not None:
             row.setdefault("imagined_at_eval", {})[name] = imagined
-    # the base policy's real episodes, replayed in imagination and on their own filtered frames: does the
-    # reward tell success from failure?
-    for block in ("replay", "filtered"):
-        rates = {k: _mean_of([e["base"].get(block, {}).get(k) for e in evaluations])
-                 for k in ("given_real_success", "given_real_failure")}
-        if any(v is not None for v in rates.values()):
-            row[block] = rates
-    # the base policy with action noise: how much of its real success drop imagination sees
-    levels = [e.get("sensitivity") for e in evaluations]
-    if all(levels):
-        row["sensitivity"] = _mean_levels(levels)
-    # the base policy's real episodes branched at every decision: does imagination see what a different action does?
-    branchings = [e.get("branching") for e in evaluations]
-    if all(branchings):
-        row["branching"] = _mean_branching(branchings)
     row["by_seed"] = by_seed
-    finetunes = [_read(root / f"data/metrics/finetune/{run_key(skill, seed)}.json") for seed in seeds]
-    if all(f is not None for f in finetunes):
-        row["imagined_success_rate"] = {k: _mean_of([f["imagined_success_rate"][k] for f in finetunes])
-                                        for k in ("first", "last")}
-        row["env_steps"] = sum(f["env_steps"] for f in finetunes)
-    classifier = _read(root / f"data/metrics/classifier/{skill}.json")
+    row.update(_finetune_part(root, skill, seeds))
+    classifier = _read(root, paths.metrics("classifier", skill), f"train_classifier@{skill}")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
-    onlines = [_read(root / online_metrics(skill, seed)) for seed in seeds]
-    if any(o is not None for o in onlines):
-        row["online_steps_to_match"] = [o.get("steps_to_match") if o else None for o in onlines]
-        row["online_env_steps"] = [o.get("env_steps") if o else None for o in onlines]
-        evaluated = [o["evaluation"] for o in onlines if o and "evaluation" in o]
-        if evaluated:  # its final policy on the evaluation starts, pooled over the seeds that have one
-            successes, episodes = sum(e["successes"] for e in evaluated), sum(e["episodes"] for e in evaluated)
-            row["online_success_rate"] = successes / episodes
-            row["online_evaluated_seeds"] = len(evaluated)
+    row.update(_online_part(root, skill, seeds))
     return row
 
+
+def _finetune_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Fine-tuning's imagined success (first → last, mean over seeds) and env steps, if every seed has one."""
+    files = [(paths.metrics("finetune", paths.run_key(skill, s)), f"finetune@{skill}-{s}") for s in seeds]
+    finetunes = [_read(root, rel, stage) for rel, stage in files]
+    if any(f is None for f in finetunes):
+        return {}
+    for f, (rel, stage) in zip(finetunes, files):
+        _require(f, ["imagined_success_rate.first", "imagined_success_rate.last", "env_steps"], rel, stage)
+    return {"imagined_success_rate": {k: _mean_of([f["imagined_success_rate"][k] for f in finetunes])
+                                      for k in ("first", "last")},
+            "env_steps": sum(f["env_steps"] for f in finetunes)}
+
+
+def _online_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """The online DPPO baseline per seed (steps to match, env steps) and its success pooled over evaluated seeds."""
+    files = [(paths.online_metrics(skill, s), f"finetune_online@{skill}-{s}") for s in seeds]
+    onlines = [_read(root, rel, stage) for rel, stage in files]
+    if all(o is None for o in onlines):
+        return {}
+    out: dict[str, Any] = {"online_steps_to_match": [o.get("steps_to_match") if o else None for o in onlines],
+                           "online_env_steps": [o.get("env_steps") if o else None for o in onlines]}
+    evaluated = [_require(o, ["evaluation.successes", "evaluation.episodes"], rel, stage)["evaluation"]
+                 for o, (rel, stage) in zip(onlines, files) if o and "evaluation" in o]
+    successes, episodes = sum(e["successes"] for e in evaluated), sum(e["episodes"] for e in evaluated)
+    if episodes:  # its final policy on the evaluation starts, pooled over the seeds that have one
+        out["online_success_rate"] = successes / episodes
+        out["online_evaluated_seeds"] = len(evaluated)
+    return out
 
 def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Means over skills (and the pooled difference interval) on top of the per-skill rows."""
@@ -151,117 +169,68 @@ def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
+def _interval(block: dict[str, Any]) -> str:
+    """'30% [18%, 45%]': a success rate and its 95% interval."""
+    return f"{_pct(block['success_rate'])} [{_pct(block['ci_low'])}, {_pct(block['ci_high'])}]"
+
+
+def _online_cell(r: dict[str, Any]) -> str:
+    """'90% · 2,880, not reached (of 14,400, —)': the online baseline's success and env steps to match, per seed."""
+    if "online_steps_to_match" not in r:
+        return "—"
+    cell = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
+    cell += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
+    return f"{_pct(r['online_success_rate'])} · {cell}" if "online_success_rate" in r else cell
+
+
+def _skill_line(skill: str, r: dict[str, Any]) -> str:
+    """One skill's row of the results table."""
+    tuned, diff = "—", "—"
+    if "finetuned" in r:
+        d = r["difference"]
+        tuned = _interval(r["finetuned"])
+        diff = f"{100 * d['value']:+.0f} pts [{100 * d['ci_low']:+.0f}, {100 * d['ci_high']:+.0f}]"
+        if "seed_sd" in d:
+            diff += f" (sd over seeds {100 * d['seed_sd']:.0f})"
+    imagined, at_eval = "—", "—"
+    if "imagined_success_rate" in r:
+        imagined = f"{_pct(r['imagined_success_rate']['first'])} → {_pct(r['imagined_success_rate']['last'])}"
+    if "imagined_at_eval" in r:
+        at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned")
+                             if k in r["imagined_at_eval"])
+    return f"| {skill} | {_interval(r['base'])} | {tuned} | {diff} | {imagined} | {at_eval} | {_online_cell(r)} |"
+
+
+def _mean_line(summary: dict[str, Any]) -> str:
+    """The mean row of the results table: means over skills, the pooled difference interval, the seed spread."""
+    online = f" {_pct(summary['mean_online_success_rate'])}" if "mean_online_success_rate" in summary else ""
+    tuned, diff = "—", "—"
+    if "mean_finetuned" in summary:
+        lo, hi = summary["pooled_difference_ci"]
+        tuned = _pct(summary["mean_finetuned"])
+        diff = f"{100 * summary['mean_difference']:+.0f} pts [{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
+        if "mean_difference_seed_sd" in summary:
+            diff += f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
+    return f"| **mean** | {_pct(summary['mean_base'])} | {tuned} | {diff} | | |{online} |"
+
+
 def markdown(summary: dict[str, Any]) -> str:
     """The summary as a Markdown table."""
     seeds = next(iter(summary["skills"].values()))["seeds"]
     lines = [f"Seeds {seeds}: each skill pools the evaluation episodes of every seed.", "",
              "| skill | base | fine-tuned | difference (95% CI) | imagined success in fine-tuning (first → last) "
              "| imagined success from the evaluation starts (base → fine-tuned) "
-             "| the reward on the base's real episodes, success if real success / failure: actions replayed in "
-             "imagination · on the real filtered frames "
-             "| base + action noise σ: success drop real / imagined | env steps "
              "| online DPPO (real simulator, oracle reward): success · env steps to match the fine-tuned |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for skill, r in summary["skills"].items():
-        b = r["base"]
-        base = f"{_pct(b['success_rate'])} [{_pct(b['ci_low'])}, {_pct(b['ci_high'])}]"
-        tuned, diff = "—", "—"
-        if "finetuned" in r:
-            f, d = r["finetuned"], r["difference"]
-            tuned = f"{_pct(f['success_rate'])} [{_pct(f['ci_low'])}, {_pct(f['ci_high'])}]"
-            diff = f"{100 * d['value']:+.0f} pts [{100 * d['ci_low']:+.0f}, {100 * d['ci_high']:+.0f}]"
-            if "seed_sd" in d:
-                diff += f" (sd over seeds {100 * d['seed_sd']:.0f})"
-        imagined, at_eval = "—", "—"
-        if "imagined_success_rate" in r:
-            i = r["imagined_success_rate"]
-            imagined = f"{_pct(i['first'])} → {_pct(i['last'])}"
-        if "imagined_at_eval" in r:
-            at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned") if k in r["imagined_at_eval"])
-        replay = " · ".join(" / ".join("—" if r[block][k] is None else _pct(r[block][k])
-                                       for k in ("given_real_success", "given_real_failure"))
-                            for block in ("replay", "filtered") if block in r) or "—"
-        noisy = _sensitivity_cell(r["sensitivity"]) if "sensitivity" in r else "—"
-        online = "—"
-        if "online_steps_to_match" in r:
-            online = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
-            if "online_env_steps" in r:
-                online += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
-            if "online_success_rate" in r:
-                online = f"{_pct(r['online_success_rate'])} · {online}"
-        lines.append(f"| {skill} | {base} | {tuned} | {diff} | {imagined} | {at_eval} | {replay} | {noisy} | {r.get('env_steps', '—')} "
-                     f"| {online} |")
-    online_mean = f" {_pct(summary['mean_online_success_rate'])}" if "mean_online_success_rate" in summary else ""
-    mean = f"| **mean** | {_pct(summary['mean_base'])} |"
-    if "mean_finetuned" in summary:
-        lo, hi = summary["pooled_difference_ci"]
-        mean += (f" {_pct(summary['mean_finetuned'])} | {100 * summary['mean_difference']:+.0f} pts "
-                 f"[{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
-                 + (f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-                    if "mean_difference_seed_sd" in summary else "") + f" | | | | {_mean_sensitivity(summary)} | |{online_mean} |")
-    else:
-        mean += f" — | — | | | | {_mean_sensitivity(summary)} | |{online_mean} |"
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [_skill_line(skill, r) for skill, r in summary["skills"].items()]
+    lines.append(_mean_line(summary))
     dynamics = sorted({r["imagination_dynamics"] for r in summary["skills"].values() if "imagination_dynamics" in r})
-    note = []
     if dynamics:
         names = {"state": "the state dynamics MLP, its frames filtered by the world model",
                  "rssm": "the world model's prior"}
-        note = ["", "Imagination in this table (fine-tuning's and the evaluation's) steps with "
-                + " and ".join(names.get(d, d) for d in dynamics) + " (finetune.dynamics)."]
-    return "\n".join(lines + [mean] + note) + "\n" + branching_markdown(summary)
-
-
-def _signed(x: float | None) -> str:
-    """'+0.26' ('—' for None): a correlation."""
-    return "—" if x is None else f"{x:+.2f}"
-
-
-def _divergence_cell(block: dict[str, Any] | None) -> str:
-    """'0.007 / 0.010 (+0.26)': mean divergence of the branches real / imagined, and their correlation."""
-    if block is None or block["real"] is None:
-        return "—"
-    return f"{block['real']:.3f} / {block['imagined']:.3f} ({_signed(block['correlation'])})"
-
-
-def branching_markdown(summary: dict[str, Any]) -> str:
-    """The branch check as a Markdown table (empty when no skill ran it)."""
-    rows = {skill: r["branching"] for skill, r in summary["skills"].items() if "branching" in r}
-    if not rows:
-        return ""
-    keys = list(next(iter(rows.values()))["by_key"])
-
-    def rate(x: float | None) -> str:
-        return "—" if x is None else _pct(x)
-
-    lines = ["", "Does imagination see what a different action does? The base policy's first real episodes, "
-             "branched at every decision: its chunk against the same chunk plus noise, each followed by more policy "
-             "chunks, for real (simulator state restored) and in the world model's imagination (its prior, from the "
-             "filtered features).", "",
-             "| skill | decisions | " + " | ".join(f"{k} divergence real / imagined (correlation)" for k in keys)
-             + " | real outcome flips | imagined reward flips if real flip / no real flip |",
-             "| --- | --- | " + " | ".join("---" for _ in keys) + " | --- | --- |"]
-    for skill, b in rows.items():
-        cells = [_divergence_cell(b["by_key"].get(k)) for k in keys]
-        lines.append(f"| {skill} | {b['points']} | " + " | ".join(cells) + f" | {b['real_flips']} | "
-                     f"{rate(b['imagined_flip_given_real_flip'])} / {rate(b['imagined_flip_given_no_real_flip'])} |")
-    mean_corr = [_signed(_mean_of([b["by_key"].get(k, {}).get("correlation") for b in rows.values()])) for k in keys]
-    given = [_mean_of([b[m] for b in rows.values()])
-             for m in ("imagined_flip_given_real_flip", "imagined_flip_given_no_real_flip")]
-    points, flips = sum(b["points"] for b in rows.values()), sum(b["real_flips"] for b in rows.values())
-    lines.append(f"| **mean** | {points} | " + " | ".join(f"({c})" for c in mean_corr)
-                 + f" | {flips} | {rate(given[0])} / {rate(given[1])} |")
+        lines += ["", "Imagination in this table (fine-tuning's and the evaluation's) steps with "
+                  + " and ".join(names.get(d, d) for d in dynamics) + " (imagination.dynamics)."]
     return "\n".join(lines) + "\n"
-
-
-def _sensitivity_cell(levels: list[dict[str, Any]]) -> str:
-    """'σ 0.3: 34 / 5 pts' (real / imagined success drop) per action-noise level."""
-    return ", ".join(f"σ {lv['noise']:g}: {100 * lv['real_drop']:.0f} / {100 * lv['imagined_drop']:.0f} pts"
-                     for lv in levels)
-
-
-def _mean_sensitivity(summary: dict[str, Any]) -> str:
-    """The sensitivity cell of the mean row: drops averaged over the skills that measured them."""
-    return _sensitivity_cell(_mean_levels([r["sensitivity"] for r in summary["skills"].values() if "sensitivity" in r]))
 
 
 def _success_plot(summary: dict[str, Any]):
@@ -314,22 +283,24 @@ def _imagined_plot(summary: dict[str, Any]):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    """Pool every skill's metrics files into data/report/ (table, JSON, plots) and log them to MLflow."""
     args = parse_args(__doc__.splitlines()[0], argv)
     params = load_stage_params(args.params, ["demos", "tracking"], args.overrides)
     root = repo_root()
     rows = {skill: skill_row(root, skill, params.seeds) for skill in params.demos.skills}
     summary = summarise(rows)
-    world_model = _read(root / "data/metrics/world_model.json")
+    world_model = _read(root, paths.metrics("world_model"), "train_world_model")
     if world_model is not None:
-        summary["world_model_val_loss"] = world_model["val_loss"]
+        summary["world_model_val_loss"] = _require(world_model, ["val_loss"], paths.metrics("world_model"),
+                                                   "train_world_model")["val_loss"]
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
                                                                                "seeds": params.seeds}) as run:
-        write_json(root / "data/report/summary.json", summary)
+        write_json(root / paths.REPORT_JSON, summary)
         table = markdown(summary)
-        write_text(root / "data/report/summary.md", table)
+        write_text(root / paths.REPORT_MD, table)
         save_figure(_success_plot(summary), root / SUCCESS_PLOT)
         save_figure(_imagined_plot(summary), root / IMAGINED_PLOT)
-        for path in (SUCCESS_PLOT, IMAGINED_PLOT, "data/report/summary.md", "data/report/summary.json"):
+        for path in (SUCCESS_PLOT, IMAGINED_PLOT, paths.REPORT_MD, paths.REPORT_JSON):
             run.log_artifact(root / path)
         flat = {"mean_base": summary["mean_base"]}
         for key in ("mean_finetuned", "mean_difference"):
@@ -341,7 +312,6 @@ def main(argv: Sequence[str] | None = None) -> None:
                 flat[f"{skill}/finetuned"] = r["finetuned"]["success_rate"]
         run.log_metrics(flat)
     print(table)
-
 
 if __name__ == "__main__":
     run_main(main)

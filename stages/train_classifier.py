@@ -7,10 +7,12 @@ fidelity in imagination: held-out demos and play windows are imagined open loop 
 frame with their recorded actions, and the classifier's verdict on the imagined states is
 compared with the oracle's on the real ones.
 
-The classifier is the reward on imagined states, so by default (`classifier.imagined_stride`) it also
-trains on the training episodes replayed open loop in imagination (play windows every N frames,
-whole demos), each imagined frame labelled with the real frame's label; `imagined_val` holds its
-precision, recall, F1 and AUROC on the held-out episodes imagined the same way.
+By default it trains on posterior (filtered) features only, as in the paper: the default imagination
+(imagination.dynamics: state) feeds it posterior features of the imagined frames. With
+`classifier.imagined_stride` N (for imagination.dynamics: rssm) it also trains on the training
+episodes replayed open loop in the RSSM's prior (play windows every N frames, whole demos), each
+imagined frame labelled with the real frame's label; `imagined_val` holds its precision, recall, F1
+and AUROC on the held-out episodes imagined the same way.
 
 With `classifier.condition_on_start` the classifier also reads the episode's start feature, as the
 oracles judge a scene against its start: demo frames are paired with the demo's first frame, play
@@ -26,6 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.labels import oracle_labels
@@ -36,12 +39,8 @@ from diwa.reward.imagined import imagined_frames, window_starts
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from diwa.paths import WORLD_MODEL
 from stages.common import (parse_args, progress, repo_root, run_main, save_torch, skill_argument, skill_spec,
                            write_json)
-
-PLAY_LATENTS = "data/latents/play.hdf5"
-
 
 
 def _paired(feats: np.ndarray, start: np.ndarray | None) -> np.ndarray:
@@ -112,20 +111,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)
-    with EpisodeReader(root / f"data/demos/{skill}.hdf5", kind="demos", required_obs=["scene"]) as reader:
+    with EpisodeReader(root / paths.demos(skill), kind="demos", required_obs=["scene"]) as reader:
         demo_scenes = [reader.episode(i).obs["scene"] for i in range(reader.num_episodes)]
-    with EpisodeReader(root / f"data/latents/{skill}.hdf5", kind="latents", required_obs=["features"]) as reader:
+    with EpisodeReader(root / paths.latents(skill), kind="latents", required_obs=["features"]) as reader:
         demos = list(reader)
     if [len(s) for s in demo_scenes] != [d.length for d in demos]:
-        raise ValueError(f"data/latents/{skill}.hdf5 does not match data/demos/{skill}.hdf5 episode for episode: "
+        raise ValueError(f"{paths.latents(skill)} does not match {paths.demos(skill)} episode for episode: "
                          "re-run encode_demos")
-    with EpisodeReader(root / PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
+    with EpisodeReader(root / paths.PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
         play = list(reader)
     oracle = spec.skills[skill]
     play_labels = [oracle_labels(oracle, p.obs["scene"], np.stack([s[0] for s in demo_scenes])) for p in play]
     demo_feats, play_feats = [d.obs["features"] for d in demos], [p.obs["features"] for p in play]
     play_scenes = [p.obs["scene"] for p in play]
-    featurizer = Featurizer(load_world_model(str(root / WORLD_MODEL), device)[0], device)
+    featurizer = Featurizer(load_world_model(str(root / paths.WORLD_MODEL), device)[0], device)
 
     def view(feats: np.ndarray) -> np.ndarray:  # what the classifier reads of features (T, D)
         if cfg.decoded_keys is None:
@@ -202,10 +201,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                 featurizer, model, [play_feats[i][s: s + window] for i, s in play_windows],
                 [play[i].actions[s: s + window] for i, s in play_windows], window_labels, device,
                 sample=latents == "samples", view=view)
-        out = root / f"data/reward/{skill}.pt"
+        out = root / paths.classifier(skill)
         save_torch(classifier_checkpoint(model, cfg, feat_dim,
-                                         extra={"world_model_digest": file_digest(root / WORLD_MODEL)}), out)
-        write_json(root / f"data/metrics/classifier/{skill}.json", metrics)
+                                         extra={"world_model_digest": file_digest(root / paths.WORLD_MODEL)}), out)
+        write_json(root / paths.metrics("classifier", skill), metrics)
         run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
         run.log_metrics({f"imagined_val/{k}": v for k, v in metrics.get("imagined_val", {}).items()})
         for part, agreement in metrics["imagination"].items():

@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from diwa import paths
 from diwa.config import load_stage_params, params_hash
 from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
@@ -22,11 +23,6 @@ from diwa.tracking import stage_run
 from diwa.world_model.dynamics import (DynamicsEnsemble, dynamics_checkpoint, forecast_errors, stack_state, state_slices,
                            train_chunk_dynamics)
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
-
-PLAY = "data/play.hdf5"
-OUT = "data/dynamics.pt"
-METRICS = "data/metrics/dynamics.json"
-PLOT = "data/plots/dynamics_forecast.png"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -37,7 +33,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if missing:
         raise ConfigError(f"dynamics.keys: {', '.join(missing)} not recorded (env.obs_keys: "
                           f"{', '.join(params.env.obs_keys)})")
-    with EpisodeReader(root / PLAY, kind="play", required_obs=cfg.keys) as reader:
+    with EpisodeReader(root / paths.PLAY, kind="play", required_obs=cfg.keys) as reader:
         episodes = list(reader)
     train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
                                         np.random.default_rng(params.seed))  # the world model's split
@@ -65,18 +61,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         std = np.concatenate([states[i] for i in train_ids]).std(0).clip(1e-6)  # (S,) play std per dim
         errors = forecast_errors(model, [states[i] for i in val_ids], [actions[i] for i in val_ids], key_slices,
                                  std, cfg.eval_chunks)
-        save_torch(dynamics_checkpoint(model, cfg.keys), root / OUT)
+        save_torch(dynamics_checkpoint(model, cfg.keys), root / paths.DYNAMICS)
         metrics = {"chunk": chunk, "steps": cfg.steps, "members": cfg.members, "seconds": seconds,
                    "train_episodes": len(train_ids),
                    "val_episodes": len(val_ids), "horizons_in_chunks": list(range(1, cfg.eval_chunks + 1)),
                    "forecast": errors}
-        write_json(root / METRICS, metrics)
+        write_json(root / paths.metrics("dynamics"), metrics)
         run.log_metrics({"seconds": seconds})
         for key, errs in errors.items():
             for c, (m, copy) in enumerate(zip(errs["model_error"], errs["copy_last_error"]), 1):
                 run.log_metrics({f"forecast/{key}/model_error": m, f"forecast/{key}/copy_last_error": copy}, step=c)
-        save_figure(_forecast_plot(errors, chunk), root / PLOT)
-        run.log_artifact(root / PLOT)
+        plot = root / paths.plot("dynamics_forecast")
+        save_figure(_forecast_plot(errors, chunk), plot)
+        run.log_artifact(plot)
     print(f"dynamics: {seconds:.0f} s; held-out scene MSE 1 / {cfg.eval_chunks} chunks ahead "
           + ", ".join(f"{k} {e['model_error'][0]:.4f} / {e['model_error'][-1]:.4f} (copy-last "
                       f"{e['copy_last_error'][0]:.4f} / {e['copy_last_error'][-1]:.4f})" for k, e in errors.items()))

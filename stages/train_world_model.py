@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from diwa import paths
 from diwa.atomic_files import remove_stale_temporaries
 from diwa.config import load_stage_params, params_hash, resolve_device, section_hash
 from diwa.errors import ConfigError
@@ -22,12 +23,6 @@ from diwa.tracking import stage_run
 from diwa.world_model.evaluate import filtering_errors, image_strip, open_loop_errors
 from diwa.world_model.train import WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
-
-PLAY = "data/play.hdf5"
-OUT = "data/world_model.pt"
-CHECKPOINT = "data/checkpoints/world_model.pt"
-METRICS = "data/metrics/world_model.json"
-PLOT = "data/plots/world_model_open_loop.png"
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -39,7 +34,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise ConfigError(f"world_model.obs_keys: {', '.join(missing)} not recorded (env.obs_keys: "
                           f"{', '.join(params.env.obs_keys)})")
     device = resolve_device(params.device)
-    with EpisodeReader(root / PLAY, kind="play", required_obs=cfg.obs_keys) as reader:
+    with EpisodeReader(root / paths.PLAY, kind="play", required_obs=cfg.obs_keys) as reader:
         episodes = list(reader)
     for ep in episodes:  # keep only the modalities the world model sees
         ep.obs = {k: ep.obs[k] for k in cfg.obs_keys}
@@ -59,8 +54,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     cadence = {"val_every", "val_batches", "checkpoint_every", "eval_context", "eval_horizons", "eval_windows",
                "eval_samples"}
     resume_key = (f"{params.seed}:"
-                  f"{section_hash(cfg, exclude=cadence)}:{file_digest(root / PLAY)}")
-    checkpoint = root / CHECKPOINT
+                  f"{section_hash(cfg, exclude=cadence)}:{file_digest(root / paths.PLAY)}")
+    checkpoint = root / paths.WORLD_MODEL_RESUME
     remove_stale_temporaries(checkpoint)  # a run killed mid-save leaves <checkpoint>.tmp-<pid>
     if checkpoint.exists():
         state = torch.load(checkpoint, map_location=device, weights_only=True)
@@ -68,9 +63,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             trainer.load_state_dict(state)
             rng.bit_generator.state = state["sampler_rng"]
             torch.set_rng_state(state["torch_rng"])
-            print(f"resuming from {CHECKPOINT} at step {trainer.step}")
+            print(f"resuming from {paths.WORLD_MODEL_RESUME} at step {trainer.step}")
         else:
-            print(f"ignoring {CHECKPOINT}: written for other params or data")
+            print(f"ignoring {paths.WORLD_MODEL_RESUME}: written for other params or data")
     section = {"seed": params.seed, "device": params.device, "world_model": cfg.model_dump(),
                "recorded_obs_keys": list(params.env.obs_keys)}
     with stage_run("train_world_model", repo_root=root, cfg=params.tracking, params=section,
@@ -96,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      windows=cfg.eval_windows, rng=np.random.default_rng(params.seed + 2),
                                      device=device, samples=cfg.eval_samples)
         filtering = filtering_errors(model, val_eps, device=device)
-        save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / OUT)
+        save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / paths.WORLD_MODEL)
         key = "scene" if "scene" in open_loop else next(iter(open_loop))
         metrics = {
             "val_loss": val["loss"], "val": val, "steps": cfg.steps, "train_episodes": len(train_eps),
@@ -106,12 +101,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                           "by_key": open_loop},
             "filtering": filtering,  # posterior reconstruction error, first frame vs later frames, per key
         }
-        write_json(root / METRICS, metrics)
+        write_json(root / paths.metrics("world_model"), metrics)
         run.log_metrics({k: v for k, v in metrics.items() if k != "open_loop"})  # filtering flattens to filtering/<key>/...
         for i, h in enumerate(cfg.eval_horizons):
             run.log_metrics({f"open_loop/{name}": errs[i] for name, errs in open_loop[key].items()}, step=h)
-        save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), root / PLOT)
-        run.log_artifact(root / PLOT)
+        plot = root / paths.plot("world_model_open_loop")
+        save_figure(_open_loop_plot(open_loop, cfg.eval_horizons), plot)
+        run.log_artifact(plot)
         for key in model.image_keys:  # real (top) vs imagined (bottom) frames, for people to look at
             strip = image_strip(model, val_eps, key=key, context=cfg.eval_context, horizons=cfg.eval_horizons,
                                 rng=np.random.default_rng(params.seed + 3), device=device)

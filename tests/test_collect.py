@@ -58,9 +58,19 @@ def test_external_environment_from_an_import_path() -> None:
     spec = get_env_spec("external_env:register")
     assert isinstance(spec, EnvSpec) and spec.name == "point_reach"
     env = spec.make_env(obs_keys=["proprio"])
+    stats = DemoStats()
     demos = list(demo_episodes(spec, env, "reach_right", episodes=2, max_steps=40, seed=0, noise=0.0,
-                               post_success_steps=0))
-    assert all(d.success[-1] for d in demos)
+                               post_success_steps=0, stats=stats))
+    assert len(demos) == 2 and (stats.attempts, stats.successes) == (2, 2)  # the noiseless expert never fails
+    for demo in demos:
+        assert set(demo.obs) == {"proprio"} and demo.actions.shape == (demo.length, 2)
+        x = demo.obs["proprio"][:, 0]
+        # GoRight moves +0.05 per step from its random start: the first frame past x = 0.9 is the last one kept
+        steps = int(np.floor((0.9 - x[0]) / 0.05)) + 1
+        assert demo.length == steps + 1 and x[-1] > 0.9 >= x[-2]
+        np.testing.assert_allclose(np.diff(x), 0.05, atol=1e-6)
+        assert demo.success[-1] and not demo.success[:-1].any()  # success labelled per frame, stop right there
+    assert demos[0].obs["proprio"][0, 0] != demos[1].obs["proprio"][0, 0]  # each attempt has its own start
 
 
 def test_unknown_env_and_skill_give_config_errors() -> None:

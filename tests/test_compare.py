@@ -6,7 +6,7 @@ import io
 import json
 import shutil
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import pytest
@@ -27,6 +27,10 @@ from pipelines.runs import finish_parent_run, start_parent_run  # noqa: E402
 
 SKILLS = ("open_drawer", "turn_on_led")
 DAG = [DagStage(f"collect_demos@{s}", "true", metrics=(f"data/metrics/demos/{s}.json",)) for s in SKILLS]
+REPORT_DAG = [*DAG, DagStage("report", "true", metrics=("data/report/summary.json",))]
+HEADLINE = ["report/mean_base", "report/mean_finetuned", "report/mean_difference",
+            "report/open_drawer/base", "report/open_drawer/finetuned", "report/turn_on_led/base",
+            "report/turn_on_led/finetuned", "train_world_model/val_loss"]
 
 
 @pytest.fixture(scope="module")
@@ -38,11 +42,20 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield uri
 
 
-def fake_flow_run(root: Path, pid: str, episodes: int, success: dict[str, float],
-                  monkeypatch: pytest.MonkeyPatch) -> str:
-    """What the flow records for one pipeline run: a parent run and one child run per demo stage."""
+def _log(root: Path, cfg: TrackingConfig, stage: str, metrics: Mapping[str, float], **names: object) -> None:
+    """One stage run of the current pipeline run that logs `metrics`."""
+    with stage_run(stage, repo_root=root, cfg=cfg, params={"seed": 0}, **names) as run:  # type: ignore[arg-type]
+        run.log_metrics(dict(metrics))
+
+
+def fake_flow_run(root: Path, pid: str, episodes: int, success: dict[str, float], monkeypatch: pytest.MonkeyPatch,
+                  evaluation: dict[str, tuple[float, float]] | None = None, report: str | None = "stage",
+                  val_loss: float | None = None, experiment: str = "diwa") -> str:
+    """What the flow records for one pipeline run: a parent run, one child run per demo stage and, if given, the
+    world model's, the evaluations' (base, fine-tuned success per skill) and the report (its own run, or only
+    the parent's snapshot of summary.json as when DVC skipped it)."""
     apply_params_set(root / "params.yaml", [f"demos.episodes={episodes}"])
-    cfg = TrackingConfig()
+    cfg = TrackingConfig(experiment=experiment)
     parent = start_parent_run(root, cfg, pid, {})
     for key, value in parent.env.items():
         monkeypatch.setenv(key, value)
@@ -54,7 +67,25 @@ def fake_flow_run(root: Path, pid: str, episodes: int, success: dict[str, float]
         path = root / f"data/metrics/demos/{skill}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(metrics))
-    finish_parent_run(parent, root, DAG, {s.name: "ran" for s in DAG}, "fp", "FINISHED")
+    if val_loss is not None:
+        _log(root, cfg, "train_world_model", {"val_loss": val_loss, "steps": 10})
+    for skill, (base, tuned) in (evaluation or {}).items():
+        _log(root, cfg, "evaluate", {"base/success_rate": base, "base/seconds": 1.5, "finetuned/success_rate": tuned,
+                                     "difference": tuned - base}, skill=skill, seed=0)
+    summary = (root / "data/report/summary.json")
+    summary.unlink(missing_ok=True)
+    if evaluation and report:
+        means = {"mean_base": sum(b for b, _ in evaluation.values()) / len(evaluation),
+                 "mean_finetuned": sum(f for _, f in evaluation.values()) / len(evaluation)}
+        means["mean_difference"] = means["mean_finetuned"] - means["mean_base"]
+        summary.parent.mkdir(parents=True, exist_ok=True)
+        summary.write_text(json.dumps({**means, "skills": {s: {"base": {"success_rate": b, "episodes": 50},
+                                                               "finetuned": {"success_rate": f, "episodes": 50}}
+                                                           for s, (b, f) in evaluation.items()}}))
+        if report == "stage":
+            _log(root, cfg, "report", {**means, **{f"{s}/base": b for s, (b, _) in evaluation.items()},
+                                       **{f"{s}/finetuned": f for s, (_, f) in evaluation.items()}})
+    finish_parent_run(parent, root, REPORT_DAG, {s.name: "ran" for s in DAG}, "fp", "FINISHED")
     return parent.run_id
 
 
@@ -64,8 +95,10 @@ def two_runs(tmp_path_factory: pytest.TempPathFactory, store: str) -> Path:
     root = tmp_path_factory.mktemp("repo")
     shutil.copy(REPO / "params.yaml", root / "params.yaml")
     with pytest.MonkeyPatch.context() as mp:
-        fake_flow_run(root, "run-two-episodes", 2, {"open_drawer": 0.5, "turn_on_led": 1.0}, mp)
-        fake_flow_run(root, "run-five-episodes", 5, {"open_drawer": 0.9, "turn_on_led": 0.8}, mp)
+        fake_flow_run(root, "run-two-episodes", 2, {"open_drawer": 0.5, "turn_on_led": 1.0}, mp,
+                      evaluation={"open_drawer": (0.2, 0.4), "turn_on_led": (0.6, 0.6)}, val_loss=0.25)
+        fake_flow_run(root, "run-five-episodes", 5, {"open_drawer": 0.9, "turn_on_led": 0.8}, mp,
+                      evaluation={"open_drawer": (0.3, 0.7), "turn_on_led": (0.5, 0.9)}, val_loss=0.125)
     return root
 
 
@@ -76,10 +109,43 @@ def test_snapshot_keys_round_trip_to_columns() -> None:
     assert column_of("collect_play/object_motion_fraction/drawer") == "collect_play/object_motion_fraction/drawer"
 
 
+def test_compare_shows_only_the_headline_metrics_and_the_differing_params_by_default(
+        two_runs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    params = str(two_runs / "params.yaml")
+    main(["compare", "--params", params, "--json"])
+    records = json.loads(capsys.readouterr().out)
+    assert [r["run_id"] for r in records] == ["run-five-episodes", "run-two-episodes"]  # newest first
+    assert list(records[0]) == ["run_id", "start_time", "status", "git_commit", "demos.episodes", *HEADLINE]
+    assert [r[c] for r in records for c in HEADLINE] == pytest.approx(
+        [0.4, 0.8, 0.4, 0.3, 0.7, 0.5, 0.9, 0.125] + [0.4, 0.5, 0.1, 0.2, 0.4, 0.6, 0.6, 0.25])
+
+    main(["compare", "--params", params])
+    out = capsys.readouterr().out
+    rows = [line.split()[1] for line in out.splitlines() if line.startswith("│ ")]
+    assert rows == ["start_time", "status", "git_commit", "demos.episodes", *HEADLINE]
+    main(["compare", "--params", params, "--all", "--json"])
+    everything = [c for c in json.loads(capsys.readouterr().out)[0] if "/" in c]
+    assert f"{len(everything) - len(HEADLINE)} more metric columns: --all shows them all" in out
+
+
+def test_compare_all_brings_back_every_stage_metric(two_runs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    params = str(two_runs / "params.yaml")
+    main(["compare", "--params", params, "--csv", "--all"])
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    columns = list(rows[0])[5:]
+    assert set(HEADLINE) < set(columns) and columns == sorted(columns)
+    assert {"collect_demos@open_drawer/expert_success_rate", "evaluate@open_drawer-0/base/seconds",
+            "evaluate@turn_on_led-0/finetuned/success_rate", "train_world_model/steps", "pipeline/stages_ran",
+            "report/skills/open_drawer/base/episodes"} <= set(columns)
+    assert [r["evaluate@open_drawer-0/finetuned/success_rate"] for r in rows] == ["0.7", "0.4"]
+    main(["compare", "--params", params, "--all"])
+    assert "more metric columns" not in capsys.readouterr().out  # nothing is hidden
+
+
 def test_compare_shows_the_differing_param_and_metrics_side_by_side(
         two_runs: Path, capsys: pytest.CaptureFixture[str]) -> None:
     params = str(two_runs / "params.yaml")
-    main(["compare", "--params", params, "--json", "--sort", "expert_success_rate"])
+    main(["compare", "--params", params, "--json", "--sort", "expert_success_rate", "--all"])
     records = json.loads(capsys.readouterr().out)
     assert [r["run_id"] for r in records] == ["run-five-episodes", "run-two-episodes"]  # mean 0.85 > 0.75
     assert [r["demos.episodes"] for r in records] == ["5", "2"]
@@ -88,6 +154,12 @@ def test_compare_shows_the_differing_param_and_metrics_side_by_side(
     assert [r["mean/expert_success_rate"] for r in records] == pytest.approx([0.85, 0.75])
     assert not {"seed", "demos.max_steps", "play.episodes"} & set(records[0])  # equal params are not shown
     assert all(r["status"] == "FINISHED" and r["pipeline/stages_ran"] == 2 for r in records)
+
+    main(["compare", "--params", params, "--json", "--sort", "collect_demos@open_drawer/expert_success_rate",
+          "--ascending"])
+    records = json.loads(capsys.readouterr().out)
+    assert [r["run_id"] for r in records] == ["run-two-episodes", "run-five-episodes"]
+    assert list(records[0])[5:] == ["collect_demos@open_drawer/expert_success_rate", *HEADLINE]  # the sort column
 
     main(["compare", "--params", params, "--sort", "collect_demos@open_drawer/expert_success_rate",
           "--ascending", "--metrics", "*expert_success_rate"])
@@ -98,7 +170,7 @@ def test_compare_shows_the_differing_param_and_metrics_side_by_side(
     assert row.split()[-5:] == ["│", "2", "│", "5", "│"]
     row = next(line for line in table.splitlines() if line.startswith("│ collect_demos@open_drawer/expert_"))
     assert row.split()[-5:] == ["│", "0.5", "│", "0.9", "│"]
-    assert "pipeline/wall_time_s" not in table  # --metrics chose the columns
+    assert "pipeline/wall_time_s" not in table and "report/mean_base" not in table  # --metrics chose the columns
 
     main(["compare", "--params", params, "--csv", "--metrics", "collect_demos@turn_on_led/*"])
     rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
@@ -110,11 +182,39 @@ def test_compare_shows_the_differing_param_and_metrics_side_by_side(
 
     main(["compare", "--params", params, "--json", "--filter", "params.`demos.episodes` = '2'"])
     assert [r["run_id"] for r in json.loads(capsys.readouterr().out)] == ["run-two-episodes"]
+    with pytest.raises(SystemExit):  # --all and --metrics exclude each other
+        main(["compare", "--params", params, "--all", "--metrics", "*"])
+
+
+def test_a_skipped_report_shows_from_the_snapshot_and_a_missing_one_from_the_evaluations(
+        tmp_path: Path, store: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    shutil.copy(REPO / "params.yaml", tmp_path / "params.yaml")
+    params = str(tmp_path / "params.yaml")
+    evaluation = {"open_drawer": (0.2, 0.4), "turn_on_led": (0.6, 0.8)}
+    fake_flow_run(tmp_path, "ran-report", 2, {}, monkeypatch, evaluation=evaluation, experiment="skipped")
+    fake_flow_run(tmp_path, "skipped-report", 3, {}, monkeypatch, evaluation=evaluation, report="snapshot",
+                  experiment="skipped")
+    main(["compare", "--params", params, "--experiment", "skipped", "--json"])
+    records = json.loads(capsys.readouterr().out)
+    assert [r["run_id"] for r in records] == ["skipped-report", "ran-report"]
+    assert list(records[0])[5:] == HEADLINE[:-1]  # no world model in these runs
+    assert all([r["report/open_drawer/base"], r["report/turn_on_led/finetuned"]] == pytest.approx([0.2, 0.8])
+               for r in records)
+
+    fake_flow_run(tmp_path, "no-report", 2, {}, monkeypatch, evaluation=evaluation, report=None,
+                  experiment="unreported")
+    main(["compare", "--params", params, "--experiment", "unreported", "--json"])
+    (record,) = json.loads(capsys.readouterr().out)
+    assert list(record)[4:] == ["evaluate@open_drawer-0/base/success_rate", "evaluate@open_drawer-0/finetuned/"
+                                "success_rate", "evaluate@turn_on_led-0/base/success_rate",
+                                "evaluate@turn_on_led-0/finetuned/success_rate"]
+    assert record["evaluate@turn_on_led-0/finetuned/success_rate"] == pytest.approx(0.8)
 
 
 def test_compare_errors_are_one_line(two_runs: Path, capsys: pytest.CaptureFixture[str]) -> None:
     params = str(two_runs / "params.yaml")
-    for args, message in ((["--sort", "nope"], "error: --sort 'nope': no such metric (metrics: episodes, "),
+    for args, message in ((["--sort", "nope"], "error: --sort 'nope': no such metric (metrics: base, difference, "
+                                               "episodes, "),
                           (["--experiment", "nope"], "error: no MLflow experiment named 'nope'"),
                           (["--filter", "params.x ="], "error: --filter 'params.x =': "),
                           (["--limit", "0"], "error: --limit: must be at least 1")):

@@ -85,10 +85,22 @@ def test_missing_dataset_key(demo_file: Path, run_env: dict[str, str]) -> None:
 
 
 def test_experts_json_last_line(run_env: dict[str, str]) -> None:
-    proc = _run(["-m", "diwa", "experts", "--episodes", "2", "--skills", "turn_on_led", "open_drawer", "--json"],
-                run_env)
-    assert proc.returncode == 0, proc.stderr
     import json
 
+    from diwa.config import load_stage_params
+    from diwa.data.collect import expert_success_rates
+    from diwa.envs import get_env_spec
+
+    skills = ["turn_on_led", "open_drawer"]
+    proc = _run(["-m", "diwa", "experts", "--episodes", "2", "--skills", *skills, "--seed", "7", "--json"], run_env)
+    assert proc.returncode == 0, proc.stderr
     rates = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(rates) == {"turn_on_led", "open_drawer"} and all(0 <= v <= 1 for v in rates.values())
+    # the same experts run here, in-process, from the same params.yaml settings: the CLI reports exactly their rates
+    params = load_stage_params(REPO / "params.yaml", ["env", "demos"], [])
+    spec = get_env_spec(params.env.name)
+    env = spec.make_env(obs_keys=[k for k in params.env.obs_keys if not k.startswith("rgb_")],
+                        image_size=params.env.image_size, frame_skip=params.env.frame_skip)
+    expected = expert_success_rates(spec, env, skills, episodes=2, max_steps=params.demos.max_steps, seed=7,
+                                    noise=params.demos.expert_noise)
+    assert list(rates) == skills and rates == expected
+    assert all(v in (0.0, 0.5, 1.0) for v in rates.values()) and sum(rates.values()) > 0  # k/2, and experts work

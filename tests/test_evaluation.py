@@ -232,7 +232,9 @@ def test_each_backbone_trains_then_acts_in_the_simulator(backbone: str) -> None:
     envs = [PlayTableEnv(obs_keys=("proprio", "scene")) for _ in range(2)]
     result = evaluate_policy(envs, policy.act, featurizer, skill="open_drawer", start_seeds=[0, 1, 2], max_steps=6,
                              execute=cfg.execute)
-    assert result.seeds == [0, 1, 2] and len(result.successes) == 3 and all(1 <= n <= 6 for n in result.lengths)
+    # a policy cloned from random chunks cannot open the drawer in 6 steps: every episode runs its full budget
+    assert result.seeds == [0, 1, 2] and result.successes == [False] * 3 and result.lengths == [6] * 3
+    assert [a.shape for a in result.actions] == [(6, 7)] * 3 and all(np.abs(a).max() <= 1 for a in result.actions)
 
 
 def test_action_noise_perturbs_every_action_within_the_bounds() -> None:

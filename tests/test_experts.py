@@ -135,7 +135,7 @@ def test_tilted_play_segments_hold_the_palm_off_level() -> None:
     for prob in (0.0, 1.0):
         agent = PlayAgent(np.random.default_rng(0), tilt_prob=prob, tilt_max=0.5)
         rolls[prob] = np.abs(_play(agent, env, seed=0, steps=200)[1]).max(0)
-        assert all(s.endswith("(tilted)") for s in agent.segments) == (prob == 1.0)
+        assert agent.segments and all(s.endswith("(tilted)") for s in agent.segments) == (prob == 1.0)
     assert rolls[0.0].max() < 0.1 and rolls[1.0].max() > 0.2 and rolls[1.0].max() <= 0.55
     _assert_off_draws_nothing(tilt_prob=0.0)
     with pytest.raises(ValueError, match="tilt_prob"):
@@ -153,7 +153,7 @@ def test_jittered_play_segments_shake_every_action_dimension() -> None:
         actions, _ = _play(agent, env, seed=2, steps=60)
         assert np.abs(actions).max() <= 1.0
         grippers[prob] = len(np.unique(actions[:, 6]))
-        assert all(s.endswith("(jittered)") for s in agent.segments) == (prob == 1.0)
+        assert agent.segments and all(s.endswith("(jittered)") for s in agent.segments) == (prob == 1.0)
     assert grippers[0.0] <= 3 < 30 < grippers[1.0]  # the scripted gripper command takes a few values; jitter shakes it
     _assert_off_draws_nothing(jitter_prob=0.0)
     with pytest.raises(ValueError, match="jitter_std"):

@@ -56,7 +56,8 @@ def test_round_trip(tmp_path: Path, episodes: list[Episode]) -> None:
         assert len(r) == r.num_episodes == 3
         assert r.total_frames == 18
         assert r.obs_keys == ["rgb_static", "scene"]
-        for i, (got, want) in enumerate(zip(r, episodes)):
+        assert [got.length for got in r] == [6, 3, 9]  # iteration yields every episode, in order
+        for i, (got, want) in enumerate(zip(r, episodes, strict=True)):
             assert got.length == want.length
             for k in want.obs:
                 np.testing.assert_array_equal(got.obs[k], want.obs[k])

@@ -399,6 +399,14 @@ def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> N
                    obs_horizon=2, generator=torch.Generator().manual_seed(1))
     initial = [p.detach().clone() for p in ppo.policy.net.parameters()]
     actor_moved = []
+    steps = []  # every DreamStep the loop got, to recount its statistics from
+    env_step = env.step
+
+    def recorded_step(chunk: torch.Tensor):
+        steps.append(env_step(chunk))
+        return steps[-1]
+
+    env.step = recorded_step
 
     def on_iteration(iteration: int, row: dict[str, float]) -> None:
         actor_moved.append(any(not torch.equal(p, q) for p, q in zip(ppo.policy.net.parameters(), initial)))
@@ -407,14 +415,19 @@ def test_finetune_runs_in_imagination_only(monkeypatch: pytest.MonkeyPatch) -> N
     assert [row["iteration"] for row in history] == [1, 2]
     assert [row["actor_updated"] for row in history] == [0.0, 1.0]
     assert actor_moved == [False, True]  # the first iteration warms up the critic only
-    for row in history:
+    assert len(steps) == cfg.iterations * cfg.steps_per_iter
+    for i, row in enumerate(history):
         assert math.isfinite(row["value_loss"])
-        rate = row["imagined_success_rate"]
-        assert math.isnan(rate) or 0.0 <= rate <= 1.0
-        assert 0.0 <= row["success_prob_mean"] <= 1.0 and row["episodes"] >= 0
+        mine = steps[i * cfg.steps_per_iter:(i + 1) * cfg.steps_per_iter]
+        successes = int(sum(s.terminated.sum() for s in mine))
+        episodes = int(sum((s.terminated | s.truncated).sum() for s in mine))
+        # 3 chunks of 2 env steps against a limit of 4: every env ends at least one episode per iteration
+        assert row["episodes"] == episodes >= cfg.envs
+        assert 0 < successes < episodes  # the reward succeeds for some imagined states and not others
+        assert row["imagined_success_rate"] == successes / episodes  # a real number from the counts, never NaN
+        assert row["imagined_return"] == pytest.approx(float(sum(s.reward.sum() for s in mine)) / episodes)
+        assert row["success_prob_mean"] == pytest.approx(float(torch.cat([s.success_prob for s in mine]).mean()))
     assert math.isnan(history[0]["policy_loss"]) and math.isfinite(history[1]["policy_loss"])
-    # 3 chunks of 2 env steps against a limit of 4: every env ends at least one episode per iteration
-    assert all(row["episodes"] >= cfg.envs for row in history)
 
 
 def test_online_env_batch_counts_real_steps_and_resets_without_touching_other_envs() -> None:

@@ -1,7 +1,6 @@
-"""`diwa schedule`: cron + new-data deployments served against a real Prefect server on loopback."""
+"""`python -m pipelines.schedule`: cron + new-data deployments served against a real Prefect server on loopback."""
 from __future__ import annotations
 
-import argparse
 import contextlib
 import datetime
 import os
@@ -14,16 +13,16 @@ import time
 from pathlib import Path
 
 import pytest
+from dvc.repo import Repo  # DVC sets up its log handler on import: on the real stderr, not on a test's capsys one
 
 from conftest import REPO
-from diwa.cli_orchestration import add_subcommands
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from pipelines.schedule import SERVER_PID, ScheduleError, check_cron, healthy, prefect_api  # noqa: E402
+from pipelines.schedule import SERVER_PID, ScheduleError, check_cron, healthy, main, prefect_api  # noqa: E402
 
 HELLO_DAG = '''\
 stages:
@@ -46,16 +45,8 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _schedule_args(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_subcommands(parser.add_subparsers(dest="command"))
-    return parser.parse_args(["schedule", *argv])
-
-
 def hello_repo(path: Path) -> Path:
     """A git + DVC repository with this checkout's pipelines/ and a one-stage dvc.yaml."""
-    from dvc.repo import Repo
-
     path.mkdir()
     subprocess.run(["git", "init", "-q"], cwd=path, check=True)
     Repo.init(str(path)).close()
@@ -82,26 +73,28 @@ def test_bad_cron_and_unreachable_api_are_one_line_errors(tmp_path: Path, monkey
             pass
 
 
-def test_schedule_command_checks_its_flags_before_starting_anything(tmp_path: Path) -> None:
-    from diwa.cli_orchestration import cmd_schedule
-    from diwa.errors import DiwaError
-
+def test_schedule_command_checks_its_flags_before_starting_anything(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     repo = hello_repo(tmp_path / "r")
-    with pytest.raises(DiwaError, match="--cron 'daily'"):
-        cmd_schedule(_schedule_args("--repo", str(repo), "--cron", "daily"))
-    with pytest.raises(DiwaError, match="unknown stage 'nope' \\(stages: hello\\)"):
-        cmd_schedule(_schedule_args("--repo", str(repo), "--stages", "nope"))
-    with pytest.raises(DiwaError, match="no pipelines/flow.py"):
-        cmd_schedule(_schedule_args("--repo", str(_bare_dvc_repo(tmp_path / "bare"))))
+    capsys.readouterr()  # dvc init's messages
+    for args, message in ((["--cron", "daily"], "error: --cron 'daily'"),
+                          (["--stages", "nope"], "error: unknown stage 'nope' (stages: hello)"),
+                          (["--retries", "-1"], "error: --retries: must not be negative"),
+                          (["--poll-interval", "-5"], "error: --poll-interval: must be >= 0")):
+        assert main(["--repo", str(repo), *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(message) and len(err.strip().splitlines()) == 1, err
+    assert main(["--repo", str(tmp_path)]) == 2
+    assert "not inside a DVC repository" in capsys.readouterr().err
 
 
-def _bare_dvc_repo(path: Path) -> Path:
-    from dvc.repo import Repo
-
-    path.mkdir()
-    subprocess.run(["git", "init", "-q"], cwd=path, check=True)
-    Repo.init(str(path)).close()
-    return path
+def test_python_m_pipelines_schedule_runs_in_a_checkout_without_pythonpath(tmp_path: Path) -> None:
+    repo = hello_repo(tmp_path / "r")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run([sys.executable, "-m", "pipelines.schedule", "--cron", "0 3 * *"], cwd=repo, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith("error: --cron '0 3 * *': ") and len(done.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
@@ -111,10 +104,10 @@ def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server
     repo = hello_repo(tmp_path / "repo")
     port = _free_port()
     url = f"http://127.0.0.1:{port}/api"
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'm.db'}",
-               PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, "-m", "diwa.cli_orchestration", "schedule", "--repo", str(repo), "--port", str(port),
+    # as a user runs it: no PYTHONPATH, `pipelines` is the checkout's, found from the working directory
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PYTHONPATH")}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'm.db'}")
+    cmd = [sys.executable, "-m", "pipelines.schedule", "--repo", str(repo), "--port", str(port),
            "--cron", "30 4 * * 1-5", "--timezone", "Europe/Berlin", "--poll-interval", "3600",
            "--server-timeout", "150"]
     started = time.perf_counter()
@@ -124,7 +117,7 @@ def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server
     try:
         deadline = time.monotonic() + 240
         while len(deployments) < 2 and time.monotonic() < deadline:
-            assert proc.poll() is None, f"diwa schedule exited {proc.returncode}:\n{proc.stdout.read()}"
+            assert proc.poll() is None, f"pipelines.schedule exited {proc.returncode}:\n{proc.stdout.read()}"
             if healthy(url):
                 with SyncPrefectClient(api=url) as client:
                     deployments = {d.name: d for d in client.read_deployments()}
@@ -137,10 +130,10 @@ def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server
             out, _ = proc.communicate(timeout=90)
         finally:
             pid_file = repo / SERVER_PID
-            if pid_file.exists():  # the server outlived diwa schedule: clean up, the assertions below fail
+            if pid_file.exists():  # the server outlived pipelines.schedule: clean up, the assertions below fail
                 with contextlib.suppress(ProcessLookupError, ValueError):
                     os.killpg(int(pid_file.read_text()), signal.SIGKILL)
-    print(f"\ndiwa schedule: server started and deployments registered in {ready:.1f} s")
+    print(f"\npython -m pipelines.schedule: server started and deployments registered in {ready:.1f} s")
     assert set(deployments) == {"scheduled", "new-data"}, out
     cron, poll = deployments["scheduled"], deployments["new-data"]
     assert [(s.schedule.cron, s.schedule.timezone, s.active) for s in cron.schedules] == \

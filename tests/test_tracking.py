@@ -67,7 +67,7 @@ def test_stage_run_tags_params_metrics(repo: Path) -> None:
     assert tags["diwa.skill"] == "open_drawer"
     assert tags["diwa.params_hash"] == "abc123"
     assert len(tags["diwa.pipeline_run_id"]) == 32
-    assert tags["diwa.git_commit"] == "unknown" or len(tags["diwa.git_commit"].removesuffix("-dirty")) == 40
+    assert tags["diwa.git_commit"] == "unknown"  # the repo fixture is a plain folder, not a git checkout
     assert "mlflow.parentRunId" not in tags
     p = got.data.params
     assert p["policy.lr"] == "0.0001" and p["policy.hidden"] == "[256, 256]" and p["seed"] == "0"
@@ -75,7 +75,7 @@ def test_stage_run_tags_params_metrics(repo: Path) -> None:
     m = got.data.metrics
     assert m["loss"] == 0.25 and m["eval/success"] == 0.25
     assert "eval/name" not in m and "none" not in m
-    assert m["wall_time_s"] >= 0
+    assert 0 < m["wall_time_s"] < 120
     history = _client(repo).get_metric_history(run.run_id, "loss")
     assert [(h.step, h.value) for h in history] == [(3, 0.5), (4, 0.25)]
     assert "summary.json" in [a.path for a in _client(repo).list_artifacts(run.run_id)]
@@ -98,10 +98,33 @@ def test_run_name_without_skill_and_env_ids(repo: Path, monkeypatch: pytest.Monk
     client.set_terminated(parent)
 
 
+def test_git_commit_is_head_with_dirty_suffix_and_unknown_outside_git(tmp_path: Path) -> None:
+    import subprocess
+
+    from diwa.tracking import git_commit
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path / "g",
+                              check=True, capture_output=True, text=True).stdout.strip()
+
+    (tmp_path / "g").mkdir()
+    (tmp_path / "plain").mkdir()
+    git("init", "-q")
+    (tmp_path / "g" / "a.txt").write_text("one")
+    git("add", "a.txt")
+    git("commit", "-qm", "first")
+    head = git("rev-parse", "HEAD")
+    assert len(head) == 40 and git_commit(tmp_path / "g") == head
+    (tmp_path / "g" / "a.txt").write_text("two")  # a tracked file changed
+    assert git_commit(tmp_path / "g") == f"{head}-dirty"
+    assert git_commit(tmp_path / "plain") == "unknown"
+
+
 def test_concurrent_ensure_experiment(repo: Path) -> None:
     with ThreadPoolExecutor(4) as pool:
         ids = list(pool.map(lambda _: ensure_experiment("diwa-concurrent", repo), range(4)))
     assert len(set(ids)) == 1
+    assert _client(repo).get_experiment(ids[0]).name == "diwa-concurrent"  # the one experiment, really created
 
 
 def test_log_figure(repo: Path) -> None:

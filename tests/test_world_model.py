@@ -1,6 +1,8 @@
 """World model: RSSM shapes, sequence sampling, training signal, featurizer consistency, checkpoints, vision."""
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 import torch
@@ -75,11 +77,21 @@ def test_training_reduces_loss_and_resumes_from_state_dict() -> None:
         trainer.train_step(sampler.sample(8))
     last = np.mean([trainer.train_step(sampler.sample(8))["loss"] for _ in range(5)])
     assert last < 0.5 * first
-    state = trainer.state_dict()
+    buffer = io.BytesIO()
+    torch.save(trainer.state_dict(), buffer)  # a copy, as a resumed stage reads it from its checkpoint file
+    buffer.seek(0)
     resumed = WorldModelTrainer(build_world_model({"proprio": (2,), "scene": (3,)}, 2, TINY), TINY,
                                 torch.device("cpu"))
-    resumed.load_state_dict(state)
+    resumed.load_state_dict(torch.load(buffer, weights_only=True))
     assert resumed.step == trainer.step == 160
+    # weights, optimizer moments and learning-rate schedule all came back: the next step is the same step
+    batch = sampler.sample(8)
+    torch.manual_seed(1)
+    went_on = trainer.train_step(batch)
+    torch.manual_seed(1)
+    assert resumed.train_step(batch) == went_on
+    for (name, p), q in zip(trainer.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(p, q), name
 
 
 @pytest.mark.parametrize("embed_initial", [False, True])

@@ -2,8 +2,10 @@
 
   diwa experts --episodes N [--json]   success table of each skill's scripted expert
   diwa inspect FILE                    validate an HDF5 dataset and summarise it
-  diwa schedule [--cron ...]           serve the pipeline flow on a schedule and on new data (Prefect)
   diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
+
+Running the pipeline is the checkout's `pipelines` package, from the repository root:
+`python -m pipelines.flow` runs it once, `python -m pipelines.schedule` serves it on a schedule.
 """
 from __future__ import annotations
 

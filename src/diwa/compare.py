@@ -4,6 +4,8 @@ A *pipeline run* is every MLflow run sharing the tag `diwa.pipeline_run_id`: the
 (`collect_play`, `collect_demos@open_drawer`, ...) and, when the Prefect flow ran it, the parent
 run `pipeline` that holds the whole params.yaml and a snapshot of every DVC metrics file.
 Metric columns are named `<stage>[@item]/<metric>`, e.g. `collect_demos@open_drawer/expert_success_rate`.
+By default a comparison shows the headline ones only (the report's success, the world model's
+validation loss); `all_metrics` or metric globs choose among every column.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import io
 import json
 import math
 import posixpath
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -33,6 +36,16 @@ CODE_VERSION_TAG = "diwa.code_version"
 ARTIFACT_TAG = "diwa.artifact_path"
 CHAMPION = "champion"
 _PAGE = 1000
+# The headline columns: what the report stage logs (report/mean_*, report/<skill>/<policy>), the same
+# per-skill numbers in the parent's snapshot of data/report/summary.json (a flow run whose report DVC
+# skipped has only these), the evaluate stages' real success per seed (shown for skills no report
+# covers) and the world model's validation loss.
+REPORT_MEANS = ("report/mean_base", "report/mean_finetuned", "report/mean_difference")
+WORLD_MODEL_LOSS = "train_world_model/val_loss"
+POLICIES = ("base", "finetuned")
+_REPORT_SKILL = re.compile(r"report/(?P<skill>[^/]+)/(?P<policy>base|finetuned)")
+_SNAPSHOT_SKILL = re.compile(r"report/skills/(?P<skill>[^/]+)/(?P<policy>base|finetuned)/success_rate")
+_EVALUATE = re.compile(r"evaluate@(?P<skill>[^/]+)-(?P<seed>\d+)/(?P<policy>base|finetuned)/success_rate")
 
 
 class CompareError(DiwaError):
@@ -129,6 +142,8 @@ class Comparison:
     param_columns: list[str]
     metric_columns: list[str]
     derived: dict[str, dict[str, float]] = field(default_factory=dict)  # column -> run id -> value
+    sort_column: str | None = None
+    hidden: int = 0  # metric columns the runs have but the comparison does not show
 
     def value(self, run: PipelineRun, column: str) -> Any:
         """A run's value in a param or metric column (None when it has none)."""
@@ -177,11 +192,32 @@ def _sort_column(runs: Sequence[PipelineRun], sort: str) -> tuple[str, dict[str,
     return f"mean/{sort}", {f"mean/{sort}": means}
 
 
+def headline(runs: Sequence[PipelineRun]) -> tuple[list[str], dict[str, dict[str, float]]]:
+    """The default metric columns, and the values of the per-skill report columns (from either name they have)."""
+    columns = {c for r in runs for c in r.metrics}
+    report: dict[str, dict[str, float]] = {}
+    for pattern in (_REPORT_SKILL, _SNAPSHOT_SKILL):  # the stage's own name first, the snapshot's as a fallback
+        for run in runs:
+            for column, value in run.metrics.items():
+                if match := pattern.fullmatch(column):
+                    name = f"report/{match['skill']}/{match['policy']}"
+                    report.setdefault(name, {}).setdefault(run.pipeline_run_id, value)
+    reported = {c.split("/")[1] for c in report}
+    evaluated = sorted((m["skill"], int(m["seed"]), POLICIES.index(m["policy"]), c) for c in columns
+                       if (m := _EVALUATE.fullmatch(c)) and m["skill"] not in reported)
+    chosen = [*(c for c in REPORT_MEANS if c in columns),
+              *(f"report/{s}/{p}" for s in sorted(reported) for p in POLICIES if f"report/{s}/{p}" in report),
+              *(c for *_, c in evaluated), *([WORLD_MODEL_LOSS] if WORLD_MODEL_LOSS in columns else [])]
+    return chosen, report
+
+
 def compare(runs: Sequence[PipelineRun], sort: str | None = None, ascending: bool = False,
-            metrics: Sequence[str] = (), all_params: bool = False, limit: int | None = None) -> Comparison:
-    """Choose columns (params that differ, metrics matching the globs) and order runs by `sort`."""
+            metrics: Sequence[str] = (), all_params: bool = False, limit: int | None = None,
+            all_metrics: bool = False) -> Comparison:
+    """Choose columns (params that differ; headline, all or glob-matched metrics) and order runs by `sort`."""
     runs = list(runs)
     derived: dict[str, dict[str, float]] = {}
+    column = None
     if sort:
         column, derived = _sort_column(runs, sort)
         values = derived.get(column) or {r.pipeline_run_id: r.metrics[column] for r in runs if column in r.metrics}
@@ -191,11 +227,16 @@ def compare(runs: Sequence[PipelineRun], sort: str | None = None, ascending: boo
         runs = present + missing  # runs without the metric go last either way
     if limit is not None:
         runs = runs[:limit]
-    all_metrics = sorted({c for r in runs for c in r.metrics})
-    chosen = [c for c in all_metrics if not metrics or any(fnmatch.fnmatchcase(c, g) for g in metrics)]
-    metric_columns = [*derived, *chosen]
+    every = sorted({c for r in runs for c in r.metrics})
+    if metrics or all_metrics:
+        chosen = [c for c in every if all_metrics or any(fnmatch.fnmatchcase(c, g) for g in metrics)]
+    else:
+        chosen, report = headline(runs)
+        derived.update({c: v for c, v in report.items() if c in chosen})
+    metric_columns = [*([column] if column and column not in chosen else []), *chosen]
     param_columns = sorted({k for r in runs for k in r.params}) if all_params else _differing(runs)
-    return Comparison(runs, param_columns, metric_columns, derived)
+    hidden = len(set(every) - set(metric_columns))
+    return Comparison(runs, param_columns, metric_columns, derived, sort_column=column, hidden=hidden)
 
 
 def to_csv(comparison: Comparison) -> str:

@@ -6,7 +6,8 @@ import dataclasses
 import numpy as np
 
 from diwa.envs.experts import CLOSED, OPEN, Phase, WaypointExpert, make_expert
-from diwa.envs.playtable import BLOCKS, SCENE_INDEX, PlayTableEnv
+from diwa.envs.layout import BLOCKS, SCENE_INDEX
+from diwa.envs.playtable import PlayTableEnv
 
 SEGMENT_WEIGHTS = {"skill": 0.86, "block": 0.08, "free": 0.06}
 # Which scene variable moves when the play agent works on each object.

@@ -10,16 +10,12 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from diwa.envs.layout import BLOCKS, BLOCKS_DIM, JOINTS, SCENE_DIM, SCENE_INDEX  # noqa: F401  SCENE_INDEX re-exported
+from diwa.envs.skills import SKILLS
 
 ASSET = "playtable.xml"
 OBS_KEYS = ("proprio", "scene", "blocks", "rgb_static", "rgb_gripper")
 PROPRIO_DIM = 8  # ee xyz (3), palm roll/pitch/yaw (3), finger opening (1), commanded gripper (1)
-BLOCKS = ("block_red", "block_blue", "block_pink")
-JOINTS = ("drawer", "slider", "button", "switch")
-# scene = [drawer, slider, button, switch, led, bulb]; blocks = per block [x, y, z, qw, qx, qy, qz]
-SCENE_INDEX = {"drawer": 0, "slider": 1, "button": 2, "switch": 3, "led": 4, "bulb": 5}
-SCENE_DIM = len(SCENE_INDEX)
-BLOCKS_DIM = 7 * len(BLOCKS)
 
 MAX_TRANSLATION = 0.02  # metres per env step at |action| = 1
 MAX_ROTATION = 0.1      # radians per env step at |action| = 1
@@ -243,8 +239,6 @@ class PlayTableEnv(gym.Env):
         d, adr = self.data, self._ids["qpos"]
         ranges = dict(SCENE_RANGES)
         if skill is not None:
-            from diwa.envs.skills import SKILLS
-
             ranges.update(SKILLS[skill].precondition)
         for name in JOINTS:
             d.qpos[adr[name]] = rng.uniform(*ranges[name])
@@ -300,8 +294,6 @@ class PlayTableEnv(gym.Env):
     def _info(self, skill: str | None) -> dict[str, Any]:
         info: dict[str, Any] = {"start_scene": self._start_scene.copy()}
         if skill is not None:
-            from diwa.envs.skills import SKILLS
-
             info["success"] = SKILLS[skill].success(self._start_scene, self.scene_state())
         return info
 

@@ -55,10 +55,10 @@ def register(spec: EnvSpec) -> EnvSpec:
 
 
 def _playtable() -> EnvSpec:
-    from diwa.envs import experts, play, playtable, skills
+    from diwa.envs import experts, layout, play, playtable, skills
 
-    tracked = {name: ("scene", slice(i, i + 1)) for name, i in playtable.SCENE_INDEX.items()}
-    tracked.update({name: ("blocks", slice(7 * i, 7 * i + 3)) for i, name in enumerate(playtable.BLOCKS)})
+    tracked = {name: ("scene", slice(i, i + 1)) for name, i in layout.SCENE_INDEX.items()}
+    tracked.update({name: ("blocks", slice(7 * i, 7 * i + 3)) for i, name in enumerate(layout.BLOCKS)})
     return EnvSpec(
         name="playtable",
         make_env=playtable.PlayTableEnv,

@@ -6,7 +6,7 @@ from typing import Callable
 
 import numpy as np
 
-from diwa.envs.playtable import SCENE_INDEX
+from diwa.envs.layout import SCENE_INDEX
 
 DRAWER_DELTA = 0.08  # of a 0.16 m travel
 SLIDER_DELTA = 0.10  # of a 0.24 m travel

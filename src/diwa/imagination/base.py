@@ -7,7 +7,7 @@ one `step` executing one action chunk per env. The RSSM-prior env (`prior.DreamE
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Protocol, runtime_checkable
 
 import torch
 
@@ -27,6 +27,7 @@ class DreamStep:
     truncated: torch.Tensor  # (B,) bool: episode step limit reached without success
 
 
+@runtime_checkable
 class ImaginedEnv(Protocol):
     """A batch of auto-resetting episodes stepped one action chunk at a time (what fine-tuning runs PPO in)."""
 

@@ -8,21 +8,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from diwa.config import ClassifierConfig
+from diwa.nn import mlp
 from diwa.world_model.rssm import WorldModel
 
 STD_FLOOR_RATIO = 0.1  # no feature is scaled up more than 10x relative to the average feature spread
 STD_FLOOR_ABS = 1e-3  # and never by more than 1000x (constant features in the training set)
-
-
-def relu_mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
-    """Linear-ReLU blocks of the given hidden widths, then a linear output layer."""
-    blocks: list[nn.Module] = []
-    dim = in_dim
-    for width in hidden:
-        blocks += [nn.Linear(dim, width), nn.ReLU()]
-        dim = width
-    blocks.append(nn.Linear(dim, out_dim))
-    return nn.Sequential(*blocks)
 
 
 def decoded_view(world_model: WorldModel, feats: torch.Tensor, keys: Sequence[str] | None) -> torch.Tensor:
@@ -54,8 +44,8 @@ class SuccessClassifier(nn.Module):
         self.in_dim = feat_dim * (2 if start_conditioned else 1)
         self.register_buffer("mean", torch.zeros(self.in_dim))
         self.register_buffer("std", torch.ones(self.in_dim))
-        self.embedder = relu_mlp(self.in_dim, embed, embed_dim)
-        self.head = relu_mlp(embed_dim, head, 1)
+        self.embedder = mlp(self.in_dim, embed, embed_dim, act=nn.ReLU)
+        self.head = mlp(embed_dim, head, 1, act=nn.ReLU)
 
     def view(self, world_model: WorldModel, feats: torch.Tensor) -> torch.Tensor:
         """What this classifier reads of world-model features (..., D): them, or their decoded keys (..., S)."""

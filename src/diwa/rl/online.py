@@ -30,7 +30,8 @@ class RealEnvBatch:
         self.env_steps = 0
         self.elapsed = np.zeros(self.num_envs, dtype=int)
         self.state = featurizer.initial(self.num_envs)
-        self.history = torch.zeros(self.num_envs, obs_horizon, featurizer.feat_dim)
+        self.history = torch.zeros(self.num_envs, obs_horizon, featurizer.feat_dim)  # (B, To, D)
+        self.device = self.history.device
         self._obs: list[dict[str, np.ndarray]] = [{} for _ in self.envs]
 
     def _new_seed(self) -> int:
@@ -59,8 +60,10 @@ class RealEnvBatch:
         self.state = State(h, z)
         self.history[torch.from_numpy(idx)] = torch.from_numpy(feats)[:, None].repeat(1, self.obs_horizon, 1)
 
-    def reset(self) -> torch.Tensor:
+    def reset(self, starts: torch.Tensor | None = None) -> torch.Tensor:
         """Reset every env to a fresh seeded start; returns the policy's condition (B, To, D)."""
+        if starts is not None:
+            raise ValueError("real envs start from their own seeded resets, not from given start states")
         self._start_episodes(np.ones(self.num_envs, dtype=bool))
         return self.history.clone()
 

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from diwa.config import FinetuneConfig
+from diwa.nn import mlp
 from diwa.policy.diffusion import DiffusionPolicy
 
 
@@ -35,12 +36,7 @@ class Critic(nn.Module):
 
     def __init__(self, in_dim: int, hidden: list[int]) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        dim = in_dim
-        for width in hidden:
-            layers += [nn.Linear(dim, width), nn.Mish()]
-            dim = width
-        self.net = nn.Sequential(*layers, nn.Linear(dim, 1))
+        self.net = mlp(in_dim, hidden, 1, act=nn.Mish)
 
     def forward(self, cond_n: torch.Tensor) -> torch.Tensor:
         """Values (B,) of normalised conditions (B, To*D)."""

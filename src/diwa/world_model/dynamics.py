@@ -3,7 +3,7 @@
 The env's vector observations (proprio, scene) are its state, so an MLP can predict them directly,
 a residual from the chunk's first frame, for every frame of the chunk at once (no compounding
 within a chunk). On held-out play it forecasts the scene one chunk ahead 4.9x better than the
-RSSM's prior (bench/dynamics_probe.py). The RSSM stays the filter: imagined frames are fed to its
+RSSM's prior (bench/probes/dynamics_probe.py). The RSSM stays the filter: imagined frames are fed to its
 posterior, so the policy and the classifier see the features they were trained on.
 """
 from __future__ import annotations
@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from diwa.nn import mlp
+
 
 class ChunkDynamics(nn.Module):
     """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals."""
@@ -22,11 +24,7 @@ class ChunkDynamics(nn.Module):
         super().__init__()
         self.state_dim, self.chunk, self.action_dim = state_dim, chunk, action_dim
         self.hidden, self.layers = hidden, layers
-        dims = [state_dim + chunk * action_dim] + [hidden] * layers
-        blocks: list[nn.Module] = []
-        for a, b in zip(dims[:-1], dims[1:]):
-            blocks += [nn.Linear(a, b), nn.SiLU()]
-        self.net = nn.Sequential(*blocks, nn.Linear(hidden, chunk * state_dim))
+        self.net = mlp(state_dim + chunk * action_dim, [hidden] * layers, chunk * state_dim, act=nn.SiLU)
         self.register_buffer("x_mean", torch.zeros(state_dim + chunk * action_dim))
         self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))

@@ -4,6 +4,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from diwa import nn as diwa_nn
+
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
     """sign(x) * log(1 + |x|): compresses large magnitudes, identity-like near zero."""
@@ -17,13 +19,7 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 2) -> nn.Sequential:
     """`layers` hidden Linear-LayerNorm-SiLU blocks, then a linear head."""
-    blocks: list[nn.Module] = []
-    dim = in_dim
-    for _ in range(layers):
-        blocks += [nn.Linear(dim, hidden), nn.LayerNorm(hidden), nn.SiLU()]
-        dim = hidden
-    blocks.append(nn.Linear(dim, out_dim))
-    return nn.Sequential(*blocks)
+    return diwa_nn.mlp(in_dim, [hidden] * layers, out_dim, act=nn.SiLU, norm=True)
 
 
 STD_FLOOR = 0.01  # 1 cm, 0.01 rad: smaller spreads are physics jitter, not signal worth amplifying

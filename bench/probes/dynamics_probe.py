@@ -1,10 +1,10 @@
-"""Benchmark: is it the play data or the world model? A plain dynamics MLP on the true state, beside the RSSM.
+"""Probe: is it the play data or the world model? A plain dynamics MLP on the true state, beside the RSSM.
 
-    python bench/dynamics_probe.py [--skills S ...] [--episodes 10] [--start-seed 5000] [--steps 4000]
-                                   [--noise 0.3] [--dynamics data/dynamics.pt] [--threads 2]
+    python -m bench.probes.dynamics_probe [--skills S ...] [--episodes 10] [--start-seed 5000] [--steps 4000]
+                                          [--noise 0.3] [--dynamics PATH] [--threads 2]
 
 Fine-tuning needs imagination to tell a chunk that works from one that nearly works. The RSSM does
-not (the evaluate stage's branch check). This probe asks whether *any* model trained on the same play
+not (imagination_fidelity's branching). This probe asks whether *any* model trained on the same play
 could: an MLP is fitted on the play data's true low-dimensional state (proprio, scene) to predict the
 state one chunk (policy.execute actions) later, a residual, with the same episode split as the world
 model. It is then compared with the RSSM on two things:
@@ -24,24 +24,22 @@ so this bounds what the play data teaches about one-chunk contact outcomes. Not 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
+from bench.probes.common import validation_seeds
+from diwa import paths
+from diwa.config import load_stage_params
+from diwa.data.hdf5 import EpisodeReader
+from diwa.data.sequences import split_episodes
+from diwa.policy import load_policy
+from diwa.world_model.dynamics import ChunkDynamics, load_dynamics, stack_state, train_chunk_dynamics
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, repo_root, skill_spec
 
-from diwa.config import load_stage_params  # noqa: E402
-from diwa.data.hdf5 import EpisodeReader  # noqa: E402
-from diwa.data.sequences import split_episodes  # noqa: E402
-from diwa.policy import load_policy  # noqa: E402
-from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.world_model.dynamics import ChunkDynamics, load_dynamics, stack_state, train_chunk_dynamics  # noqa: E402
-from diwa.world_model.train import load_world_model  # noqa: E402
-from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
-from stages.common import make_env, repo_root, skill_spec  # noqa: E402
 
 KEYS = ("proprio", "scene")
 
@@ -174,14 +172,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--dynamics", default=None,
-                        help="a train_dynamics checkpoint (e.g. data/dynamics.pt) instead of training one here")
+                        help=f"a train_dynamics checkpoint (e.g. {paths.DYNAMICS}) instead of training one here")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     root = repo_root()
     params = load_stage_params(args.params, ["env", "demos", "world_model", "policy", "evaluate"])
-    world_model = load_world_model(str(root / WORLD_MODEL))[0].eval()
-    with EpisodeReader(root / "data/play.hdf5", kind="play", required_obs=list(KEYS)) as reader:
+    seeds = validation_seeds(params.evaluate, args.start_seed, args.episodes)
+    world_model = load_world_model(str(root / paths.WORLD_MODEL))[0].eval()
+    with EpisodeReader(root / paths.PLAY, kind="play", required_obs=list(KEYS)) as reader:
         episodes = list(reader)
     train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
                                         np.random.default_rng(params.seed))  # the world model's split
@@ -210,10 +209,9 @@ def main() -> None:
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
         env = make_env(spec, env_cfg, skill=skill)
-        policy = load_policy(str(root / f"data/policy/{run_key(skill, 0)}/base.pt"))
+        policy = load_policy(str(root / paths.policy(skill, params.seeds[0], "base")))
         row = policy_decisions(env, policy, featurizer, dynamics, spec.skills[skill].success, skill,
-                               [args.start_seed + i for i in range(args.episodes)], args.noise,
-                               params.evaluate.max_steps, params.seed)
+                               seeds, args.noise, params.evaluate.max_steps, params.seed)
         table.append(row)
         print(f"{skill:20s} {int(row['decisions'])} decisions, {int(row['real_flips'])} real flips | scene error "
               f"mlp {row['mlp_error']:.4f} rssm {row['rssm_error']:.4f} copy {row['copy_error']:.4f} | divergence "

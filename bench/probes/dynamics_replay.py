@@ -1,9 +1,9 @@
-"""Benchmark: where does the state dynamics MLP go wrong? Real base episodes replayed through it open loop.
+"""Probe: where does the state dynamics MLP go wrong? Real base episodes replayed through it open loop.
 
-    python bench/dynamics_replay.py [--skills S ...] [--episodes 20] [--start-seed 5000]
-                                    [--dynamics data/dynamics.pt] [--trace SEED]
+    python -m bench.probes.dynamics_replay [--skills S ...] [--episodes 20] [--start-seed 5000]
+                                           [--params params.yaml] [--dynamics PATH] [--trace SEED]
 
-The evaluate stage's `replay` block says how often a real failure, its actions replayed in imagination,
+imagination_fidelity's `replay` columns say how often a real failure, its actions replayed in imagination,
 is imagined a success. This says why, per episode: each base-policy episode (validation starts, never
 the evaluation ones) is run for real; its executed actions are then fed, chunk by chunk, to the dynamics
 model from the real start state, as fine-tuning's imagination does (no correction by real states). It
@@ -16,32 +16,29 @@ for real, in the prediction, or both. Not a test.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
-
-from diwa.config import load_stage_params  # noqa: E402
-from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices  # noqa: E402
-from diwa.envs.play import OBJECT_JOINT  # noqa: E402
-from diwa.envs.playtable import SCENE_INDEX  # noqa: E402
-from diwa.envs.skills import SKILLS  # noqa: E402
-from diwa.evaluation import evaluate_policy  # noqa: E402
-from diwa.policy import load_policy  # noqa: E402
-from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.world_model.train import load_world_model  # noqa: E402
-from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
-from stages.common import make_env, repo_root, skill_spec  # noqa: E402
+from bench.probes.common import validation_seeds
+from diwa import paths
+from diwa.config import load_stage_params
+from diwa.envs.play import OBJECT_JOINT
+from diwa.envs.playtable import SCENE_INDEX
+from diwa.envs.skills import SKILLS
+from diwa.evaluation import evaluate_policy
+from diwa.policy import load_policy
+from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, repo_root, skill_spec
 
 
 @torch.no_grad()
 def replay(dynamics, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """The dynamics' open-loop states (L+1, S) from a real start state (S,) under the executed actions (L, A).
 
-    A last partial chunk is padded with zero actions, as the evaluate stage's replay does; its padded
+    A last partial chunk is padded with zero actions, as imagination's replay does; its padded
     frames are dropped.
     """
     acts = torch.from_numpy(actions).float()
@@ -64,24 +61,25 @@ def one_chunk_contacts(dynamics, starts: np.ndarray, actions: np.ndarray, frames
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
     parser.add_argument("--skills", nargs="*", default=None)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--start-seed", type=int, default=5000)
-    parser.add_argument("--dynamics", default="data/dynamics.pt")
+    parser.add_argument("--dynamics", default=None, help=f"a train_dynamics checkpoint (default: {paths.DYNAMICS})")
     parser.add_argument("--trace", type=int, default=None, help="print this start seed's trajectories")
     args = parser.parse_args()
     root = repo_root()
-    params = load_stage_params(str(root / "params.yaml"), ["env", "demos", "evaluate"], [])
-    world_model, _ = load_world_model(str(root / WORLD_MODEL), "cpu")
+    params = load_stage_params(args.params, ["env", "demos", "evaluate"], [])
+    world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), "cpu")
     featurizer = Featurizer(world_model, "cpu")
-    dynamics, keys = load_dynamics(str(root / args.dynamics))
+    dynamics, keys = load_dynamics(args.dynamics or str(root / paths.DYNAMICS))
     scene = state_slices({k: world_model.obs_shapes[k][0] for k in keys}, keys)["scene"]  # its dims in the state
     env_cfg = params.env.model_copy(update={"obs_keys": list(world_model.obs_shapes)})
-    seeds = list(range(args.start_seed, args.start_seed + args.episodes))
+    seeds = validation_seeds(params.evaluate, args.start_seed, args.episodes)
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
         envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(10, len(seeds)))]
-        policy = load_policy(str(root / f"data/policy/{run_key(skill, 0)}/base.pt"), "cpu")
+        policy = load_policy(str(root / paths.policy(skill, params.seeds[0], "base")), "cpu")
         torch.manual_seed(0)
         result = evaluate_policy(envs, policy.act, featurizer, skill=skill, start_seeds=seeds,
                                  max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)

@@ -1,11 +1,11 @@
-"""Benchmark: optimisation pressure in imagination, executed for real. Does picking chunks by the imagined reward help?
+"""Probe: optimisation pressure in imagination, executed for real. Does picking chunks by the imagined reward help?
 
-    python bench/selection.py [--skills S ...] [--episodes 30] [--start-seed 5000] [--candidates 1 2 8 32]
-                              [--rewards classifier decoded_oracle] [--second-world-model PATH]
+    python -m bench.probes.selection [--skills S ...] [--episodes 30] [--start-seed 5000] [--candidates 1 2 8 32]
+                                     [--rewards classifier decoded_oracle] [--second-world-model PATH]
 
 At every decision of a real episode the base policy samples M chunks; each is imagined one chunk
 ahead from the world model's filtered features and the one the reward rates highest is executed
-(M = 1 is the base policy). `classifier` is fine-tuning's reward (params finetune), `decoded_oracle`
+(M = 1 is the base policy). `classifier` is fine-tuning's reward (params imagination), `decoded_oracle`
 the skill's success rule on the decoded imagined scene (privileged: the best a reward read from
 imagination can do). A reward fine-tuning can trust gives more real success as M grows; one that
 imagination lets the policy exploit gives less. With --second-world-model (trained on the same play
@@ -16,22 +16,18 @@ Start seeds default to the validation range, never the evaluation starts. Not a 
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
-
-from diwa.config import load_stage_params  # noqa: E402
-from diwa.policy import load_policy  # noqa: E402
-from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.world_model.train import load_world_model  # noqa: E402
-from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
-from diwa.imagination import build_reward  # noqa: E402
-from diwa.paths import classifier  # noqa: E402
-from stages.common import make_env, repo_root, skill_spec  # noqa: E402
+from bench.probes.common import validation_seeds
+from diwa import paths
+from diwa.config import load_stage_params
+from diwa.imagination import build_reward
+from diwa.policy import load_policy
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, repo_root, skill_spec
 
 
 def _filter(featurizers: list[Featurizer], states: list, obs: dict, action: np.ndarray,
@@ -92,7 +88,8 @@ def main() -> None:
     torch.set_grad_enabled(False)
     root = repo_root()
     params = load_stage_params(args.params, ["env", "demos", "evaluate"])
-    featurizers = [Featurizer(load_world_model(str(root / WORLD_MODEL))[0])]
+    seeds = validation_seeds(params.evaluate, args.start_seed, args.episodes)
+    featurizers = [Featurizer(load_world_model(str(root / paths.WORLD_MODEL))[0])]
     modes = list(args.rewards)
     if args.second_world_model:
         featurizers.append(Featurizer(load_world_model(args.second_world_model)[0]))
@@ -102,17 +99,17 @@ def main() -> None:
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
         env = make_env(spec, env_cfg, skill=skill)
-        policy = load_policy(str(root / f"data/policy/{run_key(skill, 0)}/base.pt"))
+        policy = load_policy(str(root / paths.policy(skill, params.seeds[0], "base")))
         rewards = {name: build_reward(name, featurizers[0].model, spec.skills[skill].success,
-                                      str(root / classifier(skill)), "cpu") for name in args.rewards}
+                                      str(root / paths.classifier(skill)), "cpu") for name in args.rewards}
         cells = []
         for mode in modes:
             for m in args.candidates:
                 if m == 1 and mode != modes[0]:
                     continue  # M = 1 is the base policy whatever the mode
                 torch.manual_seed(0)
-                wins = [run_episode(env, policy, featurizers, rewards, mode, m, args.start_seed + i, skill,
-                                    params.evaluate.max_steps) for i in range(args.episodes)]
+                wins = [run_episode(env, policy, featurizers, rewards, mode, m, start, skill,
+                                    params.evaluate.max_steps) for start in seeds]
                 key = ("base", 1) if m == 1 else (mode, m)
                 table.setdefault(key, []).append(float(np.mean(wins)))
                 cells.append(f"{key[0]} M={m}: {np.mean(wins):.2f}")

@@ -1,7 +1,7 @@
-"""Diagnostic: policies in the real simulator and in imagination, from validation starts (not the evaluation ones).
+"""Probe: policies in the real simulator and in imagination, from validation starts (not the evaluation ones).
 
-    python bench/validation_starts.py [--skills ...] [--policies base finetuned '/path/{skill}/online.pt']
-                                      [--start-seed 5000] [--episodes 50] [--repeats 4] [--params params.yaml]
+    python -m bench.probes.validation_starts [--skills ...] [--policies base finetuned '/path/{skill}/online.pt']
+                                            [--start-seed 5000] [--episodes 50] [--repeats 4] [--params params.yaml]
 
 For each skill and each policy file data/policy/<skill>/seed<N>/<name>.pt (or a path with {skill}),
 it runs `--episodes` real episodes from seeds start_seed + i, then imagines the same policy from the
@@ -19,24 +19,20 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's stages package
-
-from diwa.config import load_stage_params, resolve_device  # noqa: E402
-from diwa.evaluation import evaluate_from_starts, imagination_calibration  # noqa: E402
-from diwa.policy import load_policy  # noqa: E402
-from diwa.world_model.featurizer import Featurizer  # noqa: E402
-from diwa.world_model.train import load_world_model  # noqa: E402
-from diwa.paths import WORLD_MODEL, run_key  # noqa: E402
-from diwa.imagination import build_imagination  # noqa: E402
-from diwa.paths import DYNAMICS, classifier  # noqa: E402
-from stages.common import make_env, repo_root, skill_spec  # noqa: E402
-from stages.evaluate import imagine_from_real_starts  # noqa: E402  the evaluate stage's imagination, unchanged
+from bench.probes.common import cell, policy_path, validation_seeds
+from diwa import paths
+from diwa.config import load_stage_params, resolve_device
+from diwa.evaluation import evaluate_from_starts, imagination_calibration
+from diwa.imagination import build_imagination
+from diwa.policy import load_policy
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, repo_root, skill_spec
+from stages.evaluate import imagine_from_real_starts  # the evaluate stage's imagination, unchanged
 
 
 def main() -> None:
@@ -56,14 +52,11 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
     root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
-    if args.start_seed < params.evaluate.start_seed + params.evaluate.episodes and \
-            args.start_seed + args.episodes > params.evaluate.start_seed:
-        raise SystemExit(f"--start-seed {args.start_seed}: overlaps the evaluation starts "
-                         f"({params.evaluate.start_seed}..{params.evaluate.start_seed + params.evaluate.episodes - 1})")
+    validation_seeds(params.evaluate, args.start_seed, args.episodes)
     cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
                                              "imagined_repeats": args.repeats})
     device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     featurizer = Featurizer(model, device)
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     means: dict[str, list[float]] = {name: [] for name in args.policies}
@@ -75,24 +68,19 @@ def main() -> None:
         envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(cfg.num_envs, args.episodes))]
         real, imagined = {}, {}
         for name in args.policies:
-            path = name.format(skill=skill) if "{skill}" in name else str(root / f"data/policy/{run_key(skill, seed)}/{name}.pt")
-            policy = load_policy(path, device)
+            policy = load_policy(str(policy_path(root, name, skill, seed)), device)
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=seed)
             torch.manual_seed(seed)
             imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
-                                            classifier_path=str(root / classifier(skill)),
-                                            dynamics_path=str(root / DYNAMICS), execute=policy.cfg.execute,
+                                            classifier_path=str(root / paths.classifier(skill)),
+                                            dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
                                             obs_horizon=policy.cfg.obs_horizon, device=device)
             imagined = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
             rates = imagination_calibration(result.successes, imagined.cpu().numpy())
             real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
             means[name].append(real[name])
-
-            def fmt(v: float | None) -> str:
-                return "—" if v is None else f"{v:.2f}"
-
             print(f"{skill:20s} {name[-12:]:12s} {real[name]:6.2f} {imagined[name]:9.2f} "
-                  f"{fmt(rates['given_real_success']):>14s} {fmt(rates['given_real_failure']):>16s}", flush=True)
+                  f"{cell(rates['given_real_success'], 14)} {cell(rates['given_real_failure'], 16)}", flush=True)
         if len(args.policies) > 1:
             skills += 1
             for a, b in itertools.combinations(args.policies, 2):

@@ -1,0 +1,1 @@
+"""Research probes: what imagination gets right and wrong, on validation starts; `python -m bench.probes.<name>`."""

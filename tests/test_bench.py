@@ -1,0 +1,76 @@
+"""bench/: every benchmark and probe parses its flags; the probes' shared helpers; imagination_fidelity end to end
+at a tiny scale (untrained models, the RSSM prior with the decoded-scene oracle, so no trained artifacts)."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bench.probes.common import cell, policy_path, validation_seeds
+from diwa.config import EvaluateConfig, PolicyConfig, WorldModelConfig, load_stage_params
+from diwa.envs import get_env_spec
+from diwa.envs.playtable import PlayTableEnv
+from diwa.policy import build_policy
+from diwa.policy.train import policy_checkpoint
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import build_world_model
+
+REPO = Path(__file__).resolve().parents[1]
+MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imagination",
+           "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
+           "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity"]
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_every_benchmark_and_probe_parses_help(module: str, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture) -> None:
+    monkeypatch.setattr(sys, "argv", [module, "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        importlib.import_module(module).main()
+    assert exit_.value.code == 0 and "usage:" in capsys.readouterr().out
+
+
+def test_validation_seeds_refuse_the_evaluation_starts() -> None:
+    evaluate = EvaluateConfig(start_seed=1000, episodes=50)
+    assert validation_seeds(evaluate, 5000, 3) == [5000, 5001, 5002]
+    assert validation_seeds(evaluate, 950, 50) == list(range(950, 1000))  # ends just before 1000
+    for start, n in ((1049, 1), (990, 11), (0, 2000)):
+        with pytest.raises(SystemExit, match="overlaps the evaluation starts"):
+            validation_seeds(evaluate, start, n)
+
+
+def test_policy_path_and_cell() -> None:
+    assert policy_path(Path("/r"), "base", "open_drawer", 2) == Path("/r/data/policy/open_drawer/seed2/base.pt")
+    assert policy_path(Path("/r"), "/x/{skill}/online.pt", "open_drawer", 2) == Path("/x/open_drawer/online.pt")
+    assert cell(None) == "     —" and cell(0.5, 0) == "0.50"
+
+
+def test_imagination_fidelity_probes_a_tiny_skill(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from bench.probes.imagination_fidelity import Skill, probe_skill
+
+    torch.manual_seed(0)
+    model = build_world_model({"proprio": (8,), "scene": (6,)}, 7, WorldModelConfig(deter=8, stoch=2, classes=2,
+                                                                                      hidden=16))
+    featurizer = Featurizer(model)
+    cfg = PolicyConfig(backbone="mlp", hidden=[16, 16], denoising_steps=3, chunk=2, execute=2, time_dim=8)
+    policy = build_policy(cfg, featurizer.feat_dim, 7, seed=0)
+    torch.save(policy_checkpoint(policy, cfg, featurizer.feat_dim, 7), tmp_path / "open_drawer.pt")
+    params = load_stage_params(REPO / "params.yaml", ["env", "demos", "evaluate", "imagination"],
+                               ["imagination.dynamics=rssm", "imagination.reward=decoded_oracle"])
+    evaluate = params.evaluate.model_copy(update={"episodes": 2, "start_seed": 5000, "max_steps": 6,
+                                                  "imagined_repeats": 2})
+    envs = [PlayTableEnv(obs_keys=("proprio", "scene"), skill="open_drawer") for _ in range(2)]
+    skill = Skill("open_drawer", get_env_spec("playtable"), envs, featurizer, params, evaluate, 0, tmp_path)
+    args = argparse.Namespace(noise=[0.3], branch_noise=0.3, follow_chunks=1)
+    out = probe_skill(skill, [str(tmp_path / "{skill}.pt")], args, [5000])
+    row = out["policies"][str(tmp_path / "{skill}.pt")]
+    assert set(row) == {"real", "imagined", "replay", "filtered"} and row["real"]["episodes"] == 2
+    assert row["imagined"]["repeats"] == 2 and row["filtered"]["repeats"] == 1
+    assert [level["noise"] for level in out["sensitivity"]] == [0.3]
+    assert out["branching"]["points"] >= 1 and out["branching"]["episodes"] == 1
+    printed = capsys.readouterr().out
+    assert "== open_drawer" in printed and "action noise 0.3" in printed and "branched" in printed
