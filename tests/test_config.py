@@ -26,9 +26,11 @@ def _write(tmp_path: Path, mutate: dict[str, dict[str, object]] | None = None, t
 
 def test_repo_params_load() -> None:
     params = load_params(REPO_PARAMS)
-    assert isinstance(params, Params)
-    assert params.env.name == "playtable"
-    assert params.finetune.ft_denoising_steps <= params.policy.denoising_steps
+    raw = yaml.safe_load(REPO_PARAMS.read_text())
+    assert params.env.name == raw["env"]["name"] == "playtable"
+    assert params.finetune.ft_denoising_steps == raw["finetune"]["ft_denoising_steps"]
+    assert params.imagination.dynamics == raw["imagination"]["dynamics"]
+    assert params.demos.skills == raw["demos"]["skills"] and len(params.demos.skills) == 8
 
 
 def test_unknown_key_names_path_and_allowed(tmp_path: Path) -> None:
@@ -204,7 +206,7 @@ def test_resolve_device() -> None:
     import torch
 
     assert resolve_device("cpu") == torch.device("cpu")
-    assert resolve_device("auto").type in ("cpu", "cuda")
+    assert resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="CUDA is not available"):
             resolve_device("cuda")

@@ -253,7 +253,7 @@ def test_flow_cli_rejects_bad_input_in_one_line(tmp_path: Path, capsys: pytest.C
                           (["--max-workers", "0"], "error: --max-workers: must be at least 1"),
                           (["--retries", "-1"], "error: --retries: must not be negative"),
                           (["--retry-delay", "-1"], "error: --retry-delay: must not be negative"),
-                          (["--params-set", "seed=1"], "error: "),  # no params.yaml in this repo
+                          (["--params-set", "seed=1"], f"error: {repo / 'params.yaml'}: file not found"),
                           (["--task-runner", "threads", "--dask-address", "tcp://127.0.0.1:1"],
                            "error: --dask-address needs --task-runner dask")):
         assert main(["--repo", str(repo), *args]) == 2

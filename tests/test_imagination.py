@@ -8,8 +8,8 @@ import torch
 
 from diwa.config import ClassifierConfig, ImaginationConfig, WorldModelConfig
 from diwa.errors import ConfigError
-from diwa.imagination import (DreamEnv, ImaginedEnv, StateDreamEnv, build_imagination, imagined_successes,
-                              state_imagined_successes)
+from diwa.imagination import (DreamEnv, Imagination, ImaginedEnv, StateDreamEnv, build_imagination,
+                              imagined_successes, state_imagined_successes)
 from diwa.reward import build_classifier, classifier_checkpoint
 from diwa.world_model.dynamics import ChunkDynamics, dynamics_checkpoint
 from diwa.world_model.train import build_world_model
@@ -69,7 +69,7 @@ def test_every_env_batch_satisfies_the_imagined_env_protocol(parts: dict) -> Non
 def test_the_state_imagination_is_the_state_env_with_the_classifier_and_the_configured_rule(parts: dict) -> None:
     imagination = _build(parts, success_threshold=0.3)
     assert imagination.state_keys == ["proprio", "scene"] and imagination.success_threshold == 0.3
-    assert imagination.state_reward is None and imagination.reward_fn is not None
+    assert imagination.state_reward is None  # the classifier reads the filtered features
     got = imagination.successes(_push, parts["feats"], parts["states"], repeats=2, max_episode_steps=6, execute=CHUNK)
     kwargs = dict(model=parts["model"], dynamics=imagination.dynamics, obs_keys=("proprio", "scene"),
                   reward_fn=imagination.reward_fn, success_threshold=0.3)
@@ -79,12 +79,21 @@ def test_the_state_imagination_is_the_state_env_with_the_classifier_and_the_conf
 
 
 def test_the_rssm_imagination_rolls_the_prior_and_has_no_state(parts: dict) -> None:
-    imagination = _build(parts, dynamics="rssm", success_frames=2)
-    assert imagination.dynamics is None and imagination.state_keys is None
-    got = imagination.successes(_push, parts["feats"], None, repeats=1, max_episode_steps=6, execute=CHUNK)
-    want = imagined_successes(parts["model"], imagination.reward_fn, _push, parts["feats"], repeats=1,
-                              max_episode_steps=6, execute=CHUNK, success_frames=2)
-    assert torch.equal(got, want)
+    built = _build(parts, dynamics="rssm", success_frames=2)
+    assert built.dynamics is None and built.state_keys is None and built.success_frames == 2
+
+    def every_other(feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:  # 1 on odd rows of (B*k, D)
+        return (torch.arange(len(feats)) % 2 == 1).float()
+
+    outcomes = {}
+    for frames in (1, 2):  # k = 1: envs 1, 3, ... succeed at once; k = 2: the weakest of each pair is 0
+        imagination = Imagination(parts["model"], None, ("proprio", "scene"), every_other, None, 0.5, frames)
+        outcomes[frames] = imagination.successes(_push, parts["feats"], None, repeats=1, max_episode_steps=6,
+                                                 execute=CHUNK)
+        want = imagined_successes(parts["model"], every_other, _push, parts["feats"], repeats=1,
+                                  max_episode_steps=6, execute=CHUNK, success_frames=frames)
+        assert torch.equal(outcomes[frames], want)
+    assert outcomes[1].tolist() == [[False, True, False]] and outcomes[2].tolist() == [[False, False, False]]
 
 
 def test_the_decoded_oracle_with_state_dynamics_reads_the_imagined_scene(parts: dict) -> None:

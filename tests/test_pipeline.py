@@ -17,6 +17,7 @@ import yaml
 
 from conftest import copy_repo
 from diwa.data.hdf5 import EpisodeReader
+from diwa.evaluation import wilson_interval
 
 TINY = {"play": {"episodes": 3, "steps_per_episode": 60},
         "demos": {"skills": ["open_drawer", "turn_on_led"], "episodes": 3},
@@ -106,8 +107,10 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
             evaluation = json.loads((work / f"data/metrics/eval/{key}.json").read_text())
             for name in ("base", "finetuned"):
                 e = evaluation[name]
-                assert e["episodes"] == 3 and 0 <= e["ci_low"] <= e["success_rate"] <= e["ci_high"] <= 1
-                assert 0 <= e["imagination"]["imagined_success_rate"] <= 1 and e["imagination"]["repeats"] == 4
+                assert e["episodes"] == 3 and e["success_rate"] == sum(e["per_episode_success"]) / 3
+                assert (e["ci_low"], e["ci_high"]) == pytest.approx(wilson_interval(e["successes"], 3))
+                imagined = e["imagination"]["imagined_success_rate"] * 12  # 3 starts x 4 repeats
+                assert e["imagination"]["repeats"] == 4 and imagined == pytest.approx(round(imagined))
             assert (work / f"data/policy/{key}/finetuned.pt").exists()
         base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
         base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
@@ -122,7 +125,10 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
     online_eval = json.loads((work / "data/metrics/finetune/turn_on_led/online-seed0.json").read_text())["evaluation"]
     assert online_eval["episodes"] == 3 and online_eval["start_seeds"] == evaluation["start_seeds"]  # evaluate's starts
-    assert 0 <= online["online_success_rate"] <= 1 and online["online_evaluated_seeds"] == 2
+    online_evals = [json.loads((work / f"data/metrics/finetune/turn_on_led/online-seed{s}.json").read_text())
+                    ["evaluation"] for s in (0, 1)]
+    assert online["online_success_rate"] == sum(o["successes"] for o in online_evals) / 6
+    assert online["online_evaluated_seeds"] == 2
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)

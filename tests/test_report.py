@@ -36,7 +36,8 @@ def test_two_seeds_are_pooled_per_skill_with_their_spread(tmp_path: Path) -> Non
     a = rows["a"]
     assert a["base"]["successes"] == 30 and a["base"]["episodes"] == 100 and a["base"]["success_rate"] == 0.3
     assert a["difference"]["value"] == pytest.approx(0.1)
-    assert a["difference"]["ci_low"] < 0.1 < a["difference"]["ci_high"]
+    # Newcombe's interval from the Wilson intervals of 30/100 and 40/100, worked by hand
+    assert (a["difference"]["ci_low"], a["difference"]["ci_high"]) == pytest.approx((-0.031893, 0.227174), abs=1e-5)
     assert a["difference"]["seed_sd"] == pytest.approx(0.2 / 2 ** 0.5)  # sd of (+0.2, 0.0)
     assert a["by_seed"]["1"] == {"base": 0.4, "finetuned": 0.4, "difference": 0.0}
     assert a["imagined_at_eval"] == {"base": 0.9, "finetuned": 0.9}
