@@ -29,6 +29,7 @@ from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 from diwa.config import TrackingConfig
 from diwa.errors import DiwaError
 from pipelines.dag import DagStage, changed_stages, data_fingerprint, find_root, load_dag, select_stages
+from pipelines.lifeline import start_ephemeral_api
 from pipelines.params import apply_params_set
 from pipelines.runs import finish_parent_run, last_fingerprint, start_parent_run, tracking_config
 from pipelines.stage import Outcome, run_stage_process
@@ -142,6 +143,9 @@ def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selec
     try:
         outcomes, errors = run_dag(selected, root, parent.env, retries, retry_delay_s)
         status = "FAILED" if errors else "FINISHED"
+    except KeyboardInterrupt:  # Ctrl-C
+        status = "KILLED"
+        raise
     finally:
         finish_parent_run(parent, root, dag, outcomes, data_fingerprint(root).digest, status)
     return outcomes, errors
@@ -236,7 +240,10 @@ def check_inputs(repo: str | None, stages: Sequence[str] | None, params_set: Seq
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: run the flow once; exit 0 if every stage succeeded, 1 if one failed, 2 on bad input."""
+    """Command line: run the flow once; exit 0 if every stage succeeded, 1 if one failed, 2 on bad input.
+
+    The temporary Prefect server (without PREFECT_API_URL) ends with this process, however it ends (SIGKILL too).
+    """
     parser = argparse.ArgumentParser(prog="python -m pipelines.flow", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--stages", nargs="+", metavar="NAME",
@@ -255,6 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DiwaError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    start_ephemeral_api()  # now rather than at the first API call, so that it is tied to this process
     state = flow_fn(repo=str(root), stages=args.stages, params_set=args.params_set, retries=args.retries,
                     retry_delay_s=args.retry_delay, return_state=True)
     if not state.is_completed():

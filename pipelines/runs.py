@@ -12,7 +12,8 @@ import yaml
 
 from diwa.compare import PIPELINE_ID_TAG, PIPELINE_KIND, RUN_KIND_TAG, snapshot_key
 from diwa.config import TrackingConfig
-from diwa.tracking import StageRun, flatten, git_commit, init_store, tracking_uri
+from diwa.tracking import (StageRun, close_stale_runs, flatten, git_commit, init_store, open_store, process_tags,
+                           tracking_uri)
 from pipelines.dag import DagStage
 
 if TYPE_CHECKING:
@@ -69,16 +70,18 @@ class ParentRun:
 
 
 def _client(root: Path, cfg: TrackingConfig) -> tuple[MlflowClient, str]:
-    import mlflow
-
-    experiment_id = init_store(root, cfg)  # creates/migrates the store once, before stages run in parallel
-    return mlflow.MlflowClient(tracking_uri=tracking_uri(root, cfg.tracking_uri)), experiment_id
+    experiment_id = init_store(root, cfg)  # creates/migrates the store under its lock, before stages run in parallel
+    return open_store(tracking_uri(root, cfg.tracking_uri)), experiment_id
 
 
 def start_parent_run(root: Path, cfg: TrackingConfig, pipeline_run_id: str, tags: Mapping[str, str]) -> ParentRun:
-    """Initialise the tracking store and open the run `pipeline` that every stage run becomes a child of."""
+    """Initialise the tracking store and open the run `pipeline` that every stage run becomes a child of.
+
+    Parent runs left RUNNING by a flow process that is gone (killed) are marked KILLED first.
+    """
     client, experiment_id = _client(root, cfg)
-    all_tags = {RUN_KIND_TAG: PIPELINE_KIND, PIPELINE_ID_TAG: pipeline_run_id,
+    close_stale_runs(client, experiment_id, {RUN_KIND_TAG: PIPELINE_KIND})
+    all_tags = {**process_tags(), RUN_KIND_TAG: PIPELINE_KIND, PIPELINE_ID_TAG: pipeline_run_id,
                 "diwa.git_commit": git_commit(root), **tags}
     run = client.create_run(experiment_id, run_name="pipeline", tags=all_tags)
     return ParentRun(client, run.info.run_id, experiment_id, pipeline_run_id, time.perf_counter())

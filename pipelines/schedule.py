@@ -10,7 +10,8 @@ Two deployments of the one flow `diwa-pipeline`:
                            `dvc add`-ed data) with the one the last pipeline run recorded in MLflow,
                            and runs the pipeline only when it changed.
 The ephemeral API cannot schedule, so without PREFECT_API_URL this starts `prefect server start`
-on loopback, waits until it is healthy, serves, and stops the server on exit (SIGINT or SIGTERM).
+on loopback, waits until it is healthy, serves, and stops the server on exit (SIGINT or SIGTERM), or
+by a watchdog process when this one is gone without stopping it (SIGKILL).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from typing import Any
 
 from diwa.errors import DiwaError
 from pipelines.flow import add_runner_arguments, build_flow, check_inputs, check_runner_arguments
+from pipelines.lifeline import tie_to_this_process
 
 DEFAULT_CRON = "0 3 * * *"
 DEFAULT_PORT = 4200
@@ -114,6 +116,7 @@ def prefect_api(root: Path, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
         proc = subprocess.Popen([str(Path(sys.executable).parent / "prefect"), "server", "start", "--host", host,
                                  "--port", str(port)], stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True)  # telemetry off: pipelines/__init__
+    tie_to_this_process(proc.pid, group=True)  # stopped even if this process is SIGKILLed (no `finally` then)
     pid_path = root / SERVER_PID
     pid_path.write_text(f"{proc.pid}\n")
     try:

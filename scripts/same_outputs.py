@@ -19,7 +19,13 @@ import h5py
 import numpy as np
 import torch
 
-TIMING_KEYS = ("seconds", "wall_seconds", "rollout_seconds", "time", "elapsed")
+METADATA = ("params_hash", "world_model_digest")  # hashes of the config and of upstream files, not outputs
+
+
+def _ignored(key: str) -> bool:
+    """Timings, rates per second and metadata hashes: they differ between any two runs or configs."""
+    leaf = key.split(".")[-1]
+    return leaf in METADATA or leaf.endswith(("seconds", "_per_s", "_digest")) or leaf in ("time", "elapsed")
 
 
 def _flat(obj: Any, prefix: str = "") -> dict[str, Any]:
@@ -47,15 +53,15 @@ def _equal(a: Any, b: Any) -> bool:
     return a == b
 
 
-def _compare_entries(old: dict[str, Any], new: dict[str, Any], ignore: tuple[str, ...] = ()) -> tuple[list, list]:
-    """(numbers that differ, keys only on one side)."""
-    skip = lambda k: any(part in ignore for part in k.split("."))  # noqa: E731
-    differ = [k for k in old.keys() & new.keys() if not skip(k) and not _equal(old[k], new[k])]
+def _compare_entries(old: dict[str, Any], new: dict[str, Any]) -> tuple[list, list]:
+    """(numbers that differ, keys only on one side); timings and metadata hashes are not compared."""
+    differ = [k for k in old.keys() & new.keys() if not _ignored(k) and not _equal(old[k], new[k])]
     only = sorted(f"-{k}" for k in old.keys() - new.keys()) + sorted(f"+{k}" for k in new.keys() - old.keys())
     return sorted(differ), only
 
 
 def _h5(path: Path) -> dict[str, Any]:
+    """Every dataset's array and every attribute (`group@name`) of an HDF5 file."""
     out: dict[str, Any] = {}
     with h5py.File(path, "r") as f:
         f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
@@ -74,18 +80,15 @@ def compare(old: Path, new: Path) -> tuple[str, bool]:
     suffix = old.suffix
     if suffix == ".pt":
         a, b = (_flat(torch.load(p, weights_only=True, map_location="cpu")) for p in (old, new))
-        kind, ignore = "tensors", ()
+        kind = "tensors"
     elif suffix == ".hdf5":
-        a, b, kind, ignore = _h5(old), _h5(new), "datasets", ()
-        for d in (a, b):  # digests of upstream files and timestamps are metadata
-            for k in [k for k in d if k.endswith(("_digest", "created"))]:
-                d.pop(k)
+        a, b, kind = _h5(old), _h5(new), "datasets"
     elif suffix == ".json":
         a, b = (_flat(json.loads(p.read_text())) for p in (old, new))
-        kind, ignore = "values", TIMING_KEYS
+        kind = "values"
     else:
         return "bytes differ (not compared)", False
-    differ, only = _compare_entries(a, b, ignore)
+    differ, only = _compare_entries(a, b)
     extra = f" (keys {', '.join(only[:8])}{' ...' if len(only) > 8 else ''})" if only else ""
     if differ:
         return f"DIFFERENT: {', '.join(differ[:6])}{' ...' if len(differ) > 6 else ''}{extra}", True

@@ -12,7 +12,7 @@ from typing import Any, Callable, Sequence
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from diwa.atomic_files import replaced_atomically
-from diwa.errors import DiwaError
+from diwa.errors import ConfigError, DataError, DiwaError
 
 
 
@@ -59,6 +59,31 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
                          **kwargs)
 
 
+def read_metrics(root: Path, rel: str, stage: str) -> dict[str, Any] | None:
+    """A metrics JSON (None when absent); a one-line DataError naming the stage to re-run when it is unreadable."""
+    path = root / rel
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise DataError(f"{rel}: not valid JSON (empty or cut short); re-run stage {stage}") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{rel}: not a JSON object; re-run stage {stage}")
+    return data
+
+
+def require_keys(data: dict[str, Any], keys: Sequence[str], rel: str, stage: str) -> dict[str, Any]:
+    """`data` itself, after checking it has every dotted key (a one-line DataError naming the first one missing)."""
+    for key in keys:
+        node: Any = data
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise DataError(f"{rel}: incomplete, no {key!r}; re-run stage {stage}")
+            node = node[part]
+    return data
+
+
 def write_text(path: Path, text: str) -> None:
     """Write a text file atomically (temporary file, then rename)."""
     with replaced_atomically(path) as tmp:
@@ -85,6 +110,8 @@ def skill_argument(what: str, seeded: bool = False) -> Callable[[argparse.Argume
 
 def seeded_params(params: Any, seed: int | None) -> Any:
     """The stage's params with `seed` set to this run's seed (the first of `seeds` when not given)."""
+    if seed is not None and seed < 0:
+        raise ConfigError(f"--seed: must be >= 0, got {seed} (params seeds: {params.seeds})")
     return params.model_copy(update={"seed": params.seeds[0] if seed is None else seed})
 
 

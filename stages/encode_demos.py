@@ -26,14 +26,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
     device = resolve_device(params.device)
-    model, ckpt = load_world_model(str(root / paths.WORLD_MODEL), device)
+    model, ckpt = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     source = root / paths.demos(args.skill)
     phash = params_hash(params, ["env"])
     section = {"seed": params.seed, "device": params.device, "skill": args.skill}
     with stage_run("encode_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
                    params_hash=phash) as run, \
-            EpisodeReader(source, kind="demos", required_obs=list(model.obs_shapes)) as reader:
+            EpisodeReader(source, kind="demos", skill=args.skill, required_obs=list(model.obs_shapes)) as reader:
         attrs = {"world_model_digest": file_digest(root / paths.WORLD_MODEL), "feat_dim": featurizer.feat_dim,
                  "source": str(source.relative_to(root))}
         out = root / paths.latents(args.skill)

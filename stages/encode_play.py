@@ -25,7 +25,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
     device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     keys = list(model.obs_shapes)
     phash = params_hash(params, ["env"])

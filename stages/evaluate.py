@@ -24,6 +24,7 @@ from diwa.compare import register_policy
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.evaluation import EvalResult, evaluate_from_starts, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
+from diwa.guards import CheckpointError, rerun_hint
 from diwa.imagination import Imagination, build_imagination
 from diwa.policy import load_policy
 from diwa.tracking import git_commit, stage_run
@@ -34,6 +35,7 @@ from stages.common import (make_env, parse_args, progress, repo_root, run_main, 
                            skill_spec, write_json)
 
 POLICIES = ("base", "finetuned")
+MADE_BY = {"base": "pretrain_policy", "finetuned": "finetune"}  # the stage that writes each policy
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -48,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         select_backend(params.env.render_backend)
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     obs_keys = list(model.obs_shapes)
     env_cfg = params.env.model_copy(update={"obs_keys": obs_keys})
@@ -56,15 +58,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     seeds = [cfg.start_seed + i for i in range(cfg.episodes)]
     present = [name for name in POLICIES if (root / paths.policy(skill, params.seed, name)).exists()]
     if "base" not in present:
-        raise FileNotFoundError(f"{paths.policy(skill, params.seed, 'base')}: no base policy to evaluate "
-                                "(run pretrain_policy)")
+        raise CheckpointError(f"{paths.policy(skill, params.seed, 'base')}: no such file"
+                              f"{rerun_hint(MADE_BY['base'], missing=True)}")
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]], "imagination_dynamics": params.imagination.dynamics}
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
         imagination: Imagination | None = None
         for name in present:
-            policy = load_policy(str(root / paths.policy(skill, params.seed, name)), device)
+            policy = load_policy(str(root / paths.policy(skill, params.seed, name)), device, made_by=MADE_BY[name])
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
             start = time.perf_counter()
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=params.seed,

@@ -55,14 +55,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
-    world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
+    world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     world_model.requires_grad_(False)
-    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device)
+    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
     imagination = build_imagination(params.imagination, world_model, success=spec.skills[skill].success,
                                     classifier_path=str(root / paths.classifier(skill)),
                                     dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
                                     obs_horizon=policy.cfg.obs_horizon, device=device)
-    feats, states = demo_starts(root / paths.latents(skill), root / paths.demos(skill), imagination.state_keys)
+    feats, states = demo_starts(root / paths.latents(skill), root / paths.demos(skill), imagination.state_keys,
+                                skill=skill)
     env = imagination.env(torch.from_numpy(feats).to(device),
                           None if states is None else torch.from_numpy(states).to(device),
                           num_envs=cfg.envs, max_episode_steps=cfg.max_episode_steps,

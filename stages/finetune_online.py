@@ -11,7 +11,6 @@ finetune.iterations) that is the same PPO with a perfect world model and reward.
 """
 from __future__ import annotations
 
-import json
 import time
 from typing import Any, Sequence
 
@@ -20,6 +19,7 @@ import torch
 
 from diwa import paths
 from diwa.config import EnvConfig, load_stage_params, params_hash, resolve_device
+from diwa.errors import DataError
 from diwa.evaluation import evaluate_from_starts
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.policy.diffusion import DiffusionPolicy
@@ -29,8 +29,8 @@ from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (make_env, parse_args, progress, repo_root, run_main, save_torch, seeded_params,
-                           skill_argument, skill_spec, write_json)
+from stages.common import (make_env, parse_args, progress, read_metrics, repo_root, require_keys, run_main, save_torch,
+                           seeded_params, skill_argument, skill_spec, write_json)
 
 MATCH_WINDOW = 3  # iterations whose training episodes are pooled before comparing with the target
 
@@ -44,10 +44,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     spec = skill_spec(params.env.name, skill)
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
-    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device)
-    target = json.loads((root / paths.metrics("eval", key)).read_text())["finetuned"]["success_rate"]
+    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
+    rel, stage = paths.metrics("eval", key), f"evaluate@{skill}-{params.seed}"
+    evaluation = read_metrics(root, rel, stage)
+    if evaluation is None:
+        raise DataError(f"{rel}: no evaluation to match (run stage {stage})")
+    target = require_keys(evaluation, ["finetuned.success_rate"], rel, stage)["finetuned"]["success_rate"]
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(online.envs)]
     env = RealEnvBatch(envs, featurizer, skill=skill, max_episode_steps=cfg.max_episode_steps,

@@ -39,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg, root, skill = params.policy, repo_root(), args.skill
     key = paths.run_key(skill, params.seed)
     device = resolve_device(params.device)
-    with EpisodeReader(root / paths.latents(skill), kind="latents", required_obs=["features"]) as reader:
+    with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill, required_obs=["features"]) as reader:
         demos = list(reader)
     cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
                                 cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)

@@ -20,46 +20,22 @@ from diwa.config import load_stage_params
 from diwa.errors import DataError
 from diwa.evaluation import difference_interval, wilson_interval
 from diwa.tracking import stage_run
-from stages.common import parse_args, repo_root, run_main, save_figure, write_json, write_text
+from stages.common import (parse_args, read_metrics, repo_root, require_keys, run_main, save_figure, write_json,
+                           write_text)
 
 SUCCESS_PLOT = paths.plot("report_success")
 IMAGINED_PLOT = paths.plot("report_imagined_vs_real")
 _COUNTS = ("success_rate", "successes", "episodes")  # what pooling needs of an evaluated policy
 
 
-def _read(root: Path, rel: str, stage: str) -> dict[str, Any] | None:
-    """A metrics JSON (None when absent); a one-line DataError naming the stage to re-run when it is unreadable."""
-    path = root / rel
-    if not path.exists():
-        return None
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise DataError(f"{rel}: not valid JSON (empty or cut short); re-run stage {stage}") from None
-    if not isinstance(data, dict):
-        raise DataError(f"{rel}: not a JSON object; re-run stage {stage}")
-    return data
-
-
-def _require(data: dict[str, Any], keys: Sequence[str], rel: str, stage: str) -> dict[str, Any]:
-    """`data` itself, after checking it has every dotted key (a one-line DataError naming the first one missing)."""
-    for key in keys:
-        node: Any = data
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                raise DataError(f"{rel}: incomplete, no {key!r}; re-run stage {stage}")
-            node = node[part]
-    return data
-
-
 def _evaluation(root: Path, skill: str, seed: int) -> dict[str, Any]:
     """One seed's evaluation metrics, checked for the counts the report pools."""
     rel, stage = paths.metrics("eval", paths.run_key(skill, seed)), f"evaluate@{skill}-{seed}"
-    evaluation = _read(root, rel, stage)
+    evaluation = read_metrics(root, rel, stage)
     if evaluation is None:
         raise DataError(f"{rel}: no evaluation of {skill} with seed {seed} (run stage {stage})")
     names = ["base", *(["finetuned"] if "finetuned" in evaluation else [])]
-    _require(evaluation, [f"{name}.{k}" for name in names for k in _COUNTS], rel, stage)
+    require_keys(evaluation, [f"{name}.{k}" for name in names for k in _COUNTS], rel, stage)
     for name in names:
         k, n = evaluation[name]["successes"], evaluation[name]["episodes"]
         if not (isinstance(k, int) and isinstance(n, int) and 0 <= k <= n and n > 0):
@@ -105,7 +81,7 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
             row.setdefault("imagined_at_eval", {})[name] = imagined
     row["by_seed"] = by_seed
     row.update(_finetune_part(root, skill, seeds))
-    classifier = _read(root, paths.metrics("classifier", skill), f"train_classifier@{skill}")
+    classifier = read_metrics(root, paths.metrics("classifier", skill), f"train_classifier@{skill}")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
     row.update(_online_part(root, skill, seeds))
@@ -115,11 +91,11 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
 def _finetune_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, Any]:
     """Fine-tuning's imagined success (first → last, mean over seeds) and env steps, if every seed has one."""
     files = [(paths.metrics("finetune", paths.run_key(skill, s)), f"finetune@{skill}-{s}") for s in seeds]
-    finetunes = [_read(root, rel, stage) for rel, stage in files]
+    finetunes = [read_metrics(root, rel, stage) for rel, stage in files]
     if any(f is None for f in finetunes):
         return {}
     for f, (rel, stage) in zip(finetunes, files):
-        _require(f, ["imagined_success_rate.first", "imagined_success_rate.last", "env_steps"], rel, stage)
+        require_keys(f, ["imagined_success_rate.first", "imagined_success_rate.last", "env_steps"], rel, stage)
     return {"imagined_success_rate": {k: _mean_of([f["imagined_success_rate"][k] for f in finetunes])
                                       for k in ("first", "last")},
             "env_steps": sum(f["env_steps"] for f in finetunes)}
@@ -128,12 +104,12 @@ def _finetune_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, An
 def _online_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, Any]:
     """The online DPPO baseline per seed (steps to match, env steps) and its success pooled over evaluated seeds."""
     files = [(paths.online_metrics(skill, s), f"finetune_online@{skill}-{s}") for s in seeds]
-    onlines = [_read(root, rel, stage) for rel, stage in files]
+    onlines = [read_metrics(root, rel, stage) for rel, stage in files]
     if all(o is None for o in onlines):
         return {}
     out: dict[str, Any] = {"online_steps_to_match": [o.get("steps_to_match") if o else None for o in onlines],
                            "online_env_steps": [o.get("env_steps") if o else None for o in onlines]}
-    evaluated = [_require(o, ["evaluation.successes", "evaluation.episodes"], rel, stage)["evaluation"]
+    evaluated = [require_keys(o, ["evaluation.successes", "evaluation.episodes"], rel, stage)["evaluation"]
                  for o, (rel, stage) in zip(onlines, files) if o and "evaluation" in o]
     successes, episodes = sum(e["successes"] for e in evaluated), sum(e["episodes"] for e in evaluated)
     if episodes:  # its final policy on the evaluation starts, pooled over the seeds that have one
@@ -289,9 +265,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     root = repo_root()
     rows = {skill: skill_row(root, skill, params.seeds) for skill in params.demos.skills}
     summary = summarise(rows)
-    world_model = _read(root, paths.metrics("world_model"), "train_world_model")
+    world_model = read_metrics(root, paths.metrics("world_model"), "train_world_model")
     if world_model is not None:
-        summary["world_model_val_loss"] = _require(world_model, ["val_loss"], paths.metrics("world_model"),
+        summary["world_model_val_loss"] = require_keys(world_model, ["val_loss"], paths.metrics("world_model"),
                                                    "train_world_model")["val_loss"]
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
                                                                                "seeds": params.seeds}) as run:

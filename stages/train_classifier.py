@@ -111,9 +111,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)
-    with EpisodeReader(root / paths.demos(skill), kind="demos", required_obs=["scene"]) as reader:
+    with EpisodeReader(root / paths.demos(skill), kind="demos", skill=skill, required_obs=["scene"]) as reader:
         demo_scenes = [reader.episode(i).obs["scene"] for i in range(reader.num_episodes)]
-    with EpisodeReader(root / paths.latents(skill), kind="latents", required_obs=["features"]) as reader:
+    with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill, required_obs=["features"]) as reader:
         demos = list(reader)
     if [len(s) for s in demo_scenes] != [d.length for d in demos]:
         raise ValueError(f"{paths.latents(skill)} does not match {paths.demos(skill)} episode for episode: "
@@ -124,7 +124,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     play_labels = [oracle_labels(oracle, p.obs["scene"], np.stack([s[0] for s in demo_scenes])) for p in play]
     demo_feats, play_feats = [d.obs["features"] for d in demos], [p.obs["features"] for p in play]
     play_scenes = [p.obs["scene"] for p in play]
-    featurizer = Featurizer(load_world_model(str(root / paths.WORLD_MODEL), device)[0], device)
+    featurizer = Featurizer(load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")[0],
+                            device)
 
     def view(feats: np.ndarray) -> np.ndarray:  # what the classifier reads of features (T, D)
         if cfg.decoded_keys is None:

@@ -7,8 +7,10 @@ the model is written.
 """
 from __future__ import annotations
 
+import sys
 import time
-from typing import Sequence
+from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -19,9 +21,10 @@ from diwa.config import load_stage_params, params_hash, resolve_device, section_
 from diwa.errors import ConfigError
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.sequences import SequenceSampler, split_episodes
+from diwa.guards import CheckpointError, check_finite_params, find_nonfinite_tensor, read_checkpoint
 from diwa.tracking import stage_run
 from diwa.world_model.evaluate import filtering_errors, image_strip, open_loop_errors
-from diwa.world_model.train import WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
+from diwa.world_model.train import LR_HINT, WorldModelTrainer, build_world_model, fit_normalizers, model_checkpoint
 from stages.common import parse_args, progress, repo_root, run_main, save_figure, save_torch, write_json
 
 
@@ -57,15 +60,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                   f"{section_hash(cfg, exclude=cadence)}:{file_digest(root / paths.PLAY)}")
     checkpoint = root / paths.WORLD_MODEL_RESUME
     remove_stale_temporaries(checkpoint)  # a run killed mid-save leaves <checkpoint>.tmp-<pid>
-    if checkpoint.exists():
-        state = torch.load(checkpoint, map_location=device, weights_only=True)
-        if state.get("resume_key") == resume_key:
-            trainer.load_state_dict(state)
-            rng.bit_generator.state = state["sampler_rng"]
-            torch.set_rng_state(state["torch_rng"])
-            print(f"resuming from {paths.WORLD_MODEL_RESUME} at step {trainer.step}")
-        else:
-            print(f"ignoring {paths.WORLD_MODEL_RESUME}: written for other params or data")
+    state = _resume_state(checkpoint, device, trainer, resume_key) if checkpoint.exists() else None
+    if state is not None:
+        trainer.load_state_dict(state)
+        rng.bit_generator.state = state["sampler_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        print(f"resuming from {paths.WORLD_MODEL_RESUME} at step {trainer.step}")
     section = {"seed": params.seed, "device": params.device, "world_model": cfg.model_dump(),
                "recorded_obs_keys": list(params.env.obs_keys)}
     with stage_run("train_world_model", repo_root=root, cfg=params.tracking, params=section,
@@ -82,6 +82,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     val = trainer.validate(val_sampler, cfg.val_batches, cfg.batch)
                     run.log_metrics({f"val/{k}": v for k, v in val.items()}, step=trainer.step)
                 if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
+                    check_finite_params("world model", model, LR_HINT)
                     save_torch({**trainer.state_dict(), "resume_key": resume_key,
                                 "sampler_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
                                checkpoint)
@@ -91,6 +92,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      windows=cfg.eval_windows, rng=np.random.default_rng(params.seed + 2),
                                      device=device, samples=cfg.eval_samples)
         filtering = filtering_errors(model, val_eps, device=device)
+        check_finite_params("world model", model, LR_HINT)
         save_torch(model_checkpoint(model, cfg, action_dim, {"params_hash": phash}), root / paths.WORLD_MODEL)
         key = "scene" if "scene" in open_loop else next(iter(open_loop))
         metrics = {
@@ -114,6 +116,37 @@ def main(argv: Sequence[str] | None = None) -> None:
             run.log_image(strip, f"open_loop_{key}.png")
         checkpoint.unlink(missing_ok=True)
         remove_stale_temporaries(checkpoint)
+
+
+RESUME_KEYS = ("model", "optimizer", "scheduler", "step", "sampler_rng", "torch_rng")
+
+
+def _resume_state(checkpoint: Path, device: Any, trainer: WorldModelTrainer, resume_key: str) -> dict | None:
+    """The resume checkpoint's state when it was written for these params and data; None otherwise, after
+    setting a damaged one aside as <name>.corrupt with a one-line warning."""
+    try:
+        state = read_checkpoint(checkpoint, map_location=device)
+    except CheckpointError as err:
+        return _set_aside(checkpoint, str(err).removeprefix(f"{checkpoint}: "))
+    if state.get("resume_key") != resume_key:
+        print(f"ignoring {paths.WORLD_MODEL_RESUME}: written for other params or data")
+        return None
+    missing = [k for k in RESUME_KEYS if k not in state]
+    if missing:
+        return _set_aside(checkpoint, f"not a resume checkpoint (no {', '.join(missing)})")
+    weights, shapes = state["model"], {k: tuple(v.shape) for k, v in trainer.model.state_dict().items()}
+    if not isinstance(weights, dict) or {k: tuple(getattr(v, "shape", ())) for k, v in weights.items()} != shapes:
+        return _set_aside(checkpoint, "weights that do not fit this model")
+    found = find_nonfinite_tensor(weights)
+    return _set_aside(checkpoint, f"non-finite weights ({found})") if found else state
+
+
+def _set_aside(checkpoint: Path, problem: str) -> None:
+    """Rename a damaged resume checkpoint to <name>.corrupt and say so on one line."""
+    aside = checkpoint.with_name(checkpoint.name + ".corrupt")
+    checkpoint.replace(aside)
+    print(f"warning: {paths.WORLD_MODEL_RESUME}: {problem}; set aside as {aside.name}, training from step 0",
+          file=sys.stderr)
 
 
 def _open_loop_plot(open_loop: dict[str, dict[str, list[float]]], horizons: Sequence[int]):

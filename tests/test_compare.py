@@ -224,6 +224,45 @@ def test_compare_errors_are_one_line(two_runs: Path, capsys: pytest.CaptureFixtu
         assert exit_info.value.code == 2 and err.startswith(message) and len(err.strip().splitlines()) == 1, err
 
 
+def test_a_killed_flows_parent_run_is_marked_killed_when_the_next_flow_run_starts(tmp_path: Path, store: str) -> None:
+    import subprocess
+
+    import mlflow
+
+    from diwa.tracking import PID_TAG, PROCESS_START_TAG, process_tags
+
+    cfg = TrackingConfig(experiment="killed-flow")
+    killed = start_parent_run(tmp_path, cfg, "killed", {})
+    client = mlflow.MlflowClient(tracking_uri=store)
+    assert client.get_run(killed.run_id).data.tags[PID_TAG] == process_tags()[PID_TAG]
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    client.set_tag(killed.run_id, PID_TAG, dead)  # as if a flow process that is gone had opened it
+    client.set_tag(killed.run_id, PROCESS_START_TAG, "")
+    sibling = start_parent_run(tmp_path, cfg, "sibling", {})  # this process: alive
+    nxt = start_parent_run(tmp_path, cfg, "next", {})
+    assert [client.get_run(r.run_id).info.status for r in (killed, sibling, nxt)] == ["KILLED", "RUNNING", "RUNNING"]
+    for run in (sibling, nxt):
+        client.set_terminated(run.run_id)
+
+
+def test_compare_on_a_file_that_is_no_mlflow_store_is_a_one_line_error(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a database\n")
+    for uri, message in ((f"sqlite:///{notes}", "not an MLflow store (file is not a database)"),
+                         (str(notes), "a file, not an MLflow store"),
+                         (notes.as_uri(), "a file, not an MLflow store"),
+                         (f"sqlite:///{tmp_path / 'missing.db'}", "error: no MLflow store at ")):
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+        with pytest.raises(SystemExit) as exit_info:
+            main(["compare", "--params", str(tmp_path / "none.yaml")])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and err.startswith("error: ") and message in err, err
+        assert len(err.strip().splitlines()) == 1, err
+    assert notes.read_text() == "not a database\n"
+
+
 def test_parentless_runs_group_by_pipeline_id_and_a_retried_stage_keeps_its_success(
         tmp_path: Path, store: str, monkeypatch: pytest.MonkeyPatch) -> None:
     import mlflow

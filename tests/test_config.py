@@ -265,3 +265,84 @@ def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
     assert not differ, "\n".join(differ)
     for section, model in SECTIONS.items():  # and nothing in params.yaml that no model reads
         assert set(data[section]) <= set(model.model_fields), section
+
+
+def test_stage_params_reject_an_unknown_top_level_key(tmp_path: Path) -> None:
+    """A misspelt section stops every stage (not only those that read it), naming the allowed ones."""
+    from diwa.config import load_stage_params
+
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["dynamcs"] = data.pop("dynamics")
+    data["world_model"]["deter"] = "not a number"  # another stage's broken section still does not stop this one
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as e:
+        load_stage_params(path, ["env", "play"])
+    assert str(e.value) == (f"{path}: dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env, "
+                            "evaluate, finetune, imagination, online, play, policy, seed, seeds, tracking, "
+                            "world_model)")
+    data["dynamics"] = data.pop("dynamcs")
+    path.write_text(yaml.safe_dump(data))
+    assert load_stage_params(path, ["env", "play"]).play.episodes == data["play"]["episodes"]
+
+
+@pytest.mark.parametrize("load", ["full", "stage"])
+def test_agent_options_override_is_checked_by_the_play_agents_model(load: str) -> None:
+    from diwa.config import load_stage_params
+
+    def loaded(*overrides: str) -> dict[str, object]:
+        params = (load_params(REPO_PARAMS, overrides) if load == "full"
+                  else load_stage_params(REPO_PARAMS, ["env", "play"], overrides))
+        return params.play.agent_options
+
+    assert loaded() == yaml.safe_load(REPO_PARAMS.read_text())["play"]["agent_options"]
+    assert loaded("play.agent_options.fumble_prob=0.2") == {
+        "fumble_prob": 0.2, "tilt_prob": 0.3, "jitter_prob": 0.3, "jitter_std": 0.3}
+    assert loaded("play.agent_options.fumble_offset=[0.01, 0.05]")["fumble_offset"] == [0.01, 0.05]
+    assert loaded("play.agent_options.abandon_prob=1")["abandon_prob"] == 1.0  # typed by the model: a float
+    with pytest.raises(ConfigError) as e:
+        loaded("play.agent_options.fumble_prb=0.2")
+    assert str(e.value) == (f"{REPO_PARAMS}: play.agent_options.fumble_prb: unknown key (allowed: abandon_prob, "
+                            "fumble_offset, fumble_prob, jitter_prob, jitter_std, tilt_max, tilt_prob)")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("fumble_prob=1.5", "play.agent_options.fumble_prob: must be <= 1.0, got 1.5"),
+    ("tilt_prob=-0.1", "play.agent_options.tilt_prob: must be >= 0.0, got -0.1"),
+    ("jitter_std=-1", "play.agent_options.jitter_std: must be >= 0.0, got -1"),
+    ("tilt_max=-0.5", "play.agent_options.tilt_max: must be >= 0.0, got -0.5"),
+    ("jitter_prob=often", "play.agent_options.jitter_prob: expected a number, got 'often'"),
+    ("fumble_offset=[0.06, 0.02]", "play.agent_options.fumble_offset: must be [low, high] with 0 <= low <= high, "
+                                   "got [0.06, 0.02]"),
+    ("fumble_offset=[-0.01, 0.02]", "play.agent_options.fumble_offset: must be [low, high] with 0 <= low <= high"),
+    ("fumble_offset=[0.02]", "play.agent_options.fumble_offset: must have at least 2 items, got [0.02]"),
+    ("partial_prob=0.3", "play.agent_options: partial_prob was removed (measured worse: docs/experiments.md)"),
+])
+def test_bad_agent_options_get_one_line(override: str, message: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_params(REPO_PARAMS, [f"play.agent_options.{override}"])
+    assert str(e.value).startswith(f"{REPO_PARAMS}: {message}") and len(str(e.value).splitlines()) == 1
+
+
+def test_another_envs_agent_options_follow_its_own_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An env without a play_options model takes a plain dict; one with a model is checked by it, not PlayTable's."""
+    import dataclasses
+
+    from pydantic import BaseModel, ConfigDict
+
+    from diwa.envs import registry
+
+    class WanderOptions(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        speed: float = 1.0
+
+    external = registry.get_env_spec("external_env:register")
+    assert external.play_options is None
+    params = load_params(REPO_PARAMS, ["env.name=external_env:register", "play.agent_options={}",
+                                       "play.agent_options.mood=restless"])
+    assert params.play.agent_options == {"mood": "restless"}  # unchecked, handed to the agent as given
+    monkeypatch.setitem(registry._REGISTRY, "wander", dataclasses.replace(external, play_options=WanderOptions))
+    params = load_params(REPO_PARAMS, ["env.name=wander", "play.agent_options={speed: 2}"])
+    assert params.play.agent_options == {"speed": 2.0}
+    with pytest.raises(ConfigError, match=r"play\.agent_options\.fumble_prob: unknown key \(allowed: speed\)"):
+        load_params(REPO_PARAMS, ["env.name=wander", "play.agent_options={fumble_prob: 0.3}"])

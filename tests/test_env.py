@@ -123,3 +123,38 @@ def test_rgb_cameras_render_headless_and_show_the_led() -> None:
     on = env.render_camera("static_cam").astype(int)
     assert np.abs(on - off).sum() > 0
     env.close()
+
+
+def test_play_agent_options_model_has_the_agents_names_and_defaults() -> None:
+    """params play.agent_options is checked by PlayAgentOptions: the same keywords as PlayAgent, the same defaults."""
+    import inspect
+
+    from diwa.envs import get_env_spec
+    from diwa.envs.play import PlayAgent
+    from diwa.envs.registry import PlayAgentOptions
+
+    signature = inspect.signature(PlayAgent).parameters
+    agent = {k: list(p.default) if isinstance(p.default, tuple) else p.default
+             for k, p in signature.items() if k not in ("rng", "noise")}
+    assert agent == PlayAgentOptions().model_dump()
+    assert get_env_spec("playtable").play_options is PlayAgentOptions
+    for bad in ({"fumble_offset": [0.06, 0.02]}, {"tilt_max": -0.1}, {"fumble_prob": 1.5}):  # the agent agrees
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            PlayAgentOptions(**bad)
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            PlayAgent(np.random.default_rng(0), **bad)
+
+
+def test_checking_agent_options_does_not_import_mujoco() -> None:
+    """Loading params checks play.agent_options without building PlayTable: a render backend can still be chosen."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    code = ("import sys; from diwa.config import load_params; "
+            "p = load_params('params.yaml', ['play.agent_options.tilt_max=0.5']); "
+            "print(p.play.agent_options['tilt_max'], 'mujoco' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["0.5", "False"]

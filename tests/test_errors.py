@@ -104,3 +104,29 @@ def test_experts_json_last_line(run_env: dict[str, str]) -> None:
                                     noise=params.demos.expert_noise)
     assert list(rates) == skills and rates == expected
     assert all(v in (0.0, 0.5, 1.0) for v in rates.values()) and sum(rates.values()) > 0  # k/2, and experts work
+
+
+def test_misspelt_section_and_bad_agent_option(tmp_path: Path, run_env: dict[str, str]) -> None:
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["dynamcs"] = params.pop("dynamics")  # not collect_play's section, yet a typo there must not go unnoticed
+    bad = tmp_path / "params.yaml"
+    bad.write_text(yaml.safe_dump(params))
+    proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
+    _one_error_line(proc, "dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env,")
+    proc = _run(["-m", "stages.collect_play", "--set", "play.agent_options.fumble_prob=2"], run_env)
+    _one_error_line(proc, "play.agent_options.fumble_prob: must be <= 1.0, got 2")
+
+
+def test_negative_seed(run_env: dict[str, str]) -> None:
+    proc = _run(["-m", "stages.pretrain_policy", "--skill", "open_drawer", "--seed", "-1"], run_env)
+    _one_error_line(proc, "--seed: must be >= 0, got -1 (params seeds: [0])")
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--noise", "-1"], "--noise: must be >= 0, got -1.0"),
+    (["--seed", "-3"], "--seed: must be >= 0, got -3"),
+    (["--skills", "open_drawer", "fly"], "--skills: fly not in env 'playtable' (allowed: open_drawer,"),
+])
+def test_experts_bad_flags(args: list[str], fragment: str, run_env: dict[str, str]) -> None:
+    proc = _run(["-m", "diwa", "experts", "--episodes", "1", *args], run_env)
+    _one_error_line(proc, fragment)

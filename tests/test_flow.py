@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -161,6 +162,57 @@ def flow_env(monkeypatch: pytest.MonkeyPatch, mlflow_uri: str) -> None:
     monkeypatch.delenv("DIWA_PIPELINE_RUN_ID", raising=False)
 
 
+def killed_parent(script: str, env: dict[str, str] | None = None, timeout_s: float = 120) -> list[int]:
+    """Run `script` (which prints pids on one line, then waits), SIGKILL it, and return the pids it printed."""
+    env = {**(env or os.environ), "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline() if proc.stdout else ""
+        assert line.strip(), f"the parent printed no pids (exit code {proc.poll()})"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=timeout_s)  # not communicate(): children that outlive it may hold its stdout open
+        for pipe in (proc.stdin, proc.stdout):
+            if pipe:
+                pipe.close()
+    return [int(pid) for pid in line.split()]
+
+
+def gone_within(pids: list[int], timeout_s: float) -> list[int]:
+    """The pids still running (zombies count as gone) after waiting up to `timeout_s` for them to end."""
+    from diwa.tracking import process_start
+
+    deadline = time.monotonic() + timeout_s
+    while (alive := [p for p in pids if process_start(p) is not None]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    for pid in alive:  # do not leak them into the rest of the session
+        os.kill(pid, signal.SIGKILL)
+    return alive
+
+
+TIED_CHILDREN = '''
+import subprocess, sys
+from pipelines.lifeline import tie_to_this_process
+single = subprocess.Popen(["sleep", "300"], stdout=subprocess.DEVNULL)
+group = subprocess.Popen(["sh", "-c", "sleep 300 & echo $!; wait"], stdout=subprocess.PIPE, text=True,
+                         start_new_session=True)
+tie_to_this_process(single.pid, grace_s=2)
+tie_to_this_process(group.pid, group=True, grace_s=2)
+print(single.pid, group.pid, group.stdout.readline().strip(), flush=True)
+sys.stdin.read()
+'''
+
+EPHEMERAL_SERVER = '''
+import sys
+from prefect.server.api.server import SubprocessASGIServer
+from pipelines.lifeline import start_ephemeral_api
+start_ephemeral_api()
+print(SubprocessASGIServer().server_process.pid, flush=True)
+sys.stdin.read()
+'''
+
+
 def flow_logs(flow_run_id: object) -> str:
     """Every log line of a flow run and its task runs, as stored by the Prefect API."""
     from prefect.client.orchestration import get_client
@@ -259,6 +311,20 @@ def test_flow_cli_rejects_bad_input_in_one_line(tmp_path: Path, capsys: pytest.C
         assert main(["--repo", str(repo), *args]) == 2
         err = capsys.readouterr().err
         assert err.startswith(message) and len(err.strip().splitlines()) == 1, err
+
+
+def test_tied_children_and_process_groups_end_when_their_parent_is_killed() -> None:
+    pids = killed_parent(TIED_CHILDREN)
+    assert len(pids) == 3  # a child, and a process group's leader and its member
+    assert gone_within(pids, timeout_s=10) == []
+
+
+@pytest.mark.slow
+def test_the_flows_temporary_prefect_server_ends_when_the_flow_process_is_killed(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    (server,) = killed_parent(EPHEMERAL_SERVER, env)
+    assert gone_within([server], timeout_s=15) == [], "the uvicorn server outlived the killed flow process"
 
 
 # ---------------------------------------------------------------- flows under the Prefect test harness

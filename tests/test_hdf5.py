@@ -237,3 +237,151 @@ def test_missing_data_group(tmp_path: Path, episodes: list[Episode]) -> None:
     path = edit(write(tmp_path / "demos.hdf5", episodes), lambda f: f.__delitem__("data"))
     with raises_data_error(path, "missing group /data"):
         EpisodeReader(path)
+
+
+def replace_dataset(name: str, value: np.ndarray):
+    """An `edit` callback that swaps dataset `name` for `value`."""
+    def swap(f: h5py.File) -> None:
+        del f[name]
+        f[name] = value
+
+    return swap
+
+
+def with_nan(array: np.ndarray, index: tuple[int, ...]) -> np.ndarray:
+    bad = array.copy()
+    bad[index] = np.nan
+    return bad
+
+
+@pytest.mark.parametrize(("name", "frame"), [("actions", 2), ("obs/scene", 7)])
+def test_non_finite_values_fail_when_the_episode_is_read(tmp_path: Path, episodes: list[Episode], name: str,
+                                                         frame: int) -> None:
+    want = episodes[2].actions if name == "actions" else episodes[2].obs["scene"]
+    path = edit(write(tmp_path / "demos.hdf5", episodes),
+                replace_dataset(f"data/demo_2/{name}", with_nan(want, (frame, 1))))
+    with EpisodeReader(path) as r:  # opening reads no data, so it passes
+        np.testing.assert_array_equal(r.episode(0).actions, episodes[0].actions)
+        with pytest.raises(DataError) as e:
+            r.episode(2)
+    assert str(e.value) == f"{path}: /data/demo_2/{name} has non-finite values (NaN or inf) at frame {frame}"
+
+
+def test_infinite_start_features_fail(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = tmp_path / "latents.hdf5"
+    with EpisodeWriter(path, kind="latents", env_name="kitchen", skill="open_drawer") as w:
+        w.add(episodes[0])
+        w.add_array("start_features", np.array([[0.0, np.inf]], np.float32))
+    with EpisodeReader(path) as r, raises_data_error(path, "/start_features has non-finite values"):
+        r.array("start_features")
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("data/demo_1/actions", np.array([b"a", b"b", b"c"] * 4).reshape(3, 4),
+         "/data/demo_1/actions has dtype |S1 but the schema stores float32"),
+        ("data/demo_0/obs/rgb_static", np.zeros((6, 8, 8, 3), np.float32),
+         "/data/demo_0/obs/rgb_static has dtype float32 but the schema stores uint8"),
+        ("data/demo_2/actions", np.zeros((9, 6), np.float32),
+         "/data/demo_2/actions has per-frame shape (6,) but /data/demo_0 has (4,)"),
+        ("data/demo_1/obs/scene", np.zeros((3, 5, 2), np.float32),
+         "/data/demo_1/obs/scene has per-frame shape (5, 2) but /data/demo_0 has (5,)"),
+        ("data/demo_1/obs/rgb_static", np.zeros((3, 8, 8), np.uint8),
+         "/data/demo_1/obs/rgb_static must be (T, H, W, 3), got shape (3, 8, 8)"),
+        ("data/demo_1/states", np.zeros((3, 7), np.float32),
+         "/data/demo_1/states has dtype float32 but the schema stores float64"),
+    ],
+)
+def test_dtype_and_shape_are_checked_at_open(tmp_path: Path, episodes: list[Episode], name: str,
+                                             value: np.ndarray, message: str) -> None:
+    path = edit(write(tmp_path / "demos.hdf5", episodes), replace_dataset(name, value))
+    with pytest.raises(DataError) as e:
+        EpisodeReader(path)
+    assert str(e.value) == f"{path}: {message}"
+
+
+def test_features_must_match_the_declared_feat_dim(tmp_path: Path) -> None:
+    path = tmp_path / "latents.hdf5"
+    with EpisodeWriter(path, kind="latents", env_name="kitchen", skill="open_drawer", attrs={"feat_dim": 8}) as w:
+        w.add(Episode(obs={"features": np.zeros((4, 6), np.float32)}, actions=np.zeros((4, 2)),
+                      states=np.zeros((4, 3))))
+    with pytest.raises(DataError) as e:
+        EpisodeReader(path)
+    assert str(e.value) == (f"{path}: /data/demo_0/obs/features has per-frame shape (6,) "
+                            "but the file's feat_dim has (8,)")
+
+
+def test_obs_keys_must_match_the_declared_ones(tmp_path: Path, episodes: list[Episode]) -> None:
+    ok = write(tmp_path / "ok.hdf5", episodes, attrs={"obs_keys": ["scene", "rgb_static"]})
+    with EpisodeReader(ok) as r:
+        assert r.obs_keys == ["rgb_static", "scene"]
+    path = write(tmp_path / "demos.hdf5", episodes, attrs={"obs_keys": ["scene", "proprio"]})
+    with raises_data_error(path, re.escape("/data/demo_0/obs has keys ['rgb_static', 'scene'] but the file "
+                                           "declares obs_keys ['proprio', 'scene']")):
+        EpisodeReader(path)
+
+
+def test_skill_is_checked_when_given(tmp_path: Path, episodes: list[Episode]) -> None:
+    path = write(tmp_path / "open_drawer.hdf5", episodes)
+    with EpisodeReader(path, kind="demos", skill="open_drawer") as r:
+        assert r.attrs["skill"] == "open_drawer"
+    with pytest.raises(DataError) as e:
+        EpisodeReader(path, kind="demos", skill="turn_on_led")
+    assert str(e.value) == f"{path}: skill is 'open_drawer' but 'turn_on_led' was expected"
+
+
+@pytest.mark.parametrize(
+    ("mutate", "pattern"),
+    [
+        (lambda ep: ep.actions.__setitem__((1, 0), np.nan), "/actions has non-finite values .* at frame 1"),
+        (lambda ep: ep.obs.__setitem__("scene", np.full((5, 5), 1e39)), "/obs/scene has non-finite values"),
+        (lambda ep: setattr(ep, "actions", np.zeros((5, 6), np.float32)), r"actions has per-frame shape \(6,\)"),
+        (lambda ep: ep.obs.__setitem__("scene", np.array([[b"x"] * 5] * 5)), "obs/scene must be numeric"),
+    ],
+)
+def test_writer_rejects_what_the_reader_would(tmp_path: Path, episodes: list[Episode], mutate, pattern: str) -> None:
+    ep = make_episode(np.random.default_rng(3), 5)
+    mutate(ep)
+    path = tmp_path / "demos.hdf5"
+    with raises_data_error(path, "/data/demo_1.*" + pattern):
+        write(path, [episodes[0], ep])
+    assert os.listdir(tmp_path) == []
+
+
+def test_inspect_checks_every_episode(tmp_path: Path, episodes: list[Episode], capsys) -> None:
+    from diwa.cli import main
+
+    path = write(tmp_path / "demos.hdf5", episodes)
+    main(["inspect", str(path)])
+    assert "episodes 3, frames 18, actions (4,), states (7,)" in capsys.readouterr().out
+    edit(path, replace_dataset("data/demo_2/actions", with_nan(episodes[2].actions, (8, 0))))
+    with pytest.raises(SystemExit) as e:
+        main(["inspect", str(path)])
+    out, err = capsys.readouterr()
+    assert e.value.code == 2 and out == ""
+    assert err == f"error: {path}: /data/demo_2/actions has non-finite values (NaN or inf) at frame 8\n"
+
+
+def test_inspect_empty_file(tmp_path: Path, capsys) -> None:
+    from diwa.cli import main
+
+    path = write(tmp_path / "play.hdf5", [], kind="play")
+    main(["inspect", str(path), "--kind", "play"])
+    assert capsys.readouterr().out.splitlines()[1] == "  episodes 0, frames 0 (the file holds no episodes)"
+
+
+def test_demo_starts_refuses_another_skills_files(tmp_path: Path, episodes: list[Episode]) -> None:
+    from diwa.imagination import demo_starts
+
+    demos = write(tmp_path / "demos.hdf5", episodes)  # skill open_drawer
+    latents = tmp_path / "latents.hdf5"
+    with EpisodeWriter(latents, kind="latents", env_name="kitchen", skill="open_drawer") as w:
+        for ep in episodes:
+            w.add(ep)
+        w.add_array("start_features", np.stack([ep.obs["scene"][0] for ep in episodes]))
+    feats, states = demo_starts(latents, demos, ["scene"], skill="open_drawer")
+    np.testing.assert_array_equal(feats, states)  # both are each demo's first scene here
+    assert feats.shape == (3, 5)
+    with raises_data_error(latents, "skill is 'open_drawer' but 'turn_on_led' was expected"):
+        demo_starts(latents, demos, ["scene"], skill="turn_on_led")

@@ -1,6 +1,12 @@
 """MLflow tracking: URIs, experiments, stage runs with tags, params, metrics and statuses."""
 from __future__ import annotations
 
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -9,10 +15,27 @@ import mlflow
 import pytest
 
 from diwa.config import TrackingConfig
-from diwa.tracking import ensure_experiment, flatten, init_store, stage_run, tracking_uri
+from diwa.tracking import (HOST_TAG, KILLED_TAG, PID_TAG, PROCESS_START_TAG, STALE_AFTER_S, close_stale_runs,
+                           ensure_experiment, flatten, init_store, process_tags, stage_run, tracking_uri)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # SQLAlchemy warnings inside MLflow
 CFG = TrackingConfig(experiment="diwa-test", tracking_uri=None, log_every=1)
+
+# One stage run in its own process: heavy imports first, then wait for the start signal, so processes race.
+STAGE_PROCESS = '''
+import sys, time
+from pathlib import Path
+import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+from diwa.config import TrackingConfig
+from diwa.tracking import stage_run
+root, name, hold = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+(root / f"ready-{name}").touch()
+while not (root / "go").exists():
+    time.sleep(0.005)
+with stage_run("race", repo_root=root, cfg=TrackingConfig(experiment="diwa-race"), params={}, skill=name):
+    (root / f"running-{name}").touch()
+    time.sleep(hold)
+'''
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +56,26 @@ def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def _client(repo: Path) -> mlflow.MlflowClient:
     return mlflow.MlflowClient(tracking_uri=f"sqlite:///{repo.resolve()}/mlflow.db")
+
+
+def _stage_process(root: Path, name: str, hold_s: float = 0.0) -> subprocess.Popen[str]:
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    return subprocess.Popen([sys.executable, "-c", STAGE_PROCESS, str(root), name, str(hold_s)],
+                            env={**env, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _wait_for(path: Path, procs: list[subprocess.Popen[str]], timeout_s: float = 180) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        assert all(p.poll() is None for p in procs), [p.communicate()[0] for p in procs if p.poll() is not None]
+        assert time.monotonic() < deadline, f"no {path.name} after {timeout_s} s"
+        time.sleep(0.05)
+
+
+def _race_runs(root: Path) -> list[mlflow.entities.Run]:
+    client = _client(root)
+    return client.search_runs([client.get_experiment_by_name("diwa-race").experiment_id])
 
 
 def test_tracking_uri_precedence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -162,3 +205,80 @@ def test_env_tracking_uri_overrides_default(repo: Path, tmp_path: Path, monkeypa
 def test_flatten() -> None:
     assert flatten({"a": {"b": 1, "c": {"d": 2}}, "e": 3}) == {"a.b": 1, "a.c.d": 2, "e": 3}
     assert flatten({"a": {"b": 1}}, sep="/") == {"a/b": 1}
+
+
+def test_processes_starting_at_once_on_a_fresh_sqlite_store_all_log_their_run(tmp_path: Path) -> None:
+    procs = [_stage_process(tmp_path, f"s{i}") for i in range(4)]
+    try:
+        for i in range(4):
+            _wait_for(tmp_path / f"ready-s{i}", procs)
+        (tmp_path / "go").touch()  # all four create the store at once
+        outputs = [p.communicate(timeout=180)[0] for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    failed = [out.strip().splitlines()[-3:] for p, out in zip(procs, outputs) if p.returncode != 0]
+    assert not failed, failed
+    runs = _race_runs(tmp_path)
+    assert sorted(r.info.run_name for r in runs) == [f"race@s{i}" for i in range(4)]
+    assert {r.info.status for r in runs} == {"FINISHED"}
+
+
+def test_a_killed_stage_run_is_marked_killed_by_the_next_run_but_a_running_sibling_is_not(tmp_path: Path) -> None:
+    (tmp_path / "go").touch()
+    proc = _stage_process(tmp_path, "s0", hold_s=300)
+    try:
+        _wait_for(tmp_path / "running-s0", [proc])
+        cfg = TrackingConfig(experiment="diwa-race")
+        with stage_run("race", repo_root=tmp_path, cfg=cfg, params={}, skill="s0"):  # the sibling still runs
+            pass
+        (sibling,) = [r for r in _race_runs(tmp_path) if r.data.tags[PID_TAG] == str(proc.pid)]
+        assert sibling.info.status == "RUNNING"
+        assert sibling.data.tags[HOST_TAG] == socket.gethostname()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with stage_run("race", repo_root=tmp_path, cfg=TrackingConfig(experiment="diwa-race"), params={}, skill="s0"):
+        pass
+    runs = _race_runs(tmp_path)
+    killed = _client(tmp_path).get_run(sibling.info.run_id)
+    assert killed.info.status == "KILLED" and killed.info.end_time is not None
+    assert f"its process {proc.pid} on " in killed.data.tags[KILLED_TAG]
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "FINISHED", "KILLED"]
+
+
+def test_close_stale_runs_touches_only_matching_runs_whose_process_is_gone(repo: Path) -> None:
+    client = _client(repo)
+    exp_id = client.get_experiment_by_name(CFG.experiment).experiment_id
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    here, now_ms = process_tags(), int(time.time() * 1000)
+
+    def running(name: str, skill: str | None = "s", start_ms: int | None = None, **process: str) -> str:
+        tags = {"diwa.stage": "stale", **({"diwa.skill": skill} if skill else {}), **process}
+        return client.create_run(exp_id, run_name=name, tags=tags, start_time=start_ms).info.run_id
+
+    ids = {"dead": running("dead", **{**here, PID_TAG: dead, PROCESS_START_TAG: ""}),
+           "reused pid": running("reused pid", **{**here, PROCESS_START_TAG: "1"}),
+           "alive": running("alive", **here),
+           "other skill": running("other skill", skill="t", **{**here, PID_TAG: dead}),
+           "no skill": running("no skill", skill=None, **{**here, PID_TAG: dead}),
+           "other host": running("other host", **{**here, HOST_TAG: "elsewhere.invalid", PID_TAG: dead}),
+           "untagged": running("untagged"),
+           "ancient": running("ancient", start_ms=now_ms - (STALE_AFTER_S + 3600) * 1000,
+                              **{**here, HOST_TAG: "elsewhere.invalid"}),
+           "ancient here": running("ancient here", start_ms=now_ms - (STALE_AFTER_S + 3600) * 1000, **here)}
+    closed = close_stale_runs(client, exp_id, {"diwa.stage": "stale", "diwa.skill": "s", "diwa.seed": None})
+    status = {name: client.get_run(run_id).info.status for name, run_id in ids.items()}
+    assert sorted(closed) == sorted(ids[n] for n in ("dead", "reused pid", "ancient"))
+    assert status == {"dead": "KILLED", "reused pid": "KILLED", "alive": "RUNNING", "other skill": "RUNNING",
+                      "no skill": "RUNNING", "other host": "RUNNING", "untagged": "RUNNING", "ancient": "KILLED",
+                      "ancient here": "RUNNING"}  # this host's process still runs: its age does not matter
+    assert "more than 168 h" in client.get_run(ids["ancient"]).data.tags[KILLED_TAG]
+    for run_id in ids.values():
+        client.set_terminated(run_id)

@@ -44,9 +44,15 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
 
 @contextmanager
 def replaced_atomically(path: Path) -> Iterator[Path]:
-    """Yield the temporary file to write; on leaving, rename it to `path` (stale temporaries swept first)."""
+    """Yield the temporary file to write; on leaving, rename it to `path` (stale temporaries swept first).
+
+    If the block raises, the temporary file is removed and an existing `path` is left untouched.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = temporary_sibling(path)
-    yield tmp
-    os.replace(tmp, path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -34,11 +34,15 @@ def cmd_experts(args: argparse.Namespace) -> None:
 
     from diwa.data.collect import expert_success_rates
     from diwa.envs import check_skills, get_env_spec
+    from diwa.errors import ConfigError
 
+    for flag, value in (("--noise", args.noise), ("--seed", args.seed)):
+        if value is not None and value < 0:
+            raise ConfigError(f"{flag}: must be >= 0, got {value}")
     env_cfg, demos_cfg, seed = _env_and_demos(args.params, args.overrides)
     spec = get_env_spec(env_cfg.name)
     skills = args.skills or list(spec.skills)
-    check_skills(spec, skills)
+    check_skills(spec, skills, key="--skills")
     noise = args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.1)
     max_steps = demos_cfg.max_steps if demos_cfg else 72
     env = spec.make_env(obs_keys=[k for k in env_cfg.obs_keys if not k.startswith("rgb_")] or ["proprio"],
@@ -64,17 +68,22 @@ def cmd_experts(args: argparse.Namespace) -> None:
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
-    """Validate an HDF5 dataset against the schema and print its summary."""
+    """Validate an HDF5 dataset against the schema (every episode's values too) and print its summary."""
     from diwa.data.hdf5 import EpisodeReader
 
     with EpisodeReader(args.file, kind=args.kind) as reader:
-        ep = reader.episode(0)
+        first = None
+        for ep in reader:  # reading an episode checks its values; the first problem raises DataError
+            first = ep if first is None else first
         print(f"{args.file}: {reader.attrs.get('kind')} data of env {reader.attrs.get('env_name')!r}"
               f"{' skill ' + repr(reader.attrs['skill']) if reader.attrs.get('skill') else ''}, "
               f"schema v{reader.attrs.get('schema_version')}")
-        print(f"  episodes {reader.num_episodes}, frames {reader.total_frames}, actions {ep.actions.shape[1:]}, "
-              f"states {ep.states.shape[1:]}")
-        for key, value in ep.obs.items():
+        if first is None:
+            print("  episodes 0, frames 0 (the file holds no episodes)")
+            return
+        print(f"  episodes {reader.num_episodes}, frames {reader.total_frames}, actions {first.actions.shape[1:]}, "
+              f"states {first.states.shape[1:]}")
+        for key, value in first.obs.items():
             print(f"  obs/{key}: {value.shape[1:]} {value.dtype}")
 
 
@@ -92,8 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_experts)
     p = sub.add_parser("inspect", help=cmd_inspect.__doc__)
-    p.add_argument("file", help="an HDF5 file written by collect_play or collect_demos")
-    p.add_argument("--kind", choices=["play", "demos"], help="fail unless the file is of this kind")
+    p.add_argument("file", help="an HDF5 file written by collect_play, collect_demos, encode_play or encode_demos")
+    p.add_argument("--kind", choices=["play", "demos", "latents"], help="fail unless the file is of this kind")
     p.set_defaults(func=cmd_inspect)
     from diwa.cli_orchestration import add_subcommands
 

@@ -52,23 +52,39 @@ def _print_table(comparison: Any, title: str) -> None:
     console.print(table)
 
 
+def _search(uri: str, experiment: str, filter_string: str) -> list[Any]:
+    """The experiment's pipeline runs in the store at `uri`; a store that is missing or no MLflow store is one error."""
+    from mlflow.exceptions import MlflowException
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from diwa.compare import search_pipeline_runs
+    from diwa.tracking import open_store, sqlite_path
+
+    db = sqlite_path(uri)
+    if db is not None and not db.exists():
+        raise DiwaError(f"no MLflow store at {db} (run the pipeline first, or set MLFLOW_TRACKING_URI)")
+    local = Path(uri.removeprefix("file://")) if "://" not in uri or uri.startswith("file://") else None
+    if local is not None and local.is_file():
+        raise DiwaError(f"tracking URI {uri}: a file, not an MLflow store (use sqlite:///PATH or an mlruns folder)")
+    try:
+        return search_pipeline_runs(open_store(uri), experiment, filter_string)
+    except SQLAlchemyError as err:
+        reason = str(getattr(err, "orig", None) or err).splitlines()[0]
+        raise DiwaError(f"tracking URI {uri}: not an MLflow store ({reason})") from None
+    except MlflowException as err:
+        raise DiwaError(f"tracking URI {uri}: {err.message.splitlines()[0]}") from None
+
+
 def cmd_compare(args: argparse.Namespace) -> None:
     """Print pipeline runs side by side: the params that differ and their headline metrics, sorted by a metric."""
-    import mlflow
-
-    from diwa.compare import compare, search_pipeline_runs, to_csv, to_json
+    from diwa.compare import compare, to_csv, to_json
     from diwa.tracking import tracking_uri
 
     if args.limit is not None and args.limit < 1:
         raise DiwaError("--limit: must be at least 1")
     root, cfg = _tracking(args.params)
     experiment = args.experiment or cfg.experiment
-    uri = tracking_uri(root, cfg.tracking_uri)
-    db = uri.removeprefix("sqlite:///")
-    if uri.startswith("sqlite:///") and not Path(db).exists():
-        raise DiwaError(f"no MLflow store at {db} (run the pipeline first, or set MLFLOW_TRACKING_URI)")
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    runs = search_pipeline_runs(client, experiment, args.filter or "")
+    runs = _search(tracking_uri(root, cfg.tracking_uri), experiment, args.filter or "")
     comparison = compare(runs, sort=args.sort, ascending=args.ascending, metrics=args.metrics or (),
                          all_params=args.all_params, limit=args.limit, all_metrics=args.all)
     if args.json:

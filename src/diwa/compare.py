@@ -286,8 +286,13 @@ def register_policy(client: MlflowClient, *, run_id: str, artifact_path: str, na
     The version is the state dict file plus the code version (a git commit) that can load it, not a
     torch.export graph (that would lose the sampler). It becomes the champion when there is none or
     when `success_rate` (its evaluation success) is strictly higher than the current champion's.
+    An artifact that is unreadable or holds a NaN/Inf tensor is refused.
     """
+    import tempfile
+
     from mlflow.exceptions import MlflowException
+
+    from diwa.guards import CheckpointError, find_nonfinite_tensor, read_checkpoint
 
     if not 0.0 <= success_rate <= 1.0:
         raise CompareError(f"success_rate: must be in [0, 1], got {success_rate}")
@@ -298,6 +303,15 @@ def register_policy(client: MlflowClient, *, run_id: str, artifact_path: str, na
     folder = posixpath.dirname(artifact_path)
     if artifact_path not in {f.path for f in client.list_artifacts(run_id, folder or None)}:
         raise CompareError(f"run {run_id} has no artifact {artifact_path!r}")
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            found = find_nonfinite_tensor(read_checkpoint(client.download_artifacts(run_id, artifact_path, tmp)))
+        except CheckpointError as err:
+            raise CompareError(f"run {run_id} artifact {artifact_path!r}: {str(err).split(': ', 1)[-1]}; "
+                               "not registered") from None
+    if found:
+        raise CompareError(f"run {run_id} artifact {artifact_path!r} holds non-finite weights ({found}); "
+                           "not registered")
     try:
         client.create_registered_model(name, description="diwa diffusion policy (state dict)")
     except MlflowException as err:

@@ -86,10 +86,10 @@ class PlayConfig(_Section):
     episodes: int = Field(240, ge=1, description="Number of play episodes.")
     steps_per_episode: int = Field(150, ge=10, description="Env steps per play episode.")
     noise: float = Field(0.1, ge=0.0, description="Std of Gaussian noise added to the play agent's actions.")
-    agent_options: dict[str, float | int | bool | list[float]] = Field(
+    agent_options: dict[str, Any] = Field(
         {"fumble_prob": 0.3, "tilt_prob": 0.3, "jitter_prob": 0.3, "jitter_std": 0.3},
-        description="Keyword settings of the env's play agent (playtable: abandon_prob, fumble_prob, "
-                        "fumble_offset, tilt_prob, tilt_max, jitter_prob, jitter_std).")
+        description="Keyword settings of the env's play agent, checked (when env is loaded too) by the env spec's "
+                    "play_options model: playtable's is diwa.envs.registry.PlayAgentOptions; none: passed unchecked.")
 
 
 
@@ -486,6 +486,8 @@ def _describe(err: Any, root: Any) -> str:
     if kind == "too_short":
         n = ctx.get("min_length", 1)
         return "must not be empty" if n == 1 else f"must have at least {n} items{got}"
+    if kind == "too_long":
+        return f"must have at most {ctx.get('max_length')} items{got}"
     if kind == "string_too_short":
         return "must not be empty"
     if kind == "value_error":
@@ -527,9 +529,17 @@ def _apply_override(data: dict[str, Any], root: Any, override: str, prefix: Sequ
             if part not in tp.model_fields:
                 allowed = ", ".join(sorted(tp.model_fields))
                 raise ConfigError(f"override {override!r}: unknown key {here!r} (allowed: {allowed})")
-            tp = tp.model_fields[part].annotation
+            info = tp.model_fields[part]
+            tp = info.annotation
             if not isinstance(node, dict):
                 raise ConfigError(f"override {override!r}: {'.'.join([*prefix, *parts[:i]])!r} is not a mapping")
+            if last:
+                node[part] = value
+            else:
+                default = info.get_default(call_default_factory=True)  # a mapping field starts from its default
+                node = node.setdefault(part, dict(default) if isinstance(default, dict) else {})
+        elif get_origin(tp) is dict and isinstance(node, dict):  # any key: the value's check says what is allowed
+            tp = get_args(tp)[1] if get_args(tp) else Any
             if last:
                 node[part] = value
             else:
@@ -551,25 +561,53 @@ def load_params(path: str | Path = "params.yaml", overrides: Sequence[str] = ())
 
 def _load(path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseModel:
     """Read `path`, apply overrides against `model` and validate; errors become one ConfigError."""
-    data = _read_yaml(path)
+    return _validate(_read_yaml(path), path, model, overrides)
+
+
+def _validate(data: dict[str, Any], path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseModel:
+    """Apply overrides to `data` against `model`, validate it, then check play.agent_options against env."""
     for ov in overrides:
         _apply_override(data, model, ov)
     try:
-        return model.model_validate(data)
+        params = model.model_validate(data)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, str(path), model)) from None
+    _check_agent_options(params, path)
+    return params
+
+
+def _check_agent_options(params: BaseModel, path: Path) -> None:
+    """With env and play loaded, validate play.agent_options by the env's play_options model (if it has one)."""
+    env, play = getattr(params, "env", None), getattr(params, "play", None)
+    if not isinstance(env, EnvConfig) or not isinstance(play, PlayConfig):
+        return
+    from diwa.envs.registry import play_options_model
+
+    options = play_options_model(env.name)
+    if options is None:
+        return
+    try:
+        checked = options.model_validate(play.agent_options)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, str(path), options, prefix=("play", "agent_options"))) from None
+    play.agent_options = checked.model_dump(mode="json", exclude_unset=True)  # the keys given, as the model types them
 
 
 def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequence[str] = ()) -> BaseModel:
     """Validate `seed`, `seeds`, `device` and the named sections only (a stage's view of params.yaml).
 
-    Other sections are not read, so a broken section elsewhere does not stop this stage, and an
-    override outside these sections is an error.
+    Other sections are not read, so a broken section elsewhere does not stop this stage, but a
+    top-level key that is no section of params.yaml is an error, and so is an override outside these sections.
     """
     path = Path(path)
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown:
         raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {', '.join(sorted(SECTIONS))})")
+    data = _read_yaml(path)
+    strays = [k for k in data if k not in Params.model_fields]
+    if strays:
+        allowed = ", ".join(sorted(Params.model_fields))
+        raise ConfigError("\n".join(f"{path}: {k}: unknown key (allowed: {allowed})" for k in strays))
     model = create_model(
         "StageParams", __config__=ConfigDict(extra="ignore"),
         seed=(int, Params.model_fields["seed"]), seeds=(SeedList, Params.model_fields["seeds"]),
@@ -577,7 +615,7 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
         __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
     )
-    return _load(path, model, overrides)
+    return _validate(data, path, model, overrides)
 
 
 def load_section(path: str | Path, section: str, overrides: Sequence[str] = ()) -> BaseModel:

@@ -1,9 +1,11 @@
 """MLflow: the one place that knows run names, tags, params and artifacts of the stages."""
 from __future__ import annotations
 
+import fcntl
 import logging
 import numbers
 import os
+import socket
 import subprocess
 import time
 import uuid
@@ -19,6 +21,12 @@ if TYPE_CHECKING:
 
 PARAM_MAX_CHARS = 500
 _BATCH = 100  # MLflow accepts at most 100 params / 1000 metrics per log_batch
+HOST_TAG = "diwa.host"
+PID_TAG = "diwa.pid"
+PROCESS_START_TAG = "diwa.process_start"  # the process's start time (Linux clock ticks): tells a reused pid apart
+KILLED_TAG = "diwa.killed_reason"
+STALE_AFTER_S = 7 * 24 * 3600  # another host's RUNNING run older than this is taken as dead
+_log = logging.getLogger(__name__)
 
 
 def _quiet() -> None:
@@ -40,32 +48,67 @@ def tracking_uri(repo_root: Path, configured: str | None) -> str:
     return f"sqlite:///{root / 'mlflow.db'}"
 
 
-def _client(repo_root: Path, configured: str | None) -> MlflowClient:
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a sqlite:/// URI (None for other backends and in-memory SQLite)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    path = uri.removeprefix("sqlite:///").partition("?")[0]
+    return Path(path) if path and path != ":memory:" else None
+
+
+@contextmanager
+def store_lock(uri: str) -> Iterator[None]:
+    """Hold the lock file beside a SQLite store (exclusive across processes); a no-op for other backends."""
+    db = sqlite_path(uri)
+    try:
+        fh = open(db.with_name(db.name + ".lock"), "a") if db is not None else None
+    except OSError:  # no such folder, or read-only: MLflow reports that itself (and cannot migrate there either)
+        fh = None
+    if fh is None:
+        yield
+        return
+    with fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def open_store(uri: str) -> MlflowClient:
+    """An MlflowClient on `uri`; on SQLite it is created under store_lock, so only one process creates/migrates."""
     import mlflow
 
     _quiet()
-    uri = tracking_uri(repo_root, configured)
-    mlflow.set_tracking_uri(uri)
-    return mlflow.MlflowClient(tracking_uri=uri)
+    with store_lock(uri):
+        return mlflow.MlflowClient(tracking_uri=uri)  # constructs the store: creates or migrates a fresh database
 
 
 def ensure_experiment(name: str, repo_root: Path, configured: str | None = None) -> str:
-    """Set the tracking URI and create the experiment (artifacts in <repo_root>/mlartifacts/<name>); return its id."""
+    """Set the tracking URI and create the experiment (artifacts in <repo_root>/mlartifacts/<name>); return its id.
+
+    Safe when several processes start on a fresh SQLite store at once: all of it runs under store_lock.
+    """
+    import mlflow
     from mlflow.exceptions import MlflowException
 
-    client = _client(repo_root, configured)
-    exp = client.get_experiment_by_name(name)
-    if exp is None:
-        location = (Path(repo_root).resolve() / "mlartifacts" / name).as_uri()
-        try:
-            return client.create_experiment(name, artifact_location=location)
-        except MlflowException:  # created by a concurrent process in the meantime
-            exp = client.get_experiment_by_name(name)
-            if exp is None:
-                raise
-    if exp.lifecycle_stage == "deleted":
-        client.restore_experiment(exp.experiment_id)
-    return exp.experiment_id
+    uri = tracking_uri(repo_root, configured)
+    mlflow.set_tracking_uri(uri)
+    _quiet()
+    with store_lock(uri):
+        client = mlflow.MlflowClient(tracking_uri=uri)
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            location = (Path(repo_root).resolve() / "mlartifacts" / name).as_uri()
+            try:
+                return client.create_experiment(name, artifact_location=location)
+            except MlflowException:  # another backend (no lock there): created concurrently in the meantime
+                exp = client.get_experiment_by_name(name)
+                if exp is None:
+                    raise
+        if exp.lifecycle_stage == "deleted":
+            client.restore_experiment(exp.experiment_id)
+        return exp.experiment_id
 
 
 def init_store(repo_root: Path, cfg: TrackingConfig) -> str:
@@ -111,6 +154,62 @@ def _number(v: Any) -> float | None:
             return None
         return float(x) if isinstance(x, numbers.Real) else None
     return None
+
+
+def process_start(pid: int) -> str | None:
+    """Start time of a live process (clock ticks since boot; '' where there is no /proc); None if gone or a zombie."""
+    if not Path("/proc/self/stat").exists():  # no /proc (macOS): only whether the pid exists
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return None
+        except PermissionError:
+            pass
+        return ""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()  # after the name (may hold spaces)
+    except OSError:
+        return None
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
+def process_tags() -> dict[str, str]:
+    """Tags naming this process (host, pid, start time), so a later run can tell whether it is gone."""
+    pid = os.getpid()
+    return {HOST_TAG: socket.gethostname(), PID_TAG: str(pid), PROCESS_START_TAG: process_start(pid) or ""}
+
+
+def _gone(run: Any, now_ms: int) -> str | None:
+    """Why the process of a RUNNING run is known to be gone (None when it may still run)."""
+    tags = run.data.tags
+    if tags.get(HOST_TAG) == socket.gethostname() and tags.get(PID_TAG, "").isdigit():  # this host's: ask it
+        started = process_start(int(tags[PID_TAG]))
+        if started is None or tags.get(PROCESS_START_TAG, "") not in ("", started):
+            return f"its process {tags[PID_TAG]} on {tags[HOST_TAG]} is gone"
+        return None
+    age_s = (now_ms - (run.info.start_time or now_ms)) / 1000  # another host's (or an untagged) run: only its age
+    if age_s > STALE_AFTER_S:
+        return f"RUNNING for {age_s / 3600:.0f} h, more than {STALE_AFTER_S / 3600:.0f} h"
+    return None
+
+
+def close_stale_runs(client: MlflowClient, experiment_id: str, match: Mapping[str, str | None]) -> list[str]:
+    """Mark KILLED the RUNNING runs whose tags equal `match` (None: tag absent) and whose process is gone."""
+    clauses = ["attributes.status = 'RUNNING'"]
+    clauses += [f"tags.`{k}` = '{v}'" for k, v in match.items() if v is not None and "'" not in v]
+    now_ms = int(time.time() * 1000)
+    closed = []
+    for run in client.search_runs([experiment_id], " and ".join(clauses), max_results=1000):
+        if any(run.data.tags.get(k) != v for k, v in match.items()):
+            continue
+        reason = _gone(run, now_ms)
+        if reason is not None:
+            client.set_tag(run.info.run_id, KILLED_TAG, reason)
+            client.set_terminated(run.info.run_id, status="KILLED")
+            _log.warning("MLflow run %s (%s) left RUNNING: marked KILLED, %s", run.info.run_id,
+                         run.info.run_name, reason)
+            closed.append(run.info.run_id)
+    return closed
 
 
 class StageRun:
@@ -160,13 +259,15 @@ def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mappi
               skill: str | None = None, seed: int | None = None, params_hash: str = "") -> Iterator[StageRun]:
     """Run a stage in an MLflow run named as DVC names it ('stage', 'stage@skill', 'stage@skill-seed').
 
-    The run ends FAILED if the body raises.
+    The run ends FAILED if the body raises. Earlier runs of the same stage, skill and seed left RUNNING by a
+    process that is gone (killed) are marked KILLED first.
     """
     import mlflow
 
     experiment_id = ensure_experiment(cfg.experiment, repo_root, cfg.tracking_uri)
-    client = _client(repo_root, cfg.tracking_uri)
+    client = open_store(tracking_uri(repo_root, cfg.tracking_uri))
     tags = {
+        **process_tags(),
         "diwa.stage": stage,
         "diwa.git_commit": git_commit(repo_root),
         "diwa.params_hash": params_hash,
@@ -182,6 +283,8 @@ def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mappi
     run_name = f"{stage}@{skill}" if skill else stage
     if seed is not None:
         run_name += f"-{seed}"
+    close_stale_runs(client, experiment_id, {"diwa.stage": stage, "diwa.skill": skill or None,
+                                             "diwa.seed": None if seed is None else str(seed)})
     run = client.create_run(experiment_id, tags=tags, run_name=run_name)
     handle = StageRun(client, run.info.run_id)
     # Also make it this thread's active run, so mlflow.log_* / mlflow.pytorch work inside the stage.

@@ -13,10 +13,10 @@ import h5py
 import numpy as np
 
 from diwa.atomic_files import remove_stale_temporaries, temporary_sibling
+from diwa.data.schema import IMAGE_PREFIX, check_dataset, check_finite, is_image
 from diwa.errors import DataError
 
 SCHEMA_VERSION = 1
-IMAGE_PREFIX = "rgb_"
 KINDS = ("play", "demos", "latents")  # latents: world-model features (obs/features) of demos or of play
 _RESERVED_ATTRS = ("schema_version", "env_name", "skill", "params_hash", "kind")
 _EPISODE_KEYS = ("obs", "actions", "states", "dones")
@@ -46,8 +46,10 @@ def file_digest(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, where: str) -> None:
-    """Raise DataError if the episode's arrays are inconsistent."""
+def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, shapes: dict[str, tuple[int, ...]] | None,
+                   where: str) -> dict[str, tuple[int, ...]]:
+    """Raise DataError if the episode's arrays are inconsistent or differ from earlier episodes' per-frame
+    `shapes`; return its own per-frame shapes."""
     actions = np.asarray(ep.actions)
     if actions.ndim != 2:
         raise DataError(f"{where}: actions must be 2-D (T, A), got shape {actions.shape}")
@@ -58,7 +60,7 @@ def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, where: st
         raise DataError(f"{where}: episode has no obs keys")
     if obs_keys is not None and sorted(ep.obs) != obs_keys:
         raise DataError(f"{where}: obs keys {sorted(ep.obs)} differ from earlier episodes' {obs_keys}")
-    arrays: dict[str, np.ndarray] = {f"obs/{k}": np.asarray(v) for k, v in ep.obs.items()}
+    arrays: dict[str, np.ndarray] = {"actions": actions, **{f"obs/{k}": np.asarray(v) for k, v in ep.obs.items()}}
     arrays["states"] = np.asarray(ep.states)
     if arrays["states"].ndim != 2:
         raise DataError(f"{where}: states must be 2-D (T, S), got shape {arrays['states'].shape}")
@@ -71,8 +73,19 @@ def _check_episode(ep: Episode, kind: str, obs_keys: list[str] | None, where: st
     for name, arr in arrays.items():
         if arr.ndim == 0 or arr.shape[0] != T:
             raise DataError(f"{where}: {name} has shape {arr.shape} but actions has {T} frames")
-        if name.startswith("obs/" + IMAGE_PREFIX) and (arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3):
-            raise DataError(f"{where}: image {name} must be uint8 (T, H, W, 3), got {arr.dtype} {arr.shape}")
+        if is_image(name):
+            if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
+                raise DataError(f"{where}: image {name} must be uint8 (T, H, W, 3), got {arr.dtype} {arr.shape}")
+        elif arr.dtype.kind not in "biuf":
+            raise DataError(f"{where}: {name} must be numeric, got dtype {arr.dtype}")
+        if shapes is not None and name in shapes and arr.shape[1:] != shapes[name]:
+            raise DataError(f"{where}: {name} has per-frame shape {arr.shape[1:]} but earlier episodes have "
+                            f"{shapes[name]}")
+        if name == "actions" or (name.startswith("obs/") and not is_image(name)):
+            with np.errstate(over="ignore"):  # a value float32 cannot hold is stored as inf: rejected below
+                stored = arr.astype(np.float32, copy=False)
+            check_finite(where, name, stored)
+    return {name: arr.shape[1:] for name, arr in arrays.items()}
 
 
 class EpisodeWriter:
@@ -103,6 +116,7 @@ class EpisodeWriter:
         self._file: h5py.File | None = None
         self._data: h5py.Group | None = None
         self._obs_keys: list[str] | None = None
+        self._shapes: dict[str, tuple[int, ...]] | None = None
         self.num_episodes = 0
         self.total_frames = 0
 
@@ -120,7 +134,7 @@ class EpisodeWriter:
         if self._data is None:
             raise DataError(f"{self.path}: EpisodeWriter.add() called outside its 'with' block")
         name = f"demo_{self.num_episodes}"
-        _check_episode(episode, self.kind, self._obs_keys, f"{self.path}: /data/{name}")
+        self._shapes = _check_episode(episode, self.kind, self._obs_keys, self._shapes, f"{self.path}: /data/{name}")
         self._obs_keys = sorted(episode.obs)
         T = episode.length
         g = self._data.create_group(name, track_order=True)
@@ -176,9 +190,10 @@ def _attr(value: Any) -> Any:
 
 
 class EpisodeReader:
-    """Read-only view of an episode file; the schema is validated once (shapes only) at open."""
+    """Read-only view of an episode file: dtypes and shapes are validated at open (no data is read), each
+    episode's values (finite actions and vector obs) when it is read."""
 
-    def __init__(self, path: str | os.PathLike[str], *, kind: str | None = None,
+    def __init__(self, path: str | os.PathLike[str], *, kind: str | None = None, skill: str | None = None,
                  required_obs: Sequence[str] = ()) -> None:
         self.path = Path(path)
         if not self.path.is_file():
@@ -188,14 +203,14 @@ class EpisodeReader:
         except OSError as e:
             raise DataError(f"{path}: cannot open as HDF5 (file is truncated or not HDF5): {e}") from None
         try:
-            self._validate(kind, required_obs)
+            self._validate(kind, skill, required_obs)
         except BaseException as e:
             self._file.close()
             if isinstance(e, OSError):
                 raise DataError(f"{path}: cannot read HDF5 contents (file is truncated or corrupt): {e}") from None
             raise
 
-    def _validate(self, kind: str | None, required_obs: Sequence[str]) -> None:
+    def _validate(self, kind: str | None, skill: str | None, required_obs: Sequence[str]) -> None:
         p, f = self.path, self._file
         self.attrs: dict[str, Any] = {k: _attr(v) for k, v in f.attrs.items()}
         version = self.attrs.get("schema_version")
@@ -206,6 +221,8 @@ class EpisodeReader:
         file_kind = self.attrs.get("kind")
         if kind is not None and file_kind != kind:
             raise DataError(f"{p}: kind is {file_kind!r} but {kind!r} was expected")
+        if skill is not None and self.attrs.get("skill") != skill:
+            raise DataError(f"{p}: skill is {self.attrs.get('skill')!r} but {skill!r} was expected")
         if not isinstance(f.get("data"), h5py.Group):
             raise DataError(f"{p}: missing group /data")
         data = f["data"]
@@ -213,6 +230,10 @@ class EpisodeReader:
         if sorted(data) != sorted(f"demo_{i}" for i in range(n)):
             raise DataError(f"{p}: /data must hold demo_0..demo_{n - 1}, found {sorted(data)}")
         required = [*_EPISODE_KEYS, "success"] if file_kind == "demos" else list(_EPISODE_KEYS)
+        raw_keys = self.attrs.get("obs_keys")  # collect_play / collect_demos declare the keys they record
+        declared_keys = None if raw_keys is None else sorted({str(_attr(k)) for k in np.atleast_1d(raw_keys)})
+        declared = {"obs/features": (self.attrs["feat_dim"],)} if "feat_dim" in self.attrs else {}
+        first: dict[str, tuple[int, ...]] = {}  # demo_0's per-frame shapes: the file's dims
         self.obs_keys: list[str] = []
         self._lengths: list[int] = []
         for i in range(n):
@@ -226,21 +247,32 @@ class EpisodeReader:
                 raise DataError(f"{p}: {where}/obs must be a non-empty group")
             keys = sorted(obs)
             if i == 0:
+                if declared_keys is not None and keys != declared_keys:
+                    raise DataError(f"{p}: {where}/obs has keys {keys} but the file declares obs_keys {declared_keys}")
                 self.obs_keys = keys
             elif keys != self.obs_keys:
                 raise DataError(f"{p}: {where}/obs has keys {keys} but demo_0 has {self.obs_keys}")
             for key in required_obs:
                 if key not in obs:
                     raise DataError(f"{p}: {where}/obs is missing required key {key!r}")
-            if g["actions"].ndim != 2:
-                raise DataError(f"{p}: {where}/actions must be 2-D (T, A), got shape {g['actions'].shape}")
-            T = g["actions"].shape[0]
-            names = [f"obs/{k}" for k in keys] + [k for k in required if k not in ("obs", "actions")]
+            actions = g["actions"]
+            if not isinstance(actions, h5py.Dataset) or actions.ndim != 2:
+                shape = actions.shape if isinstance(actions, h5py.Dataset) else "a group"
+                raise DataError(f"{p}: {where}/actions must be 2-D (T, A), got {shape}")
+            T = actions.shape[0]
+            optional = ["success"] if "success" in g and "success" not in required else []
+            names = [f"obs/{k}" for k in keys] + [k for k in [*required, *optional] if k not in ("obs", "actions")]
             for name in names:
                 ds = g[name]
                 if not isinstance(ds, h5py.Dataset) or ds.ndim == 0 or ds.shape[0] != T:
                     frames = ds.shape[0] if isinstance(ds, h5py.Dataset) and ds.ndim else "no"
                     raise DataError(f"{p}: {where}/{name} has {frames} frames but actions has {T}")
+            for name in ["actions", *names]:
+                ds = g[name]
+                reference, source = ((declared[name], "the file's feat_dim") if name in declared
+                                     else (first.get(name), "/data/demo_0"))
+                check_dataset(f"{p}: {where}", name, ds.dtype, ds.shape, reference, source)
+                first.setdefault(name, ds.shape[1:])
             self._lengths.append(int(T))
         for attr, expected in (("episodes", n), ("total", sum(self._lengths))):
             if data.attrs.get(attr, expected) != expected:
@@ -250,7 +282,9 @@ class EpisodeReader:
         """A file-level array written with `EpisodeWriter.add_array`."""
         if not isinstance(self._file.get(name), h5py.Dataset):
             raise DataError(f"{self.path}: missing dataset /{name}")
-        return self._file[name][()]
+        array = self._file[name][()]
+        check_finite(f"{self.path}: ", name, array)
+        return array
 
     @property
     def num_episodes(self) -> int:
@@ -263,16 +297,24 @@ class EpisodeReader:
         return sum(self._lengths)
 
     def episode(self, i: int) -> Episode:
-        """Load episode `i` fully into numpy arrays."""
+        """Load episode `i` fully into numpy arrays; DataError if its actions or vector obs are not finite."""
         if not 0 <= i < self.num_episodes:
             raise IndexError(f"{self.path}: episode {i} out of range (0..{self.num_episodes - 1})")
+        where = f"{self.path}: /data/demo_{i}"
         g = self._file[f"data/demo_{i}"]
-        return Episode(
-            obs={k: g["obs"][k][()] for k in self.obs_keys},
-            actions=g["actions"][()],  # (T, A)
-            states=g["states"][()],  # (T, S)
-            success=g["success"][()] if "success" in g else None,  # (T,)
-        )
+        try:
+            episode = Episode(
+                obs={k: g["obs"][k][()] for k in self.obs_keys},
+                actions=g["actions"][()],  # (T, A)
+                states=g["states"][()],  # (T, S)
+                success=g["success"][()] if "success" in g else None,  # (T,)
+            )
+        except OSError as e:
+            raise DataError(f"{where}: cannot read its data (file is corrupt): {e}") from None
+        check_finite(where, "actions", episode.actions)
+        for key, value in episode.obs.items():
+            check_finite(where, f"obs/{key}", value)
+        return episode
 
     def dones(self, i: int) -> np.ndarray:
         """Load the stored (T,) dones of episode `i`."""

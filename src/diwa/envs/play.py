@@ -65,7 +65,11 @@ def _offset_phases(phases: list[Phase], rng: np.random.Generator, offset: tuple[
 
 
 class PlayAgent:
-    """Chains segments (skill attempts, some abandoned midway; block play; free motion) forever."""
+    """Chains segments (skill attempts, some abandoned midway; block play; free motion) forever.
+
+    Its keyword settings are params play.agent_options, checked when params load by
+    diwa.envs.registry.PlayAgentOptions (the same names, bounds and defaults).
+    """
 
     def __init__(self, rng: np.random.Generator, noise: float = 0.1, abandon_prob: float = 0.2,
                  fumble_prob: float = 0.0, fumble_offset: tuple[float, float] = (0.02, 0.06),
@@ -75,8 +79,10 @@ class PlayAgent:
         bad = {k: v for k, v in probs.items() if not 0.0 <= v <= 1.0}
         if bad:
             raise ValueError(f"probabilities must be in [0, 1], got {bad}")
-        if jitter_std < 0:
-            raise ValueError(f"jitter_std must be >= 0, got {jitter_std}")
+        if jitter_std < 0 or tilt_max < 0:
+            raise ValueError(f"jitter_std and tilt_max must be >= 0, got {jitter_std} and {tilt_max}")
+        if len(fumble_offset) != 2 or not 0 <= fumble_offset[0] <= fumble_offset[1]:
+            raise ValueError(f"fumble_offset must be [low, high] with 0 <= low <= high, got {list(fumble_offset)}")
         self.rng, self.noise, self.abandon_prob = rng, noise, abandon_prob
         # A fumbled attempt aims every waypoint a few cm off (a random direction): near misses, grasps of air,
         # shallow presses. The world model learns from them that getting close is not the same as succeeding.

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol
+from typing import Annotated, Any, Callable, Mapping, Protocol
 
 import gymnasium as gym
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from diwa.errors import ConfigError
 
@@ -33,7 +34,8 @@ class EnvSpec:
     `options={"skill": name}` (meet the precondition) and whose `info["success"]` is the oracle when a
     skill is set; the env also offers `get_state()` / `set_state(state)` for exact replay.
     `make_expert(skill, env, rng, noise)` and `make_play_agent(rng, noise, **options)` return `Agent`s
-    (`options`: params play.agent_options, the agent's own keyword settings).
+    (`options`: params play.agent_options, the agent's own keyword settings). `play_options`, a pydantic
+    model that forbids extra keys, checks those settings when params load; without one they pass unchecked.
     """
 
     name: str
@@ -43,6 +45,40 @@ class EnvSpec:
     make_play_agent: Callable[..., Agent]
     obs_keys: tuple[str, ...]
     tracked_objects: Mapping[str, tuple[str, slice]] = field(default_factory=dict)  # name -> (obs key, slice)
+    play_options: type[BaseModel] | None = None  # the model of params play.agent_options (None: a plain dict)
+
+
+Probability = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class PlayAgentOptions(BaseModel):
+    """PlayTable's play.agent_options: the keyword settings of diwa.envs.play.PlayAgent, with its defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    abandon_prob: Probability = Field(0.2, description="Share of skill attempts abandoned midway.")
+    fumble_prob: Probability = Field(0.0, description="Share of skill attempts aimed off target.")
+    fumble_offset: list[float] = Field(
+        [0.02, 0.06], min_length=2, max_length=2,
+        description="[low, high] distance in m a fumbled attempt aims off target (0 <= low <= high).")
+    tilt_prob: Probability = Field(0.0, description="Share of segments holding the palm tilted.")
+    tilt_max: float = Field(0.6, ge=0.0, description="Largest roll and pitch of a tilted segment, in rad.")
+    jitter_prob: Probability = Field(0.0, description="Share of segments with extra action noise.")
+    jitter_std: float = Field(0.3, ge=0.0, description="Std of that noise.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _removed_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "partial_prob" in data:
+            raise ValueError("partial_prob was removed (measured worse: docs/experiments.md)")
+        return data
+
+    @field_validator("fumble_offset")
+    @classmethod
+    def _check_offset(cls, v: list[float]) -> list[float]:
+        if not 0.0 <= v[0] <= v[1]:
+            raise ValueError(f"must be [low, high] with 0 <= low <= high, got {v}")
+        return v
 
 
 _REGISTRY: dict[str, EnvSpec] = {}
@@ -67,10 +103,12 @@ def _playtable() -> EnvSpec:
         make_play_agent=lambda rng, noise, **options: play.PlayAgent(rng, noise, **options),
         obs_keys=playtable.OBS_KEYS,
         tracked_objects=tracked,
+        play_options=PlayAgentOptions,
     )
 
 
 _BUILTIN: dict[str, Callable[[], EnvSpec]] = {"playtable": _playtable}
+_BUILTIN_PLAY_OPTIONS: dict[str, type[BaseModel]] = {"playtable": PlayAgentOptions}  # known without building the env
 
 
 def get_env_spec(name: str) -> EnvSpec:
@@ -95,9 +133,16 @@ def get_env_spec(name: str) -> EnvSpec:
     return spec
 
 
-def check_skills(spec: EnvSpec, skills: list[str]) -> None:
-    """Raise a ConfigError naming the skills `spec` does not have."""
+def play_options_model(name: str) -> type[BaseModel] | None:
+    """The model of play.agent_options for env `name` (None: a plain dict); a built-in env is not built (no MuJoCo)."""
+    if name not in _REGISTRY and name in _BUILTIN_PLAY_OPTIONS:
+        return _BUILTIN_PLAY_OPTIONS[name]
+    return get_env_spec(name).play_options
+
+
+def check_skills(spec: EnvSpec, skills: list[str], key: str = "demos.skills") -> None:
+    """Raise a ConfigError naming the skills `spec` does not have (`key`: where the user gave them)."""
     unknown = [s for s in skills if s not in spec.skills]
     if unknown:
-        raise ConfigError(f"demos.skills: {', '.join(unknown)} not in env {spec.name!r} "
+        raise ConfigError(f"{key}: {', '.join(unknown)} not in env {spec.name!r} "
                           f"(allowed: {', '.join(spec.skills)})")

@@ -31,7 +31,7 @@ def build_reward(kind: str, model: WorldModel, success: Oracle, classifier_path:
         return DecodedSceneOracle(model, success).probability
     from diwa.reward import classifier_reward, load_classifier
 
-    classifier, _ = load_classifier(classifier_path, device)
+    classifier, _ = load_classifier(classifier_path, device, made_by="train_classifier")
     return classifier_reward(classifier.requires_grad_(False), model)
 
 
@@ -94,7 +94,7 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     if obs_horizon != 1 or cfg.success_frames != 1:
         raise ConfigError("imagination.dynamics: state supports policy.obs_horizon 1 and imagination.success_frames 1 "
                           f"(got {obs_horizon} and {cfg.success_frames}); use imagination.dynamics=rssm")
-    dynamics, keys = load_dynamics(dynamics_path, device)
+    dynamics, keys = load_dynamics(dynamics_path, device, made_by="train_dynamics")
     if set(keys) != set(model.obs_shapes):
         raise ConfigError(f"{dynamics_path} models {keys}, the world model filters {list(model.obs_shapes)}: "
                           "set dynamics.keys to the world model's obs_keys")

@@ -11,6 +11,8 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diwa.config import PolicyConfig
+from diwa.guards import (CheckpointError, check_finite_checkpoint, check_finite_loss, check_finite_params,
+                         read_checkpoint, rebuilding, rerun_hint)
 from diwa.policy.base import ChunkPolicy
 from diwa.policy.diffusion import DiffusionPolicy
 from diwa.policy.gaussian import GaussianPolicy
@@ -66,7 +68,8 @@ def train_policy(policy: ChunkPolicy, cond: np.ndarray | torch.Tensor, actions: 
     index cfg.ema_start_epoch (0-based) an EMA of the weights is updated after every step, and at the
     end the EMA weights are loaded into `policy` (so the given policy is the EMA one; when training
     ends before ema_start_epoch it keeps the raw weights). `on_epoch(epoch, mean_loss)` is called
-    after every epoch (0-based). The policy is left on `device` in eval mode.
+    after every epoch (0-based). The policy is left on `device` in eval mode. A NaN/Inf minibatch loss or
+    final weight is a NonFiniteError.
     Returns {"final_loss", "epochs", "steps", "losses" (mean minibatch loss per epoch), "ema"}.
     """
     device = torch.device(device)
@@ -94,6 +97,8 @@ def train_policy(policy: ChunkPolicy, cond: np.ndarray | torch.Tensor, actions: 
         for b in range(per_epoch):
             idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
             loss = policy.loss(cond_t[idx], act_t[idx], generator=noise)
+            value = loss.item()
+            check_finite_loss("policy", epoch * per_epoch + b + 1, {"loss": value}, "lower policy.lr?")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -101,12 +106,13 @@ def train_policy(policy: ChunkPolicy, cond: np.ndarray | torch.Tensor, actions: 
             if epoch >= cfg.ema_start_epoch:
                 ema.update_parameters(policy)
                 ema_used = True
-            total_loss += loss.item()
+            total_loss += value
         losses.append(total_loss / per_epoch)
         if on_epoch is not None:
             on_epoch(epoch, losses[-1])
     if ema_used:
         policy.load_state_dict(ema.module.state_dict())
+    check_finite_params("policy", policy, "lower policy.lr?")
     policy.eval()
     return {"final_loss": losses[-1], "epochs": cfg.epochs, "steps": total, "losses": losses, "ema": ema_used}
 
@@ -123,17 +129,23 @@ def policy_checkpoint(policy: ChunkPolicy, cfg: PolicyConfig, cond_dim: int, act
     }
 
 
-def load_policy(path_or_dict: str | Path | dict[str, Any], device: torch.device | str = "cpu") -> ChunkPolicy:
-    """Rebuild a policy from `policy_checkpoint` output (a dict or a torch.save'd file), in eval mode on `device`."""
-    ckpt = path_or_dict
+def load_policy(path_or_dict: str | Path | dict[str, Any], device: torch.device | str = "cpu",
+                made_by: str | None = None) -> ChunkPolicy:
+    """Rebuild a policy from `policy_checkpoint` output (a dict or a torch.save'd file), in eval mode on `device`;
+    a damaged or non-finite one is a CheckpointError naming it and `made_by`, the stage that writes it."""
+    ckpt, where = path_or_dict, "policy checkpoint"
     if not isinstance(ckpt, dict):
-        ckpt = torch.load(Path(ckpt), map_location="cpu", weights_only=True)
+        ckpt, where = read_checkpoint(path_or_dict, made_by=made_by), str(path_or_dict)
+    rerun = rerun_hint(made_by)
     missing = [k for k in ("format", "config", "cond_dim", "action_dim", "state_dict") if k not in ckpt]
     if missing:
-        raise ValueError(f"not a policy checkpoint: missing {', '.join(missing)}")
+        raise CheckpointError(f"{where}: not a policy checkpoint (missing {', '.join(missing)}){rerun}")
     if ckpt["format"] != CHECKPOINT_FORMAT:
-        raise ValueError(f"policy checkpoint format {ckpt['format']} (this code reads {CHECKPOINT_FORMAT})")
-    cfg = PolicyConfig.model_validate(ckpt["config"])
-    policy = build_policy(cfg, ckpt["cond_dim"], ckpt["action_dim"])
-    policy.load_state_dict(ckpt["state_dict"])
+        raise CheckpointError(f"{where}: policy checkpoint format {ckpt['format']} (this code reads "
+                              f"{CHECKPOINT_FORMAT}){rerun}")
+    with rebuilding(where, "policy", made_by):
+        cfg = PolicyConfig.model_validate(ckpt["config"])
+        policy = build_policy(cfg, ckpt["cond_dim"], ckpt["action_dim"])
+        policy.load_state_dict(ckpt["state_dict"])
+    check_finite_checkpoint(where, policy, made_by)
     return policy.to(device).eval()

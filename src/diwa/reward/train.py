@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from diwa.config import ClassifierConfig
+from diwa.guards import check_finite_checkpoint, check_finite_loss, check_finite_params, read_checkpoint, rebuilding
 from diwa.reward.classifier import SuccessClassifier, build_classifier, classifier_loss
 
 ArrayLike = np.ndarray | torch.Tensor
@@ -184,7 +185,7 @@ def train_classifier(model: SuccessClassifier, train: LabelledFeatures, cfg: Cla
 
     `on_step(step, terms)` (1-based step; loss, ce, contrastive, accuracy as floats) is called
     after every step. The summary holds the means of each term over the first and the last
-    10% of steps, the per-step history and the wall time.
+    10% of steps, the per-step history and the wall time. A NaN/Inf loss or final weight is a NonFiniteError.
     """
     device = torch.device(device)
     model.to(device)
@@ -201,6 +202,8 @@ def train_classifier(model: SuccessClassifier, train: LabelledFeatures, cfg: Cla
         idx = sampler.sample().to(device)
         loss, terms = classifier_loss(model, feats[idx], labels[idx], temperature=cfg.temperature,
                                       ce_weight=cfg.ce_weight, contrastive_weight=cfg.contrastive_weight)
+        check_finite_loss("classifier", step, {k: terms[k] for k in ("ce", "contrastive", "loss")},
+                          "lower classifier.lr?")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -208,6 +211,7 @@ def train_classifier(model: SuccessClassifier, train: LabelledFeatures, cfg: Cla
         history.append(row)
         if on_step is not None:
             on_step(step, dict(zip(names, row.tolist())))
+    check_finite_params("classifier", model, "lower classifier.lr?")
     model.eval()
     table = torch.stack(history).cpu()  # (steps, 4)
     k = max(1, cfg.steps // 10)
@@ -272,14 +276,17 @@ def classifier_checkpoint(model: SuccessClassifier, cfg: ClassifierConfig, feat_
             "config": cfg.model_dump(mode="json"), "feat_dim": int(feat_dim), **dict(extra)}
 
 
-def load_classifier(path_or_dict: str | Path | Mapping[str, Any],
-                    device: torch.device | str = "cpu") -> tuple[SuccessClassifier, dict[str, Any]]:
-    """Rebuild a SuccessClassifier (in eval mode) from `classifier_checkpoint` output or a file of it (weights_only)."""
+def load_classifier(path_or_dict: str | Path | Mapping[str, Any], device: torch.device | str = "cpu",
+                    made_by: str | None = None) -> tuple[SuccessClassifier, dict[str, Any]]:
+    """Rebuild a SuccessClassifier (in eval mode) from `classifier_checkpoint` output or a file of it (weights_only);
+    a damaged or non-finite one is a CheckpointError naming it and `made_by`, the stage that writes it."""
     if isinstance(path_or_dict, Mapping):
-        ckpt = dict(path_or_dict)
+        ckpt, where = dict(path_or_dict), "classifier checkpoint"
     else:
-        ckpt = torch.load(path_or_dict, map_location=device, weights_only=True)
-    cfg = ClassifierConfig.model_validate(ckpt["config"])
-    model = build_classifier(int(ckpt["feat_dim"]), cfg)
-    model.load_state_dict(ckpt["state_dict"])
+        ckpt, where = read_checkpoint(path_or_dict, made_by=made_by, map_location=device), str(path_or_dict)
+    with rebuilding(where, "classifier", made_by):
+        cfg = ClassifierConfig.model_validate(ckpt["config"])
+        model = build_classifier(int(ckpt["feat_dim"]), cfg)
+        model.load_state_dict(ckpt["state_dict"])
+    check_finite_checkpoint(where, model, made_by)
     return model.to(device).eval(), ckpt

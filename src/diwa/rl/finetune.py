@@ -7,9 +7,10 @@ from typing import Callable
 import torch
 
 from diwa.config import FinetuneConfig
+from diwa.guards import check_finite_params
 from diwa.imagination.base import ImaginedEnv
 from diwa.rl.advantages import RunningRewardScaler, gae
-from diwa.rl.ppo import DiffusionPPO
+from diwa.rl.ppo import NAME, DiffusionPPO
 
 
 def collect_rollout(ppo: DiffusionPPO, env: ImaginedEnv, obs: torch.Tensor, steps: int, execute: int,
@@ -36,7 +37,8 @@ def collect_rollout(ppo: DiffusionPPO, env: ImaginedEnv, obs: torch.Tensor, step
 
 def finetune(ppo: DiffusionPPO, env: ImaginedEnv, cfg: FinetuneConfig, *, execute: int, seed: int,
              on_iteration: Callable[[int, dict[str, float]], None] | None = None) -> list[dict[str, float]]:
-    """`cfg.iterations` PPO iterations in imagination (the first `critic_warmup_iters` train the critic only)."""
+    """`cfg.iterations` PPO iterations in imagination (the first `critic_warmup_iters` train the critic only);
+    a NaN/Inf loss or final policy weight is a NonFiniteError."""
     generator = torch.Generator(device="cpu").manual_seed(seed)
     scaler = RunningRewardScaler(env.num_envs, cfg.gamma) if cfg.reward_scaling else None
     obs = env.reset()
@@ -68,4 +70,5 @@ def finetune(ppo: DiffusionPPO, env: ImaginedEnv, cfg: FinetuneConfig, *, execut
         history.append(row)
         if on_iteration is not None:
             on_iteration(iteration, row)
+    check_finite_params(NAME, ppo.policy, "lower finetune.actor_lr?")
     return history

@@ -18,8 +18,11 @@ import torch
 from torch import nn
 
 from diwa.config import FinetuneConfig
+from diwa.guards import check_finite_loss
 from diwa.nn import mlp
 from diwa.policy.diffusion import DiffusionPolicy
+
+NAME = "fine-tuning"  # how a NaN/Inf loss names this training
 
 
 @dataclass
@@ -72,6 +75,7 @@ class DiffusionPPO:
         k = torch.arange(self.ft_steps, device=self.device)
         self.denoise_discount = cfg.denoise_gamma ** (self.ft_steps - 1 - k).float()  # (K',) 1 at the last step
         self.ft_timesteps = policy.timesteps[-self.ft_steps:].tolist()
+        self.updates = 0  # minibatch updates so far, the step a NaN/Inf loss is reported at
 
     # ------------------------------------------------------------------------------------- acting
     @torch.no_grad()
@@ -122,7 +126,8 @@ class DiffusionPPO:
     def update(self, cond: torch.Tensor, chain: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor,
                returns: torch.Tensor, *, actor: bool = True, generator: torch.Generator | None = None) -> dict[str, float]:
         """PPO epochs over (decision, fine-tuned step) samples; cond (N, To, D), chain (N, K'+1, Ta, A),
-        old_log_probs (N, K'), advantages and returns (N,). `actor=False` trains the critic only (warm-up)."""
+        old_log_probs (N, K'), advantages and returns (N,). `actor=False` trains the critic only (warm-up).
+        A NaN/Inf loss is a NonFiniteError."""
         cfg = self.cfg
         n, k = chain.shape[0], self.ft_steps
         cond_n = self.base.encode_cond(cond)  # the normaliser is frozen: same for base and tuned
@@ -138,13 +143,16 @@ class DiffusionPPO:
             kls = []
             for lo in range(0, total, mb):
                 idx = order[lo: lo + mb]
+                self.updates += 1
                 sample, step = idx // k, idx % k
                 returns_mb, c = returns[sample], cond_n[sample]
                 value_loss = 0.5 * (self.critic(c) - returns_mb).pow(2).mean()
+                value_item = value_loss.item()
+                check_finite_loss(NAME, self.updates, {"value": value_item}, "lower finetune.critic_lr?")
                 self.critic_opt.zero_grad(set_to_none=True)
                 value_loss.backward()
                 self.critic_opt.step()
-                stats["value_loss"].append(value_loss.item())
+                stats["value_loss"].append(value_item)
                 if not actor:
                     continue
                 adv = advantages[sample]
@@ -156,12 +164,14 @@ class DiffusionPPO:
                 ratio = log_ratio.exp()
                 clip = self.clips[step]
                 policy_loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
-                loss = policy_loss
+                loss, terms = policy_loss, {"policy": policy_loss}
                 if cfg.bc_alpha > 0:
                     bc_logp, _ = self.chain_log_probs(c, base_chain[sample], steps=step)
                     bc_loss = -bc_logp.mean()
                     loss = loss + cfg.bc_alpha * bc_loss
                     stats["bc_loss"].append(bc_loss.item())
+                    terms["bc"] = stats["bc_loss"][-1]
+                check_finite_loss(NAME, self.updates, terms, "lower finetune.actor_lr?")
                 self.actor_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.policy.net.parameters(), 1.0)

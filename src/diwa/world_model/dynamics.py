@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from diwa.guards import check_finite_checkpoint, check_finite_loss, check_finite_params, read_checkpoint, rebuilding
 from diwa.nn import mlp
 
 
@@ -162,7 +163,10 @@ def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
 def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int, *, steps: int,
                          batch: int = 1024, lr: float = 1e-3, hidden: int = 512, layers: int = 3, seed: int = 0,
                          on_step: Any = None) -> ChunkDynamics:
-    """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step."""
+    """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step.
+
+    A NaN/Inf loss or final weight is a NonFiniteError.
+    """
     torch.manual_seed(seed)
     start, acts, frames = chunk_windows(states, actions, chunk)
     model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers)
@@ -173,12 +177,15 @@ def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndar
     for step in range(steps):
         idx = torch.randint(0, len(start), (batch,), generator=generator)
         loss = model.loss(start[idx], acts[idx], frames[idx])
+        value = float(loss.detach())
+        check_finite_loss(f"dynamics (seed {seed})", step + 1, {"mse": value}, "lower dynamics.lr?")
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
         schedule.step()
         if on_step is not None:
-            on_step(step + 1, float(loss.detach()))
+            on_step(step + 1, value)
+    check_finite_params(f"dynamics (seed {seed})", model, "lower dynamics.lr?")
     return model.eval()
 
 
@@ -211,13 +218,19 @@ def dynamics_checkpoint(model: ChunkDynamics | DynamicsEnsemble, keys: Sequence[
             "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict()}
 
 
-def load_dynamics(path: str, device: torch.device | str = "cpu") -> tuple[ChunkDynamics | DynamicsEnsemble, list[str]]:
-    """A saved ChunkDynamics or DynamicsEnsemble (eval mode, on `device`) and the obs keys its state is made of."""
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    if "members" in ckpt:
-        ensemble = DynamicsEnsemble([_from_checkpoint(c) for c in ckpt["members"]])
-        return ensemble.to(device).eval(), list(ckpt["keys"])
-    return _from_checkpoint(ckpt).to(device).eval(), list(ckpt["keys"])
+def load_dynamics(path: str, device: torch.device | str = "cpu",
+                  made_by: str | None = None) -> tuple[ChunkDynamics | DynamicsEnsemble, list[str]]:
+    """A saved ChunkDynamics or DynamicsEnsemble (eval mode, on `device`) and the obs keys its state is made of;
+    a damaged or non-finite file is a CheckpointError naming it and `made_by`, the stage that writes it."""
+    ckpt = read_checkpoint(path, made_by=made_by, map_location=device)
+    with rebuilding(path, "dynamics", made_by):
+        if "members" in ckpt:
+            model: ChunkDynamics | DynamicsEnsemble = DynamicsEnsemble([_from_checkpoint(c) for c in ckpt["members"]])
+        else:
+            model = _from_checkpoint(ckpt)
+        keys = list(ckpt["keys"])
+    check_finite_checkpoint(path, model, made_by)
+    return model.to(device).eval(), keys
 
 
 def _from_checkpoint(ckpt: dict) -> ChunkDynamics:

@@ -9,7 +9,10 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceBatch, SequenceSampler
+from diwa.guards import NonFiniteError, check_finite_checkpoint, check_finite_loss, read_checkpoint, rebuilding
 from diwa.world_model.rssm import WorldModel
+
+LR_HINT = "lower world_model.lr?"
 
 
 def build_world_model(obs_shapes: Mapping[str, tuple[int, ...]], action_dim: int, cfg: WorldModelConfig) -> WorldModel:
@@ -44,23 +47,30 @@ class WorldModelTrainer:
                                                                     eta_min=cfg.lr_final)
         self.step = 0
 
-    def _loss(self, batch: SequenceBatch):
+    def _loss(self, batch: SequenceBatch, step: int):
         obs, actions, is_first = batch_to_torch(batch, self.device)
-        return self.model.loss(obs, actions, is_first, kl_balance=self.cfg.kl_balance, kl_scale=self.cfg.kl_scale,
-                               free_nats=self.cfg.free_nats, recon_scale=self.cfg.recon_scale)
+        try:
+            return self.model.loss(obs, actions, is_first, kl_balance=self.cfg.kl_balance, kl_scale=self.cfg.kl_scale,
+                                   free_nats=self.cfg.free_nats, recon_scale=self.cfg.recon_scale)
+        except ValueError as err:  # torch.distributions refuses the NaN latent probabilities of diverged weights
+            if "invalid values" not in str(err):
+                raise
+            raise NonFiniteError(f"world model: non-finite values in the forward pass at step {step} "
+                                 f"({LR_HINT})") from None
 
     def train_step(self, batch: SequenceBatch) -> dict[str, float]:
         """One gradient step; returns the loss terms and the gradient norm."""
         self.model.train()
-        loss, terms, _ = self._loss(batch)
+        loss, terms, _ = self._loss(batch, self.step + 1)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
-        return {**{k: float(v.detach()) for k, v in terms.items()}, "grad_norm": float(grad_norm),
-                "lr": self.optimizer.param_groups[0]["lr"]}
+        values = {k: float(v.detach()) for k, v in terms.items()}
+        check_finite_loss("world model", self.step, values, LR_HINT)
+        return {**values, "grad_norm": float(grad_norm), "lr": self.optimizer.param_groups[0]["lr"]}
 
     @torch.no_grad()
     def validate(self, sampler: SequenceSampler, batches: int, batch_size: int) -> dict[str, float]:
@@ -68,7 +78,7 @@ class WorldModelTrainer:
         self.model.eval()
         sums: dict[str, float] = {}
         for _ in range(batches):
-            _, terms, _ = self._loss(sampler.sample(batch_size))
+            _, terms, _ = self._loss(sampler.sample(batch_size), self.step)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) / batches
         return sums
@@ -92,10 +102,14 @@ def model_checkpoint(model: WorldModel, cfg: WorldModelConfig, action_dim: int, 
             "obs_shapes": {k: list(v) for k, v in model.obs_shapes.items()}, "action_dim": action_dim, **dict(extra)}
 
 
-def load_world_model(path: str, device: torch.device | str = "cpu") -> tuple[WorldModel, dict[str, Any]]:
-    """Rebuild a WorldModel from a file written with `model_checkpoint` (weights_only load)."""
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    cfg = WorldModelConfig.model_validate(ckpt["config"])
-    model = build_world_model({k: tuple(v) for k, v in ckpt["obs_shapes"].items()}, ckpt["action_dim"], cfg)
-    model.load_state_dict(ckpt["state_dict"])
+def load_world_model(path: str, device: torch.device | str = "cpu",
+                     made_by: str | None = None) -> tuple[WorldModel, dict[str, Any]]:
+    """Rebuild a WorldModel from a file written with `model_checkpoint` (weights_only load); a damaged or
+    non-finite file is a CheckpointError naming it and `made_by`, the stage that writes it."""
+    ckpt = read_checkpoint(path, made_by=made_by, map_location=device)
+    with rebuilding(path, "world model", made_by):
+        cfg = WorldModelConfig.model_validate(ckpt["config"])
+        model = build_world_model({k: tuple(v) for k, v in ckpt["obs_shapes"].items()}, ckpt["action_dim"], cfg)
+        model.load_state_dict(ckpt["state_dict"])
+    check_finite_checkpoint(path, model, made_by)
     return model.to(device).eval(), ckpt

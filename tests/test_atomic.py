@@ -1,0 +1,47 @@
+"""replaced_atomically: the target appears only on success, and no temporary file outlives its writer."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from diwa.atomic_files import remove_stale_temporaries, replaced_atomically
+
+
+def test_success_renames_onto_the_target(tmp_path: Path) -> None:
+    target = tmp_path / "sub" / "metrics.json"
+    with replaced_atomically(target) as tmp:
+        tmp.write_text("new")
+        assert not target.exists()
+    assert target.read_text() == "new"
+    assert os.listdir(target.parent) == ["metrics.json"]
+
+
+def test_exception_removes_the_temporary_and_keeps_the_old_file(tmp_path: Path) -> None:
+    target = tmp_path / "metrics.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with replaced_atomically(target) as tmp:
+            tmp.write_text("partial")
+            raise RuntimeError("boom")
+    assert target.read_text() == "old"
+    assert os.listdir(tmp_path) == ["metrics.json"]
+
+
+def test_temporaries_of_dead_writers_are_swept(tmp_path: Path) -> None:
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True, check=True).stdout)  # that process has exited
+    target = tmp_path / "metrics.json"
+    stale = tmp_path / f"metrics.json.tmp-{dead}"
+    live = tmp_path / f"metrics.json.tmp-{os.getppid()}"  # a running process, maybe still writing: kept
+    other = tmp_path / f"other.json.tmp-{dead}"  # another target's temporary: not this writer's to remove
+    for p in (stale, live, other):
+        p.write_text("partial")
+    assert remove_stale_temporaries(target) == [stale]
+    stale.write_text("partial")
+    with replaced_atomically(target) as tmp:
+        tmp.write_text("new")
+    assert sorted(os.listdir(tmp_path)) == sorted(["metrics.json", live.name, other.name])
