@@ -48,6 +48,7 @@ stages:
   train_world_model:
     cmd: python -m stages.train_world_model
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
       - src/diwa/world_model
       - src/diwa/data/sequences.py
@@ -68,6 +69,7 @@ stages:
   train_dynamics:
     cmd: python -m stages.train_dynamics
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
       - src/diwa/world_model/dynamics.py
       - src/diwa/data/sequences.py
@@ -91,6 +93,7 @@ stages:
     do:
       cmd: python -m stages.encode_demos --skill ${item}
       deps:
+        - src/diwa/nn.py  # the MLP builder of every network
         - data/world_model.pt
         - data/demos/${item}.hdf5
         - src/diwa/world_model
@@ -106,6 +109,7 @@ stages:
   encode_play:
     cmd: python -m stages.encode_play
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/play.hdf5
       - src/diwa/world_model
@@ -123,6 +127,7 @@ stages:
     do:
       cmd: python -m stages.train_classifier --skill ${item}
       deps:
+        - src/diwa/nn.py  # the MLP builder of every network
         - data/world_model.pt
         - data/demos/${item}.hdf5
         - data/latents/${item}.hdf5
@@ -168,6 +173,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.finetune --skill ${item.skill} --seed ${item.seed}
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/dynamics.pt
       - data/reward/${item.skill}.pt
@@ -200,6 +206,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.evaluate --skill ${item.skill} --seed ${item.seed}
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
@@ -228,6 +235,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.finetune_online --skill ${item.skill} --seed ${item.seed}
     deps:
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/metrics/eval/${item.skill}/seed${item.seed}.json

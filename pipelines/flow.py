@@ -26,6 +26,7 @@ from prefect.futures import PrefectFuture
 from prefect.runtime import flow_run as flow_run_ctx
 from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
+from diwa.atomic_files import sweep_stale_temporaries
 from diwa.config import TrackingConfig
 from diwa.errors import DiwaError
 from pipelines.dag import DagStage, changed_stages, data_fingerprint, find_root, load_dag, select_stages
@@ -161,6 +162,8 @@ def pipeline(repo: str | None = None, stages: list[str] | None = None, params_se
         if not locked:
             logger.info("another pipeline run holds %s: skipping this new-data check", root / LOCK_FILE)
             return {}
+        for stale in sweep_stale_temporaries(root / "data"):  # a killed stage's half-written file
+            logger.info("removed %s (left by a process that is gone)", stale)
         cfg = tracking_config(root)
         if only_if_new_data and not _has_new_data(root, cfg):
             return {}

@@ -846,6 +846,9 @@ def listen_addresses(pid: int) -> list[str]:
     return out
 
 
+LINGER_S = 40.0  # how long the killed flow's children may take to stop (a watchdog's grace period included)
+
+
 def flow_killed() -> Case:
     """Kill -9 a running `python -m pipelines.flow`: its Prefect server must not outlive it; it listens on loopback."""
     def body(ctx: Ctx) -> list[Result]:
@@ -865,8 +868,10 @@ def flow_killed() -> Case:
             time.sleep(0.5)
         tree = descendants(flow.pid)
         addresses = sorted({a for p in server for a in listen_addresses(p)})
-        names = ("flow/killed flow leaves no Prefect server", "flow/Prefect server binds to 127.0.0.1")
-        expected = ("server gone after kill -9", "listens on 127.0.0.1 only")
+        names = ("flow/killed flow leaves no Prefect server", "flow/killed flow leaves no stage running",
+                 "flow/Prefect server binds to 127.0.0.1")
+        expected = (f"server gone <= {LINGER_S:.0f} s after", f"dvc + stage gone <= {LINGER_S:.0f} s after",
+                    "listens on 127.0.0.1 only")
         if not server or flow.poll() is not None:
             _killpg(flow.pid)
             flow.wait()
@@ -876,30 +881,38 @@ def flow_killed() -> Case:
             log.close()
             tail = "\n".join((ctx.root / "flow.log").read_text(errors="replace").splitlines()[-8:])
             got = f"no server seen (flow rc {flow.returncode})"
-            return [ctx.result("harness", got, tail, names[0], expected[0]),
-                    ctx.result("harness", got, tail, names[1], expected[1])]
+            return [ctx.result("harness", got, tail, n, e) for n, e in zip(names, expected)]
         os.kill(flow.pid, signal.SIGKILL)  # the flow process alone, as `kill -9 <pid>` would
+        killed_at = time.monotonic()
         flow.wait()
         reap(flow)
         log.close()
-        time.sleep(10)
+        stages = {p: c for p, c in tree.items() if p not in server and "lifeline" not in c}  # dvc and the stage
+        gone: dict[str, float | None] = {"server": None, "stage": None}
+        while time.monotonic() < killed_at + LINGER_S and None in gone.values():
+            for what, procs in (("server", server), ("stage", stages)):
+                if gone[what] is None and not any(alive(p) for p in procs):
+                    gone[what] = time.monotonic() - killed_at
+            time.sleep(0.25)
         survivors = {p: c for p, c in tree.items() if alive(p)}
-        leaked = {p: c for p, c in survivors.items() if p in server}
         for p in survivors:  # clean up what is left (processes this script started)
             try:
                 os.kill(p, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-        others = [short(c, 40) for p, c in survivors.items() if p not in server]
         tail = "\n".join((ctx.root / "flow.log").read_text(errors="replace").splitlines()[-6:])
-        note = f"; also left running: {', '.join(others)}" if others else ""
-        first = (ctx.result("lost", f"server pid {', '.join(map(str, leaked))} still running{note}", tail,
-                            names[0], expected[0]) if leaked
-                 else ctx.result("clean", f"server gone 10 s after kill -9{note}", "", names[0], expected[0]))
+        results = []
+        for i, what in enumerate(("server", "stage")):
+            procs = server if what == "server" else stages
+            left = [f"{p} {short(c, 50)}" for p, c in procs.items() if p in survivors]
+            results.append(ctx.result("lost", f"still running {LINGER_S:.0f} s after kill -9: {'; '.join(left)}",
+                                      tail, names[i], expected[i]) if gone[what] is None
+                           else ctx.result("clean", f"{len(procs)} process(es) gone {gone[what]:.1f} s after kill -9",
+                                           "", names[i], expected[i]))
         loopback = bool(addresses) and all(a.startswith(("127.", "::1:")) for a in addresses)
-        second = ctx.result("clean" if loopback else "lost" if addresses else "harness",
-                            f"listening on {', '.join(addresses) or 'nothing seen'}", "", names[1], expected[1])
-        return [first, second]
+        results.append(ctx.result("clean" if loopback else "lost" if addresses else "harness",
+                                  f"listening on {', '.join(addresses) or 'nothing seen'}", "", names[2], expected[2]))
+        return results
 
     return Case("flow/kill -9 of a running flow", "", body)
 

@@ -13,6 +13,7 @@ import numpy as np
 from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import Episode, EpisodeReader, EpisodeWriter, file_digest
+from diwa.errors import DataError
 from diwa.tracking import stage_run
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
@@ -34,6 +35,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("encode_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
                    params_hash=phash) as run, \
             EpisodeReader(source, kind="demos", skill=args.skill, required_obs=list(model.obs_shapes)) as reader:
+        if reader.num_episodes == 0:
+            raise DataError(f"{paths.demos(args.skill)}: holds no demonstrations; re-run collect_demos@{args.skill}")
         attrs = {"world_model_digest": file_digest(root / paths.WORLD_MODEL), "feat_dim": featurizer.feat_dim,
                  "source": str(source.relative_to(root))}
         out = root / paths.latents(args.skill)

@@ -45,3 +45,18 @@ def test_temporaries_of_dead_writers_are_swept(tmp_path: Path) -> None:
     with replaced_atomically(target) as tmp:
         tmp.write_text("new")
     assert sorted(os.listdir(tmp_path)) == sorted(["metrics.json", live.name, other.name])
+
+
+def test_a_folder_sweep_removes_every_dead_writers_temporary_and_keeps_live_ones(tmp_path: Path) -> None:
+    from diwa.atomic_files import sweep_stale_temporaries
+
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True, check=True).stdout)
+    (tmp_path / "policy" / "a").mkdir(parents=True)
+    stale = [tmp_path / f"dynamics.pt.tmp-{dead}", tmp_path / "policy" / "a" / f"base.pt.tmp-{dead}"]
+    live = tmp_path / f"play.hdf5.tmp-{os.getppid()}"
+    for p in (*stale, live, tmp_path / "dynamics.pt"):
+        p.write_text("x")
+    assert sorted(sweep_stale_temporaries(tmp_path)) == sorted(stale)
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["dynamics.pt", live.name]
+    assert sweep_stale_temporaries(tmp_path / "missing") == []

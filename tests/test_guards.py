@@ -332,3 +332,24 @@ def test_an_intact_resume_checkpoint_is_used_or_ignored(tmp_path: Path, capsys: 
     assert state is not None and state["step"] == 1
     assert _resume_state(path, "cpu", trainer, "other params") is None
     assert path.exists() and "ignoring" in capsys.readouterr().out
+
+
+class _Payload:
+    """Not a tensor: a weights_only load must refuse to rebuild it."""
+
+
+def test_zeroed_bytes_inside_a_tensor_fail_the_checksum_and_a_pickled_object_is_refused(tmp_path: Path) -> None:
+    from diwa.guards import CheckpointError, read_checkpoint
+
+    weights = torch.arange(4096, dtype=torch.float32)
+    path = tmp_path / "ckpt.pt"
+    torch.save({"state_dict": {"w": weights}}, path)
+    blob = bytearray(path.read_bytes())
+    at = bytes(blob).index(weights.numpy().tobytes()[:64])
+    blob[at + 512: at + 1536] = bytes(1024)  # what a bad sector does: the zip still opens, the values are wrong
+    path.write_bytes(bytes(blob))
+    with pytest.raises(CheckpointError, match=r"fails its checksum\); re-run pretrain_policy"):
+        read_checkpoint(path, made_by="pretrain_policy")
+    torch.save({"state_dict": {"w": weights}, "extra": _Payload()}, path)
+    with pytest.raises(CheckpointError, match="refused, holds Python objects other than tensors"):
+        read_checkpoint(path, made_by="pretrain_policy")

@@ -42,6 +42,17 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
     return removed
 
 
+def sweep_stale_temporaries(folder: Path) -> list[Path]:
+    """Delete every `*.tmp-<pid>` under `folder` whose writing process is gone (e.g. left beside an output that
+    DVC then restored from its cache without running the stage); returns what was removed."""
+    removed = []
+    for candidate in folder.rglob(f"*{_MARK}*") if folder.is_dir() else ():
+        name, _, pid_text = candidate.name.rpartition(_MARK)
+        if name and candidate.is_file():
+            removed += remove_stale_temporaries(candidate.with_name(name))
+    return removed
+
+
 @contextmanager
 def replaced_atomically(path: Path) -> Iterator[Path]:
     """Yield the temporary file to write; on leaving, rename it to `path` (stale temporaries swept first).

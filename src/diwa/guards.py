@@ -5,6 +5,8 @@ The checks only read values (no random draws, no change to the math), so finite 
 from __future__ import annotations
 
 import math
+import pickle
+import zipfile
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -105,16 +107,35 @@ def read_checkpoint(path: str | Path, *, made_by: str | None = None,
         raise CheckpointError(f"{path}: no such file{rerun_hint(made_by, missing=True)}")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: empty file{rerun_hint(made_by)}")
+    with path.open("rb") as f:
+        zipped = f.read(len(ZIP_MAGIC)) == ZIP_MAGIC
+    if zipped:
+        _check_zip(path, made_by)  # torch.load does not check the archive's CRCs: zeroed bytes would load silently
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception:  # torch.load raises RuntimeError, EOFError, UnpicklingError, IndexError ... on damage
-        with path.open("rb") as f:
-            zipped = f.read(len(ZIP_MAGIC)) == ZIP_MAGIC
+    except pickle.UnpicklingError as err:
+        if zipped and "weights_only" in str(err).lower().replace(" ", "_"):
+            raise CheckpointError(f"{path}: refused, holds Python objects other than tensors and plain data "
+                                  f"(loaded with weights_only){rerun_hint(made_by)}") from None
+        raise CheckpointError(f"{path}: {'truncated or corrupt checkpoint' if zipped else 'not a torch checkpoint'}"
+                              f"{rerun_hint(made_by)}") from None
+    except Exception:  # torch.load raises RuntimeError, EOFError, IndexError ... on damage
         what = "truncated or corrupt checkpoint" if zipped else "not a torch checkpoint"
         raise CheckpointError(f"{path}: {what}{rerun_hint(made_by)}") from None
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path}: not a checkpoint (holds a {type(ckpt).__name__}){rerun_hint(made_by)}")
     return ckpt
+
+
+def _check_zip(path: Path, made_by: str | None) -> None:
+    """A CheckpointError when a member of the torch.save archive fails its CRC or the archive cannot be read."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint{rerun_hint(made_by)}") from None
+    if bad is not None:
+        raise CheckpointError(f"{path}: corrupt checkpoint ({bad} fails its checksum){rerun_hint(made_by)}")
 
 
 @contextmanager
