@@ -43,33 +43,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from diwa import paths
+
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 BIN = Path(sys.executable).parent
 BASE_DONE = ".faults-base-ok"
 SKILL, OTHER = "open_drawer", "turn_on_led"
 
-# tests/test_pipeline.py's TINY params, with one seed and without the online baseline (the cases need neither)
-TINY: dict[str, Any] = {
-    "seeds": [0],
-    "play": {"episodes": 3, "steps_per_episode": 60},
-    "demos": {"skills": [SKILL, OTHER], "episodes": 3},
-    "world_model": {"deter": 32, "stoch": 4, "classes": 4, "hidden": 32, "batch": 4, "seq_len": 16,
-                    "steps": 600, "val_every": 100, "checkpoint_every": 25, "eval_context": 4,
-                    "eval_horizons": [1, 2, 4, 8], "eval_windows": 8},
-    "dynamics": {"hidden": 32, "layers": 2, "steps": 20, "batch": 64, "eval_chunks": 2, "members": 2},
-    "classifier": {"embed": [32], "head": [32], "embed_dim": 16, "steps": 30, "batch": 32},
-    "policy": {"hidden": [32, 32], "denoising_steps": 6, "epochs": 3, "batch": 32, "ema_start_epoch": 1},
-    "finetune": {"envs": 4, "steps_per_iter": 3, "max_episode_steps": 12, "iterations": 2, "critic_hidden": [32],
-                 "ft_denoising_steps": 3, "minibatch": 16, "update_epochs": 2, "critic_warmup_iters": 1},
-    "online": {"skills": []},
-    "evaluate": {"episodes": 3, "num_envs": 2, "max_steps": 12, "render_episodes": 1},
-}
+# tests/tiny_params.yaml (test_pipeline's tiny scale), with one seed and without the online baseline (the cases need
+# neither)
+TINY: dict[str, Any] = {**yaml.safe_load((REPO / "tests" / "tiny_params.yaml").read_text()),
+                        "seeds": [0], "online": {"skills": []}}
 
-WORLD_MODEL, DYNAMICS, RESUME = "data/world_model.pt", "data/dynamics.pt", "data/checkpoints/world_model.pt"
-BASE_POLICY, TUNED_POLICY = f"data/policy/{SKILL}/seed0/base.pt", f"data/policy/{SKILL}/seed0/finetuned.pt"
-CLASSIFIER, DEMOS, LATENTS = f"data/reward/{SKILL}.pt", f"data/demos/{SKILL}.hdf5", f"data/latents/{SKILL}.hdf5"
-EVAL_METRICS = f"data/metrics/eval/{SKILL}/seed0.json"
+WORLD_MODEL, DYNAMICS, RESUME = paths.WORLD_MODEL, paths.DYNAMICS, paths.WORLD_MODEL_RESUME
+BASE_POLICY, TUNED_POLICY = paths.policy(SKILL, 0, "base"), paths.policy(SKILL, 0, "finetuned")
+CLASSIFIER, DEMOS, LATENTS = paths.classifier(SKILL), paths.demos(SKILL), paths.latents(SKILL)
+EVAL_METRICS = paths.metrics("eval", paths.run_key(SKILL, 0))
 
 
 # ----------------------------------------------------------------------------------------------- processes
@@ -185,8 +177,6 @@ def copy_repo(dest: Path) -> None:
 
 
 def tiny_params(root: Path) -> None:
-    import yaml
-
     params = yaml.safe_load((root / "params.yaml").read_text())
     for section, values in TINY.items():
         if isinstance(values, dict):
@@ -477,8 +467,6 @@ def plant_pickle(path: Path, marker: Path) -> None:
 
 
 def edit_params(root: Path, edit: Callable[[dict[str, Any]], None]) -> None:
-    import yaml
-
     params = yaml.safe_load((root / "params.yaml").read_text())
     edit(params)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -585,7 +573,7 @@ def skill_cases() -> list[Case]:
     return [
         refusal(f"skill/{OTHER} demos as {SKILL}'s -> encode_demos", "refused: error line",
                 stage("encode_demos", "--skill", SKILL),
-                setup=lambda c: shutil.copy2(c.p(f"data/demos/{OTHER}.hdf5"), c.p(DEMOS))),
+                setup=lambda c: shutil.copy2(c.p(paths.demos(OTHER)), c.p(DEMOS))),
         refusal(f"skill/{OTHER} latents as {SKILL}'s -> pretrain_policy", "refused: error line",
                 stage("pretrain_policy", "--skill", SKILL, "--seed", "0"),
                 setup=lambda c: shutil.copy2(c.p(f"data/latents/{OTHER}.hdf5"), c.p(LATENTS))),

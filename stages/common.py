@@ -124,6 +124,17 @@ def skill_spec(env_name: str, skill: str) -> Any:
     return spec
 
 
+def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, root: Path) -> Any:
+    """The `imagination` params' imagination of `skill` for `policy`, from this repo's classifier and dynamics files."""
+    from diwa import paths
+    from diwa.imagination import build_imagination
+
+    return build_imagination(cfg, model, success=spec.skills[skill].success,
+                             classifier_path=str(root / paths.classifier(skill)),
+                             dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
+                             obs_horizon=policy.cfg.obs_horizon, device=policy.device)
+
+
 def save_figure(fig: Any, path: Path) -> None:
     """Save a matplotlib figure atomically as PNG and close it."""
     import matplotlib.pyplot as plt

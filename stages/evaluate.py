@@ -25,14 +25,14 @@ from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.evaluation import EvalResult, evaluate_from_starts, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
 from diwa.guards import CheckpointError, rerun_hint
-from diwa.imagination import Imagination, build_imagination
+from diwa.imagination import Imagination
 from diwa.policy import load_policy
 from diwa.tracking import git_commit, stage_run
 from diwa.world_model.dynamics import stack_state
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
 from stages.common import (make_env, parse_args, progress, repo_root, run_main, seeded_params, skill_argument,
-                           skill_spec, write_json)
+                           skill_imagination, skill_spec, write_json)
 
 POLICIES = ("base", "finetuned")
 MADE_BY = {"base": "pretrain_policy", "finetuned": "finetune"}  # the stage that writes each policy
@@ -75,10 +75,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}
             if cfg.imagined_repeats > 0:
-                imagination = imagination or build_imagination(
-                    params.imagination, model, success=spec.skills[skill].success,
-                    classifier_path=str(root / paths.classifier(skill)), dynamics_path=str(root / paths.DYNAMICS),
-                    execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, device=device)
+                imagination = imagination or skill_imagination(params.imagination, model, spec, skill, policy, root)
                 torch.manual_seed(params.seed)
                 imagined = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())

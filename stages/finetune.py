@@ -15,14 +15,14 @@ import torch
 
 from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
-from diwa.imagination import build_imagination, demo_starts
+from diwa.imagination import demo_starts
 from diwa.policy import load_policy, policy_checkpoint
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.train import load_world_model
 from stages.common import (parse_args, progress, repo_root, run_main, save_figure, save_torch, seeded_params,
-                           skill_argument, skill_spec, write_json)
+                           skill_argument, skill_imagination, skill_spec, write_json)
 
 LOGGED = ("imagined_success_rate", "imagined_return", "success_prob_mean", "approx_kl", "clip_fraction",
           "value_loss", "policy_loss", "bc_loss", "std", "ratio", "epochs", "seconds", "episodes")
@@ -58,10 +58,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     world_model.requires_grad_(False)
     policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
-    imagination = build_imagination(params.imagination, world_model, success=spec.skills[skill].success,
-                                    classifier_path=str(root / paths.classifier(skill)),
-                                    dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
-                                    obs_horizon=policy.cfg.obs_horizon, device=device)
+    imagination = skill_imagination(params.imagination, world_model, spec, skill, policy, root)
     feats, states = demo_starts(root / paths.latents(skill), root / paths.demos(skill), imagination.state_keys,
                                 skill=skill)
     env = imagination.env(torch.from_numpy(feats).to(device),

@@ -9,7 +9,6 @@ against real success before and after fine-tuning.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Sequence
 

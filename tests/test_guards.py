@@ -28,12 +28,7 @@ TINY_CLASSIFIER = ClassifierConfig(embed=[16], head=[16], embed_dim=8, steps=20,
 SHAPES = {"proprio": (2,), "scene": (3,)}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def _episodes(n: int = 3, length: int = 20) -> list[Episode]:

@@ -19,12 +19,7 @@ TINY = ClassifierConfig(embed=[32], head=[32], embed_dim=16, steps=150, batch=64
                         condition_on_start=False)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def _naive_supcon(emb: torch.Tensor, labels: torch.Tensor, t: float) -> float:

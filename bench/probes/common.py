@@ -1,10 +1,17 @@
 """What the probes share: validation starts that never touch the evaluation ones, policy paths, number cells."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from diwa import paths
+from diwa.config import load_stage_params, resolve_device
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import repo_root
 
 
 def validation_seeds(evaluate: Any, start_seed: int, episodes: int) -> list[int]:
@@ -23,3 +30,33 @@ def policy_path(root: Path, name: str, skill: str, seed: int) -> Path:
 def cell(value: float | None, width: int = 6) -> str:
     """A rate right-aligned in `width` characters, '—' where undefined."""
     return f"{'—' if value is None else f'{value:.2f}':>{width}s}"
+
+
+@dataclass
+class Probe:
+    """What a probe on the validation starts runs with: params, the policy seed, evaluate's settings moved to the
+    validation starts, the world model's featurizer and the env settings it observes."""
+
+    params: Any
+    root: Path
+    seed: int
+    seeds: list[int]  # the validation start seeds
+    cfg: Any  # EvaluateConfig at the validation starts
+    featurizer: Featurizer
+    env_cfg: Any
+
+
+def open_probe(args: Any, starts: int) -> Probe:
+    """A Probe from the common flags (--params, --seed, --start-seed, --episodes, --repeats, --threads), with
+    `starts` validation seeds checked against the evaluation starts."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
+    root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
+    seeds = validation_seeds(params.evaluate, args.start_seed, starts)
+    cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
+                                             "imagined_repeats": args.repeats})
+    device = resolve_device(params.device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
+    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    return Probe(params, root, seed, seeds, cfg, Featurizer(model, device), env_cfg)

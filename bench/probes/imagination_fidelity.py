@@ -36,17 +36,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.probes.common import cell, policy_path, validation_seeds
+from bench.probes.common import cell, open_probe, policy_path
 from diwa import paths
-from diwa.config import load_stage_params, resolve_device
 from diwa.evaluation import EvalResult, evaluate_from_starts, evaluate_policy, imagination_calibration
 from diwa.evaluation.branching import branch_episodes, branch_summary, supports_branching
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
-from diwa.imagination import Imagination, RewardFn, build_imagination, build_reward, filtered_successes
+from diwa.imagination import Imagination, RewardFn, build_reward, filtered_successes
 from diwa.policy import load_policy
 from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import make_env, repo_root, skill_spec, write_json
+from stages.common import make_env, repo_root, skill_imagination, skill_spec, write_json
 from stages.evaluate import imagine_from_real_starts
 
 BLOCKS = ("imagined", "replay", "filtered")
@@ -69,10 +67,8 @@ class Skill:
         """The params' imagination for this policy, and its reward on features (the filtered and branch checks')."""
         classifier_path = str(self.root / paths.classifier(self.name))
         success = self.spec.skills[self.name].success
-        imagination = build_imagination(self.params.imagination, self.featurizer.model, success=success,
-                                        classifier_path=classifier_path, dynamics_path=str(self.root / paths.DYNAMICS),
-                                        execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon,
-                                        device=policy.device)
+        imagination = skill_imagination(self.params.imagination, self.featurizer.model, self.spec, self.name, policy,
+                                        self.root)
         reward_fn = imagination.reward_fn or build_reward(self.params.imagination.reward, self.featurizer.model,
                                                           success, classifier_path, policy.device)
         return imagination, reward_fn
@@ -233,17 +229,9 @@ def parse_args() -> argparse.Namespace:
 def main() -> None:
     """Print per skill and policy real success beside imagination's: imagined, replay, filtered, noise, branching."""
     args = parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
-    root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
-    seeds = validation_seeds(params.evaluate, args.start_seed, max(args.episodes, args.branch_episodes))
-    cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
-                                             "imagined_repeats": args.repeats})
-    device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
-    featurizer = Featurizer(model, device)
-    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    probe = open_probe(args, max(args.episodes, args.branch_episodes))
+    params, root, seed, seeds, cfg = probe.params, probe.root, probe.seed, probe.seeds, probe.cfg
+    featurizer, env_cfg = probe.featurizer, probe.env_cfg
     rule = params.imagination
     print(f"imagination: dynamics {rule.dynamics}, reward {rule.reward}, threshold {rule.success_threshold}; "
           f"{args.episodes} real episodes from seed {args.start_seed}, {args.repeats} imagined per start; "

@@ -23,15 +23,10 @@ import itertools
 import numpy as np
 import torch
 
-from bench.probes.common import cell, policy_path, validation_seeds
-from diwa import paths
-from diwa.config import load_stage_params, resolve_device
+from bench.probes.common import cell, open_probe, policy_path
 from diwa.evaluation import evaluate_from_starts, imagination_calibration
-from diwa.imagination import build_imagination
 from diwa.policy import load_policy
-from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import make_env, repo_root, skill_spec
+from stages.common import make_env, repo_root, skill_imagination, skill_spec
 from stages.evaluate import imagine_from_real_starts  # the evaluate stage's imagination, unchanged
 
 
@@ -48,17 +43,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
-    root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
-    validation_seeds(params.evaluate, args.start_seed, args.episodes)
-    cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
-                                             "imagined_repeats": args.repeats})
-    device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
-    featurizer = Featurizer(model, device)
-    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    probe = open_probe(args, args.episodes)
+    params, root, seed, cfg, featurizer, env_cfg = (probe.params, probe.root, probe.seed, probe.cfg, probe.featurizer,
+                                                    probe.env_cfg)
+    model, device = featurizer.model, featurizer.device
     means: dict[str, list[float]] = {name: [] for name in args.policies}
     agree = pairs = picked = skills = 0
     print(f"imagination: dynamics {params.imagination.dynamics}, reward {params.imagination.reward}")
@@ -71,10 +59,7 @@ def main() -> None:
             policy = load_policy(str(policy_path(root, name, skill, seed)), device)
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=seed)
             torch.manual_seed(seed)
-            imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
-                                            classifier_path=str(root / paths.classifier(skill)),
-                                            dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
-                                            obs_horizon=policy.cfg.obs_horizon, device=device)
+            imagination = skill_imagination(params.imagination, model, spec, skill, policy, root)
             imagined = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
             rates = imagination_calibration(result.successes, imagined.cpu().numpy())
             real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
