@@ -60,3 +60,17 @@ def test_a_folder_sweep_removes_every_dead_writers_temporary_and_keeps_live_ones
     assert sorted(sweep_stale_temporaries(tmp_path)) == sorted(stale)
     assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["dynamics.pt", live.name]
     assert sweep_stale_temporaries(tmp_path / "missing") == []
+
+
+def test_dvc_ignores_a_killed_writers_temporary() -> None:
+    """A `.tmp-<pid>` left beside an output that DVC restored from its run cache (no stage code ran to sweep it)
+    must not change the hash of a directory dependency such as report's data/metrics/finetune."""
+    from dvc.repo import Repo
+
+    from diwa.atomic_files import temporary_sibling
+
+    root = Path(__file__).resolve().parents[1]
+    output = root / "data" / "metrics" / "finetune" / "open_drawer" / "seed0.json"
+    with Repo(str(root)) as repo:
+        assert repo.dvcignore.is_ignored_file(str(temporary_sibling(output)))
+        assert not repo.dvcignore.is_ignored_file(str(output))

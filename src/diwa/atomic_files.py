@@ -2,7 +2,9 @@
 
 A process killed by SIGKILL between creating its temporary file and renaming it cannot clean up after itself.
 The next writer of the same path removes the temporaries whose writing process is gone, so a killed run leaves
-no partial file behind once its stage runs again.
+no partial file behind once its stage runs again (or the flow starts). A plain `dvc repro` that restores an
+output from DVC's run cache runs no stage code, so a stray may stay until then; `.dvcignore` keeps it out of
+every DVC output and dependency hash, and `.gitignore` out of git.
 """
 
 from __future__ import annotations
