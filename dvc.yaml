@@ -167,6 +167,52 @@ stages:
       - data/plots/pretrain/${item.skill}/seed${item.seed}.png:
           cache: false
 
+  diagnose_imagination:  # the fidelity gate of each skill's imagination, before any fine-tuning
+    matrix:
+      skill: ${demos.skills}
+      seed: ${seeds}
+    cmd: python -m stages.diagnose_imagination --skill ${item.skill} --seed ${item.seed}
+    deps:
+      - src/diwa/nn.py  # the MLP builder of every network
+      - data/world_model.pt
+      - data/dynamics.pt
+      - data/reward/${item.skill}.pt
+      - data/policy/${item.skill}/seed${item.seed}/base.pt
+      - src/diwa/envs
+      - src/diwa/evaluation
+      - src/diwa/imagination
+      - src/diwa/world_model
+      - src/diwa/reward
+      - src/diwa/policy
+      - stages/diagnose_imagination.py
+      - stages/evaluate.py  # imagine_from_real_starts
+      - stages/common.py
+    params:
+      - device
+      - env
+      - imagination
+      - evaluate.max_steps
+      - evaluate.num_envs
+      - evaluate.start_seed  # the gate's starts must stay apart from these
+      - evaluate.episodes
+      - gate
+    metrics:
+      - data/metrics/gate/${item.skill}/seed${item.seed}.json:
+          cache: false
+
+  gate:  # the gate pooled over skills and seeds: rank imagination variants before fine-tuning
+    cmd: python -m stages.gate
+    deps:
+      - data/metrics/gate
+      - src/diwa/evaluation/fidelity.py
+      - stages/gate.py
+    params:
+      - demos.skills
+      - seeds
+    metrics:
+      - data/metrics/gate.json:
+          cache: false
+
   finetune:
     matrix:
       skill: ${demos.skills}

@@ -76,6 +76,9 @@ dynamics:              # MLP on the vector state (proprio, scene): what imaginat
   lr: 1.0e-3           # Adam, cosine decay to lr/100
   eval_chunks: 8       # held-out forecast horizon in chunks
   members: 1           # >1: an ensemble, a random member per imagined chunk (MBPO)
+  event_keys: []       # keys whose dims get an event head: a dim it says stays put holds its value
+  event_fraction: 0.05 # a move above this fraction of a dim's range is an event
+  linear_skip: false   # a linear map from inputs to residuals beside the MLP
 
 classifier:            # latent success classifier, the reward: NT-Xent + cross-entropy (paper [512, 512] + [512, 512])
   embed: [256, 256]    # embedding MLP widths
@@ -123,6 +126,7 @@ imagination:           # what fine-tuning imagines in; evaluate checks imaginati
   reward: classifier   # classifier | decoded_oracle (the skill's oracle on the imagined scene: a privileged ablation)
   success_threshold: 0.5  # P(success) at a chunk's end above which the episode succeeds (reward 1, end)
   success_frames: 1    # last N imagined frames of a chunk that must all succeed (rssm only; <= policy.execute)
+  success_chunks: 1    # chunk ends in a row that must succeed (state only)
 
 finetune:              # PPO over the denoising chain, in imagination (no simulator steps)
   envs: 200            # imagined envs in parallel (paper 50)
@@ -162,3 +166,12 @@ evaluate:              # real simulator, fixed start states
   render_episodes: 2   # episodes per policy rendered and logged to MLflow
   register_policy: true  # register the fine-tuned policy (diwa-<skill>; alias champion when it is the best)
   imagined_repeats: 4  # also imagine each policy from each real start (0: skip)
+
+gate:                  # the fidelity gate (diagnose_imagination): the base policy for real and in imagination
+  start_seed: 5000     # first validation start (never evaluate's starts)
+  episodes: 100        # real base episodes per skill
+  repeats: 4           # imagined episodes per real start (closed loop)
+  noise: [0.1, 0.3]    # action-noise stds of the worse policies the base is ranked against
+  event_fraction: 0.05  # a scene variable's change above this fraction of its range is an event
+  position_key: proprio  # obs key whose first 3 dims are the end effector's xyz
+  scene_key: scene     # obs key of the scene variables whose events are counted

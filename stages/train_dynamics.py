@@ -10,7 +10,8 @@ then the members' mean.
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -33,13 +34,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     if missing:
         raise ConfigError(f"dynamics.keys: {', '.join(missing)} not recorded (env.obs_keys: "
                           f"{', '.join(params.env.obs_keys)})")
-    with EpisodeReader(root / paths.PLAY, kind="play", required_obs=cfg.keys) as reader:
-        episodes = list(reader)
-    train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
-                                        np.random.default_rng(params.seed))  # the world model's split
-    states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
-    actions = [ep.actions.astype(np.float32) for ep in episodes]
-    key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
     section = {"seed": params.seed, "dynamics": cfg.model_dump(), "chunk": chunk}
     with stage_run("train_dynamics", repo_root=root, cfg=params.tracking, params=section,
                    params_hash=params_hash(params, ["dynamics"])) as run, progress() as bar:
@@ -50,22 +44,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             if step % params.tracking.log_every == 0:
                 run.log_metrics({"train/loss" if member == 0 else f"train/loss_member{member}": loss}, step=step)
 
-        start = time.perf_counter()
-        members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
-                                        steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
-                                        layers=cfg.layers, seed=params.seed + m,
-                                        on_step=lambda step, loss, m=m: on_step(m, step, loss))
-                   for m in range(cfg.members)]
-        model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)
-        seconds = time.perf_counter() - start
-        std = np.concatenate([states[i] for i in train_ids]).std(0).clip(1e-6)  # (S,) play std per dim
-        errors = forecast_errors(model, [states[i] for i in val_ids], [actions[i] for i in val_ids], key_slices,
-                                 std, cfg.eval_chunks)
+        model, metrics = fit_dynamics(params, root, on_step)
+        errors, seconds = metrics["forecast"], metrics["seconds"]
         save_torch(dynamics_checkpoint(model, cfg.keys), root / paths.DYNAMICS)
-        metrics = {"chunk": chunk, "steps": cfg.steps, "members": cfg.members, "seconds": seconds,
-                   "train_episodes": len(train_ids),
-                   "val_episodes": len(val_ids), "horizons_in_chunks": list(range(1, cfg.eval_chunks + 1)),
-                   "forecast": errors}
         write_json(root / paths.metrics("dynamics"), metrics)
         run.log_metrics({"seconds": seconds})
         for key, errs in errors.items():
@@ -77,6 +58,37 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"dynamics: {seconds:.0f} s; held-out scene MSE 1 / {cfg.eval_chunks} chunks ahead "
           + ", ".join(f"{k} {e['model_error'][0]:.4f} / {e['model_error'][-1]:.4f} (copy-last "
                       f"{e['copy_last_error'][0]:.4f} / {e['copy_last_error'][-1]:.4f})" for k, e in errors.items()))
+
+
+def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], None] | None = None,
+                 play: Path | None = None) -> tuple[Any, dict[str, Any]]:
+    """Train the dynamics params ask for on play's training episodes (the world model's split; `play` another play
+    file): the model and its metrics (held-out forecast errors beside copy-last); `on_step(member, step, loss)`."""
+    cfg, chunk = params.dynamics, params.policy.execute
+    with EpisodeReader(play or root / paths.PLAY, kind="play", required_obs=cfg.keys) as reader:
+        episodes = list(reader)
+    train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
+                                        np.random.default_rng(params.seed))  # the world model's split
+    states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
+    actions = [ep.actions.astype(np.float32) for ep in episodes]
+    key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
+    gated = [i for k in cfg.event_keys for i in range(key_slices[k].start, key_slices[k].stop)]
+    start = time.perf_counter()
+    members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
+                                    steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
+                                    layers=cfg.layers, seed=params.seed + m, gated=gated,
+                                    event_fraction=cfg.event_fraction, linear_skip=cfg.linear_skip,
+                                    on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
+               for m in range(cfg.members)]
+    model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)
+    seconds = time.perf_counter() - start
+    std = np.concatenate([states[i] for i in train_ids]).std(0).clip(1e-6)  # (S,) play std per dim
+    errors = forecast_errors(model, [states[i] for i in val_ids], [actions[i] for i in val_ids], key_slices,
+                             std, cfg.eval_chunks)
+    metrics = {"chunk": chunk, "steps": cfg.steps, "members": cfg.members, "seconds": seconds,
+               "train_episodes": len(train_ids), "val_episodes": len(val_ids),
+               "horizons_in_chunks": list(range(1, cfg.eval_chunks + 1)), "forecast": errors}
+    return model, metrics
 
 
 def _forecast_plot(errors: dict[str, dict[str, list[float]]], chunk: int):

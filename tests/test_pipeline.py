@@ -104,6 +104,12 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
         base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
         base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
         assert any(not torch.equal(base_seed0[k], base_seed1[k]) for k in base_seed0)  # really two seeds
+    gate = json.loads((work / "data/metrics/gate.json").read_text())
+    assert gate["pooled"]["skills"] == 4 and gate["pooled"]["pairs"] == 4  # 2 skills x 2 seeds, base vs noisy
+    assert set(gate["per_run"]) == {f"{s}/seed{n}" for s in TINY["demos"]["skills"] for n in (0, 1)}
+    diagnosed = json.loads((work / "data/metrics/gate/turn_on_led/seed0.json").read_text())
+    assert diagnosed["real"]["episodes"] == 3 and diagnosed["start_seeds"] == [5000, 5002]  # validation starts
+    assert diagnosed["chunks"]["chunks"] > 0 and set(diagnosed["policies"]) == {"base", "noise0.3"}
     summary = json.loads((work / "data/report/summary.json").read_text())
     assert set(summary["skills"]) == set(TINY["demos"]["skills"])
     assert {"mean_base", "mean_finetuned", "mean_difference_seed_sd"} <= set(summary)
@@ -140,6 +146,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
             "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
             "pretrain_policy@turn_on_led-0", "pretrain_policy@turn_on_led-1", "finetune@open_drawer-1",
-            "evaluate@turn_on_led-0", "report", "train_dynamics"} <= names
+            "evaluate@turn_on_led-0", "report", "train_dynamics", "diagnose_imagination@open_drawer-1", "gate"} <= names
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"

@@ -11,3 +11,4 @@ finetune: {envs: 4, steps_per_iter: 3, max_episode_steps: 12, iterations: 2, cri
            ft_denoising_steps: 3, minibatch: 16, update_epochs: 2, critic_warmup_iters: 1}
 online: {skills: [turn_on_led], iterations: 3, envs: 2}
 evaluate: {episodes: 3, num_envs: 2, max_steps: 12, render_episodes: 1}
+gate: {episodes: 3, repeats: 2, noise: [0.3]}

@@ -172,6 +172,18 @@ class DynamicsConfig(_Section):
     eval_chunks: int = Field(8, ge=1, description="Held-out forecast horizon in chunks (chained predictions).")
     members: int = Field(1, ge=1, description="Models trained (member i at seed + i): more than one makes an "
                          "ensemble, and imagination steps each chunk with a member drawn at random.")
+    event_keys: Annotated[list[ObsKey], Unique] = Field(
+        [], description="Keys of `keys` whose dims get an event head: a dim it says stays put holds its value.")
+    event_fraction: float = Field(0.05, gt=0.0, lt=1.0, description="A dim's move in a chunk is an event above "
+                                  "this fraction of its training range.")
+    linear_skip: bool = Field(False, description="Add a linear map from inputs to residuals beside the MLP.")
+
+    @model_validator(mode="after")
+    def _check_events(self) -> DynamicsConfig:
+        stray = [k for k in self.event_keys if k not in self.keys]
+        if stray:
+            raise ValueError(f"event_keys {stray} are not in keys {self.keys}")
+        return self
 
 
 class ClassifierConfig(_Section):
@@ -304,6 +316,8 @@ class ImaginationConfig(_Section):
                                      description="P(success) above which an imagined chunk succeeds (reward 1, end).")
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be successful "
                                 "(1: the chunk's last frame only; the RSSM prior only).")
+    success_chunks: int = Field(1, ge=1, description="Chunk ends in a row that must be successful before an imagined "
+                                "episode succeeds (state dynamics only).")
 
 
 class OnlineConfig(_Section):
@@ -335,6 +349,28 @@ class EvaluateConfig(_Section):
             "sensitivity_noise", "branch_episodes", "branch_noise", "branch_follow_chunks")})
 
 
+class GateConfig(_Section):
+    """The fidelity gate (diagnose_imagination): the base policy for real and in imagination, on validation starts."""
+
+    start_seed: int = Field(5000, ge=0, description="Seed of the first validation start (never evaluate's starts).")
+    episodes: int = Field(100, ge=2, description="Real episodes of the base policy per skill.")
+    repeats: int = Field(4, ge=1, description="Imagined episodes per real start (closed loop).")
+    noise: list[Annotated[float, Field(gt=0.0)]] = Field(
+        [0.1, 0.3], min_length=1, description="Action-noise stds of the worse policies the base is ranked against.")
+    event_fraction: float = Field(0.05, gt=0.0, lt=1.0, description="A scene variable's change in a chunk counts as "
+                                  "an event above this fraction of its range in the dynamics' training data.")
+    position_key: str = Field("proprio", description="Obs key whose first 3 dims are the end effector's xyz (m).")
+    scene_key: str = Field("scene", description="Obs key of the scene variables whose events are counted.")
+
+    def check_apart_from(self, evaluate: EvaluateConfig) -> None:
+        """A ValueError when the gate's starts overlap the evaluation starts (those are for the report only)."""
+        gate = range(self.start_seed, self.start_seed + self.episodes)
+        evaluation = range(evaluate.start_seed, evaluate.start_seed + evaluate.episodes)
+        if gate.start < evaluation.stop and evaluation.start < gate.stop:
+            raise ValueError(f"gate starts {gate.start}..{gate.stop - 1} overlap evaluate's {evaluation.start}.."
+                             f"{evaluation.stop - 1}: tune on validation starts only (move gate.start_seed)")
+
+
 class Params(_Section):
     """The whole params.yaml."""
 
@@ -353,6 +389,7 @@ class Params(_Section):
     finetune: FinetuneConfig = Field(description="Fine-tuning in imagination.")
     online: OnlineConfig = Field(default_factory=OnlineConfig, description="The online DPPO baseline.")
     evaluate: EvaluateConfig = Field(description="Evaluation.")
+    gate: GateConfig = Field(default_factory=GateConfig, description="The fidelity gate.")
     tracking: TrackingConfig = Field(description="MLflow tracking.")
 
     @field_validator("device")
@@ -370,6 +407,7 @@ class Params(_Section):
         if self.finetune.ft_denoising_steps > self.policy.denoising_steps:
             raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "
                              f"policy.denoising_steps ({self.policy.denoising_steps})")
+        self.gate.check_apart_from(self.evaluate)
         outside = [s for s in self.online.skills if s not in self.demos.skills]
         if outside:
             raise ValueError(f"online.skills {outside} are not in demos.skills: the online baseline starts from "

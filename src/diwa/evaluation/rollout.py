@@ -33,6 +33,7 @@ class EvalResult:
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
     features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
     start_obs: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each reset observation
+    observations: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each episode's (L+1, d)
 
     @property
     def start_features(self) -> list[np.ndarray]:
@@ -53,12 +54,13 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
                camera: str) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray],
                                      list[dict[str, np.ndarray]]]:
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
-    each episode executed, its filtered features (start frame first) and its reset observation."""
+    each episode executed, its filtered features (start frame first) and its observations (start frame first,
+    each key (L+1, d), the world model's keys)."""
     n = len(seeds)
     envs = envs[:n]
     keys = list(featurizer.model.obs_shapes)
     obs = [env.reset(seed=int(s), options={"skill": skill})[0] for env, s in zip(envs, seeds)]
-    start_obs = [{k: np.array(o[k]) for k in keys} for o in obs]
+    seen: list[list[dict[str, np.ndarray]]] = [[{k: np.array(o[k]) for k in keys}] for o in obs]  # per episode
     action_dim = envs[0].action_space.shape[0]
     state = featurizer.initial(n)
     state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
@@ -93,8 +95,10 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
             history.append(feats)
             for i in np.flatnonzero(stepped):
                 filtered[i].append(feats[i])
+                seen[i].append({k: np.array(obs[i][k]) for k in keys})
+    observations = [{k: np.stack([o[k] for o in episode]) for k in keys} for episode in seen]
     return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f],
-            [np.stack(a) for a in executed], [np.stack(f) for f in filtered], start_obs)
+            [np.stack(a) for a in executed], [np.stack(f) for f in filtered], observations)
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
@@ -108,7 +112,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])
         render = [lo + i < render_episodes for i in range(len(seeds))]
-        successes, lengths, frames, executed, filtered, start_obs = _run_batch(
+        successes, lengths, frames, executed, filtered, observations = _run_batch(
             envs, act, featurizer, seeds, skill=skill, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
             render=render, camera=camera)
         result.seeds += seeds
@@ -117,7 +121,8 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         result.frames += frames
         result.actions += executed
         result.features += filtered
-        result.start_obs += start_obs
+        result.start_obs += [{k: v[0] for k, v in o.items()} for o in observations]
+        result.observations += observations
         if on_batch is not None:
             on_batch(len(seeds))
     return result

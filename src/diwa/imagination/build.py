@@ -47,6 +47,7 @@ class Imagination:
     state_reward: StateRewardFn | None
     success_threshold: float
     success_frames: int
+    success_chunks: int = 1
 
     @property
     def state_keys(self) -> list[str] | None:
@@ -55,7 +56,8 @@ class Imagination:
 
     def _state_kwargs(self) -> dict:
         return dict(model=self.model, dynamics=self.dynamics, obs_keys=self.obs_keys, reward_fn=self.reward_fn,
-                    state_reward=self.state_reward, success_threshold=self.success_threshold)
+                    state_reward=self.state_reward, success_threshold=self.success_threshold,
+                    success_chunks=self.success_chunks)
 
     def env(self, start_feats: torch.Tensor, start_states: torch.Tensor | None, *, num_envs: int,
             max_episode_steps: int, obs_horizon: int = 1, generator: torch.Generator | None = None) -> ImaginedEnv:
@@ -89,6 +91,9 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     """The imagination params' `imagination` section asks for, checked against the world model and the policy."""
     reward_fn = build_reward(cfg.reward, model, success, classifier_path, device)
     if cfg.dynamics == "rssm":
+        if cfg.success_chunks != 1:
+            raise ConfigError(f"imagination.success_chunks {cfg.success_chunks} needs imagination.dynamics state "
+                              "(the RSSM prior judges frames: imagination.success_frames)")
         return Imagination(model, None, tuple(model.obs_shapes), reward_fn, None, cfg.success_threshold,
                            cfg.success_frames)
     if obs_horizon != 1 or cfg.success_frames != 1:
@@ -110,4 +115,4 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
         scene = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)["scene"]
         state_reward, reward_fn = StateSceneOracle(success, scene).probability, None
     return Imagination(model, dynamics, tuple(keys), reward_fn, state_reward, cfg.success_threshold,
-                       cfg.success_frames)
+                       cfg.success_frames, cfg.success_chunks)

@@ -1,0 +1,78 @@
+"""Screen a state-dynamics candidate by the fidelity gate, before anyone fine-tunes with it.
+
+    python -m bench.probes.gate_screen --name events --set dynamics.event_keys=[scene] [--skills S ...]
+        [--dynamics PATH | --play PLAY.hdf5] [--json OUT] [--threads N]
+
+It trains the dynamics that params.yaml plus the `--set` overrides ask for (train_dynamics' code, on
+play's training episodes), or loads `--dynamics PATH`, then runs the diagnose_imagination stage's
+measures with it for every skill (the validation starts, gate.*), and prints the pooled gate row. The
+DAG's own files are only read. Not a test.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from diwa.config import load_stage_params
+from diwa.evaluation.fidelity import pooled
+from diwa.world_model.dynamics import dynamics_checkpoint
+from stages.common import repo_root
+from stages.diagnose_imagination import SECTIONS, diagnose_skill
+from stages.train_dynamics import fit_dynamics
+
+ROW = ("replay_given_real_failure", "replay_given_real_success", "imagined_given_real_failure",
+       "imagined_given_real_success", "ee_error_free_cm", "ee_error_contact_cm", "event_recall", "event_precision",
+       "false_events_per_100_chunks", "pairs_agree", "picks_real_best")
+
+
+def main() -> None:
+    """Train (or load) one dynamics candidate and print its gate row, pooled over skills."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--name", required=True, help="the candidate's name in the printed row")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
+    parser.add_argument("--skills", nargs="*", default=None, help="default: demos.skills")
+    parser.add_argument("--dynamics", default=None, help="a saved dynamics file instead of training one")
+    parser.add_argument("--play", default=None, help="train on this play file instead of data/play.hdf5")
+    parser.add_argument("--json", default=None, help="write the per-skill and pooled gate here")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    root = repo_root()
+    params = load_stage_params(args.params, [*SECTIONS, "world_model", "dynamics", "policy", "demos"], args.overrides)
+    params = params.model_copy(update={"seed": params.seeds[0]})
+    clock = time.perf_counter()
+    path = args.dynamics
+    metrics: dict = {}
+    if path is None:
+        model, metrics = fit_dynamics(params, root, play=Path(args.play) if args.play else None)
+        path = str(Path(tempfile.mkdtemp(prefix="gate-screen-")) / "dynamics.pt")
+        torch.save(dynamics_checkpoint(model, params.dynamics.keys), path)
+        print(f"{args.name}: trained in {metrics['seconds']:.0f} s -> {path}", flush=True)
+    skills = {}
+    for skill in args.skills or params.demos.skills:
+        skills[skill] = diagnose_skill(params, root, skill, path)
+        s = skills[skill]
+        print(f"  {skill:20s} real {s['real']['success_rate']:.2f}  replay P(im|fail) "
+              f"{_cell(s['replay']['given_real_failure'])}  P(im|ok) {_cell(s['replay']['given_real_success'])}  "
+              f"pairs {s['ordering']['pairs_agree']}/{s['ordering']['pairs']}", flush=True)
+    gate = pooled(skills)
+    print(f"{args.name}: " + "  ".join(f"{k} {_cell(gate[k])}" for k in ROW)
+          + f"  ({time.perf_counter() - clock:.0f} s)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"name": args.name, "overrides": args.overrides, "gate": gate,
+                                               "skills": skills, "dynamics": metrics.get("forecast")}, indent=2))
+
+
+def _cell(v: object) -> str:
+    return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+
+if __name__ == "__main__":
+    main()

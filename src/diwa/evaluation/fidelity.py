@@ -1,0 +1,119 @@
+"""The fidelity gate's measures: does imagination agree with the simulator on real episodes, before any fine-tuning?
+
+Three views, cheapest first:
+
+- `chunk_fidelity`: every executed chunk of real episodes predicted from its real first state, so no
+  error compounds: the end-effector error at the chunk's end in free space and at contact, and per
+  scene variable whether it changed (an *event*: |change| above its event size) for real, in the
+  prediction, or both. A model that invents presses has many imagined-only events.
+- replayed outcomes (`imagination_calibration` of replays, in the stage): each real episode's actions
+  open loop in imagination, P(imagined success | real success) and P(imagined success | real failure).
+- `ordering`: policies ranked by imagined and by real success; a model fine-tuning can trust ranks them
+  as reality does.
+"""
+from __future__ import annotations
+
+import itertools
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+
+def chunk_windows_at(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                     chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The executed chunks of episodes (states (L+1, S), actions (L, A)): first states (N, S), actions (N, Ta, A)
+    and the state after the chunk (N, S), for chunks starting at steps 0, Ta, 2 Ta, ... that end inside the episode."""
+    firsts, acts, ends = [], [], []
+    for s, a in zip(states, actions):
+        for t in range(0, len(a) - chunk + 1, chunk):
+            firsts.append(s[t])
+            acts.append(a[t: t + chunk])
+            ends.append(s[t + chunk])
+    if not firsts:
+        raise ValueError(f"no episode has a whole chunk of {chunk} actions")
+    return np.stack(firsts), np.stack(acts), np.stack(ends)
+
+
+@torch.no_grad()
+def chunk_fidelity(dynamics: Any, states: Sequence[np.ndarray], actions: Sequence[np.ndarray], *, position: slice,
+                   scene: slice, event_size: np.ndarray, names: Sequence[str]) -> dict[str, Any]:
+    """One chunk ahead from every executed chunk's real first state (states (L+1, S), actions (L, A) per episode).
+
+    `position` is the end effector's xyz in the state (metres), `scene` the scene variables `names` with
+    `event_size` (K,) each: a chunk is at contact when some scene variable changes by more than its size.
+    Returns the chunk counts, the EE error (cm) at the chunk's end in free space and at contact, and per
+    variable the events seen for real, in the prediction, in both.
+    """
+    first, acts, end = chunk_windows_at(states, actions, dynamics.chunk)
+    device = next(dynamics.parameters()).device
+    predicted = dynamics(torch.as_tensor(first, device=device), torch.as_tensor(acts, device=device))
+    predicted = predicted[:, -1].cpu().numpy()  # (N, S) the members' mean for an ensemble
+    size = np.asarray(event_size, dtype=np.float64)
+    real_event = np.abs(end[:, scene] - first[:, scene]) > size  # (N, K)
+    imagined_event = np.abs(predicted[:, scene] - first[:, scene]) > size  # (N, K)
+    contact = real_event.any(1)  # (N,)
+    error_cm = 100 * np.linalg.norm(predicted[:, position] - end[:, position], axis=1)  # (N,)
+    events = {name: {"real": int(real_event[:, k].sum()), "imagined": int(imagined_event[:, k].sum()),
+                     "both": int((real_event[:, k] & imagined_event[:, k]).sum())} for k, name in enumerate(names)}
+    real_n, im_n = int(real_event.sum()), int(imagined_event.sum())
+    both_n = int((real_event & imagined_event).sum())
+    return {
+        "chunks": len(first),
+        "contact_chunks": int(contact.sum()),
+        "ee_error_free_cm": _mean(error_cm[~contact]),
+        "ee_error_contact_cm": _mean(error_cm[contact]),
+        "event_recall": both_n / real_n if real_n else None,  # real events the model also predicts
+        "event_precision": both_n / im_n if im_n else None,  # predicted events that really happen
+        "false_events_per_100_chunks": 100 * (im_n - both_n) / len(first),
+        "events": events,
+    }
+
+
+def _mean(x: np.ndarray) -> float | None:
+    return float(x.mean()) if len(x) else None
+
+
+def ordering(real: Mapping[str, float], imagined: Mapping[str, float]) -> dict[str, Any]:
+    """Policies' real and imagined success rates (name -> rate): the pairs imagination orders as reality does (a tie
+    on either side counts as disagreement), and whether imagination's best is a real best."""
+    if set(real) != set(imagined) or len(real) < 2:
+        raise ValueError(f"need the same >= 2 policies on both sides, got {sorted(real)} and {sorted(imagined)}")
+    pairs = list(itertools.combinations(sorted(real), 2))
+    agree = sum((real[a] - real[b]) * (imagined[a] - imagined[b]) > 0 for a, b in pairs)
+    chosen = max(sorted(imagined), key=lambda n: imagined[n])
+    return {"pairs": len(pairs), "pairs_agree": int(agree), "imagined_pick": chosen,
+            "pick_is_real_best": bool(real[chosen] == max(real.values()))}
+
+
+def pooled(skills: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The gate over skills (skill -> its diagnose JSON): means of the rates, sums of the pair counts."""
+    def mean(path: tuple[str, ...]) -> float | None:
+        values = [_get(s, path) for s in skills.values()]
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    keys = {"replay_given_real_success": ("replay", "given_real_success"),
+            "replay_given_real_failure": ("replay", "given_real_failure"),
+            "imagined_given_real_success": ("imagined", "given_real_success"),
+            "imagined_given_real_failure": ("imagined", "given_real_failure"),
+            "ee_error_free_cm": ("chunks", "ee_error_free_cm"),
+            "ee_error_contact_cm": ("chunks", "ee_error_contact_cm"),
+            "event_recall": ("chunks", "event_recall"),
+            "event_precision": ("chunks", "event_precision"),
+            "false_events_per_100_chunks": ("chunks", "false_events_per_100_chunks"),
+            "base_real_success": ("real", "success_rate")}
+    out: dict[str, Any] = {name: mean(path) for name, path in keys.items()}
+    out["pairs"] = sum(s["ordering"]["pairs"] for s in skills.values())
+    out["pairs_agree"] = sum(s["ordering"]["pairs_agree"] for s in skills.values())
+    out["picks_real_best"] = sum(s["ordering"]["pick_is_real_best"] for s in skills.values())
+    out["skills"] = len(skills)
+    return out
+
+
+def _get(d: Mapping[str, Any], path: tuple[str, ...]) -> Any:
+    for key in path:
+        if not isinstance(d, Mapping) or key not in d:
+            return None
+        d = d[key]
+    return d

@@ -1,0 +1,160 @@
+"""Stage diagnose_imagination: the fidelity gate of one skill's imagination → data/metrics/gate/<skill>/seed<N>.json.
+
+Before any fine-tuning, the base policy runs `gate.episodes` real episodes from the validation starts
+(gate.start_seed + i, never evaluate's starts) and imagination is checked against them:
+
+- chunks: every executed chunk predicted one chunk ahead from its real first state by the state
+  dynamics: end-effector error in free space and at contact, scene events real vs imagined
+  (diwa.evaluation.fidelity.chunk_fidelity);
+- replay: each real episode's actions replayed open loop in imagination, P(imagined success | real
+  success) and P(imagined success | real failure);
+- imagined: the base policy closed loop in imagination from each real first frame, the same two;
+- filtered: the reward on the real episodes' own filtered frames (the dynamics taken out);
+- ordering: the base and the base with N(0, noise²) action noise per `gate.noise`, real and imagined,
+  ranked (pairs in the same order, imagination's pick a real best).
+
+The gate stage pools the skills into data/metrics/gate.json.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from diwa import paths
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.errors import ConfigError
+from diwa.evaluation import evaluate_policy, imagination_calibration
+from diwa.evaluation.fidelity import chunk_fidelity, ordering
+from diwa.evaluation.sensitivity import with_action_noise
+from diwa.imagination import build_imagination, build_reward, filtered_successes
+from diwa.policy import load_policy
+from diwa.tracking import stage_run
+from diwa.world_model.dynamics import stack_state, state_slices
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import (make_env, parse_args, progress, repo_root, run_main, seeded_params, skill_argument,
+                           skill_spec, write_json)
+from stages.evaluate import imagine_from_real_starts
+
+SECTIONS = ["env", "imagination", "evaluate", "gate", "tracking"]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill to diagnose", seeded=True))
+    params = seeded_params(load_stage_params(args.params, SECTIONS, args.overrides), args.seed)
+    root = repo_root()
+    key = paths.run_key(args.skill, params.seed)
+    section = {"seed": params.seed, "gate": params.gate.model_dump(), "imagination": params.imagination.model_dump()}
+    with stage_run("diagnose_imagination", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
+                   seed=params.seed, params_hash=params_hash(params, ["env", "imagination", "gate"])) as run:
+        metrics = diagnose_skill(params, root, args.skill, str(root / paths.DYNAMICS))
+        run.log_metrics(_flat(metrics))
+        write_json(root / paths.metrics("gate", key), metrics)
+
+
+def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> dict[str, Any]:
+    """The gate's measures for one skill's base policy (params: the stage's view, `seed` set), with the state
+    dynamics at `dynamics_path` (a bench screen passes a candidate's)."""
+    try:
+        params.gate.check_apart_from(params.evaluate)
+    except ValueError as err:
+        raise ConfigError(f"gate: {err}") from None
+    gate, device = params.gate, resolve_device(params.device)
+    spec = skill_spec(params.env.name, skill)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
+    featurizer = Featurizer(model, device)
+    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(params.evaluate.num_envs, gate.episodes))]
+    policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
+    imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
+                                    classifier_path=str(root / paths.classifier(skill)), dynamics_path=dynamics_path,
+                                    execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, device=device)
+    starts = [gate.start_seed + i for i in range(gate.episodes)]
+    max_steps, execute = params.evaluate.max_steps, policy.cfg.execute
+    space = envs[0].action_space
+    out: dict[str, Any] = {"start_seeds": [starts[0], starts[-1]], "imagination_dynamics": params.imagination.dynamics}
+    real_rates, imagined_rates = {}, {}
+    clock = time.perf_counter()
+    with progress() as bar:
+        task = bar.add_task(f"gate {skill}", total=len(gate.noise) + 1)
+        for noise in [0.0, *gate.noise]:
+            name = "base" if noise == 0.0 else f"noise{noise:g}"
+            torch.manual_seed(params.seed)
+            act_batch = with_action_noise(policy.act_batch, noise, space.low, space.high) if noise else policy.act_batch
+
+            def act(cond: np.ndarray, act_batch: Any = act_batch) -> np.ndarray:  # (B, To, D) -> (B, Ta, A)
+                return act_batch(torch.as_tensor(cond, dtype=torch.float32, device=device)).cpu().numpy()
+
+            result = evaluate_policy(envs, act, featurizer, skill=skill, start_seeds=starts, max_steps=max_steps,
+                                     execute=execute, obs_horizon=policy.cfg.obs_horizon)
+            torch.manual_seed(params.seed)
+            imagined = imagine_from_real_starts(imagination, policy, result, gate.repeats, max_steps, act=act_batch)
+            calibration = imagination_calibration(result.successes, imagined.cpu().numpy())
+            real_rates[name], imagined_rates[name] = float(np.mean(result.successes)), calibration["imagined_success_rate"]
+            if noise == 0.0:
+                out["real"] = result.summary()
+                out["imagined"] = calibration
+                replayed = imagine_from_real_starts(imagination, policy, result, 1, max_steps, replay=True)
+                out["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
+                reward_fn = imagination.reward_fn or build_reward(params.imagination.reward, model,
+                                                                  spec.skills[skill].success,
+                                                                  str(root / paths.classifier(skill)), device)
+                fired = filtered_successes(reward_fn, [torch.from_numpy(f).to(device) for f in result.features],
+                                           execute=execute, success_threshold=params.imagination.success_threshold,
+                                           success_frames=params.imagination.success_frames)  # (N,)
+                out["filtered"] = imagination_calibration(result.successes, fired.cpu().numpy()[None])
+                out["chunks"] = _chunks(imagination, result, gate)
+            bar.advance(task)
+    out["policies"] = {name: {"real": real_rates[name], "imagined": imagined_rates[name]} for name in real_rates}
+    out["ordering"] = ordering(real_rates, imagined_rates)
+    out["seconds"] = time.perf_counter() - clock
+    return out
+
+
+def _chunks(imagination: Any, result: Any, gate: Any) -> dict[str, Any] | None:
+    """chunk_fidelity of the state dynamics on the real episodes (None when the RSSM prior imagines: no state)."""
+    if imagination.dynamics is None:
+        return None
+    keys = imagination.state_keys
+    for name in (gate.position_key, gate.scene_key):
+        if name not in keys:
+            raise ConfigError(f"gate: obs key {name!r} is not in the dynamics' state {keys}")
+    sizes = {k: imagination.model.obs_shapes[k][0] for k in keys}
+    slices = state_slices(sizes, keys)
+    position = slice(slices[gate.position_key].start, slices[gate.position_key].start + 3)
+    scene = slices[gate.scene_key]
+    dynamics = imagination.dynamics
+    low, high = (getattr(dynamics, "members", [dynamics])[0].low, getattr(dynamics, "members", [dynamics])[0].high)
+    event_size = (gate.event_fraction * (high - low)[scene]).cpu().numpy()  # (K,) of each variable's range
+    states = [stack_state(o, keys) for o in result.observations]  # (L+1, S) each
+    names = _scene_names(sizes[gate.scene_key])
+    return chunk_fidelity(dynamics, states, result.actions, position=position, scene=scene, event_size=event_size,
+                          names=names)
+
+
+def _scene_names(dim: int) -> list[str]:
+    """PlayTable's scene variable names where the scene is PlayTable's, else scene[i]."""
+    from diwa.envs.layout import SCENE_INDEX
+
+    if dim == len(SCENE_INDEX):
+        return sorted(SCENE_INDEX, key=SCENE_INDEX.get)
+    return [f"scene[{i}]" for i in range(dim)]
+
+
+def _flat(metrics: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    """Numbers of a nested dict as MLflow metric names a/b/c (bools and lists left out)."""
+    flat: dict[str, float] = {}
+    for k, v in metrics.items():
+        if isinstance(v, dict):
+            flat.update(_flat(v, f"{prefix}{k}/"))
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            flat[f"{prefix}{k}"] = float(v)
+    return flat
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,134 @@
+"""The fidelity gate's measures on hand-made cases where imagination is known right and known wrong, and the
+dynamics' event head on a toy toggle."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from diwa.evaluation.fidelity import chunk_fidelity, chunk_windows_at, ordering, pooled
+from diwa.world_model.dynamics import ChunkDynamics, train_chunk_dynamics
+
+CHUNK = 2
+
+
+class Integrator(nn.Module):
+    """The toy world exactly: state (x, y, z, light) moves by each action; `offset` (m) and `toggle` make it wrong."""
+
+    chunk = CHUNK
+
+    def __init__(self, offset: float = 0.0, toggle: bool = False) -> None:
+        super().__init__()
+        self.unused = nn.Parameter(torch.zeros(1))  # where chunk_fidelity looks up the device
+        self.offset, self.toggle = offset, toggle
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        frames = state[:, None] + torch.cumsum(actions, 1)  # (B, Ta, 4)
+        frames[..., 0] += self.offset
+        if self.toggle:
+            frames[..., 3] = 1 - state[:, None, 3]
+        return frames
+
+
+def _episodes() -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Two episodes of 6 actions; the light (dim 3) switches on in episode 0's second chunk only."""
+    rng = np.random.default_rng(0)
+    states, actions = [], []
+    for ep in range(2):
+        a = rng.uniform(-0.01, 0.01, (6, 4)).astype(np.float32)
+        a[:, 3] = 0
+        if ep == 0:
+            a[3, 3] = 1.0
+        s = np.concatenate([np.zeros((1, 4), np.float32), np.cumsum(a, 0)])  # (7, 4)
+        states.append(s)
+        actions.append(a)
+    return states, actions
+
+
+def _score(model: nn.Module) -> dict:
+    states, actions = _episodes()
+    return chunk_fidelity(model, states, actions, position=slice(0, 3), scene=slice(3, 4),
+                          event_size=np.array([0.5]), names=["light"])
+
+
+def test_windows_are_the_executed_chunks() -> None:
+    states, actions = _episodes()
+    first, acts, end = chunk_windows_at(states, actions, CHUNK)
+    assert first.shape == (6, 4) and acts.shape == (6, CHUNK, 4)  # 3 chunks per episode
+    np.testing.assert_array_equal(first[1], states[0][2])
+    np.testing.assert_array_equal(end[1], states[0][4])
+    with pytest.raises(ValueError, match="whole chunk"):
+        chunk_windows_at([states[0][:2]], [actions[0][:1]], CHUNK)
+
+
+def test_a_faithful_model_scores_perfectly() -> None:
+    score = _score(Integrator())
+    assert score["chunks"] == 6 and score["contact_chunks"] == 1
+    assert score["ee_error_free_cm"] == pytest.approx(0.0, abs=1e-5)
+    assert score["ee_error_contact_cm"] == pytest.approx(0.0, abs=1e-5)
+    assert score["event_recall"] == 1.0 and score["event_precision"] == 1.0
+    assert score["false_events_per_100_chunks"] == 0.0
+    assert score["events"]["light"] == {"real": 1, "imagined": 1, "both": 1}
+
+
+def test_a_model_that_is_off_and_invents_toggles_is_caught() -> None:
+    score = _score(Integrator(offset=0.01, toggle=True))
+    assert score["ee_error_free_cm"] == pytest.approx(1.0, abs=1e-4)  # 1 cm off in x
+    assert score["events"]["light"] == {"real": 1, "imagined": 6, "both": 1}  # a toggle in every chunk
+    assert score["event_precision"] == pytest.approx(1 / 6)
+    assert score["false_events_per_100_chunks"] == pytest.approx(100 * 5 / 6)
+
+
+def test_ordering_counts_pairs_and_ties_as_disagreement() -> None:
+    real = {"base": 0.8, "noise0.1": 0.7, "noise0.3": 0.4}
+    assert ordering(real, {"base": 0.9, "noise0.1": 0.8, "noise0.3": 0.5}) == {
+        "pairs": 3, "pairs_agree": 3, "imagined_pick": "base", "pick_is_real_best": True}
+    flat = ordering(real, {"base": 0.9, "noise0.1": 0.9, "noise0.3": 0.95})  # imagination cannot tell
+    assert flat["pairs_agree"] == 0 and flat["imagined_pick"] == "noise0.3" and not flat["pick_is_real_best"]
+    with pytest.raises(ValueError):
+        ordering({"base": 1.0}, {"base": 1.0})
+
+
+def test_pooled_means_rates_and_sums_pairs() -> None:
+    def run(fail: float | None, agree: int) -> dict:
+        return {"replay": {"given_real_failure": fail, "given_real_success": 1.0}, "real": {"success_rate": 0.5},
+                "ordering": {"pairs": 3, "pairs_agree": agree, "pick_is_real_best": agree == 3}}
+
+    gate = pooled({"a": run(0.2, 3), "b": run(0.6, 1), "c": run(None, 2)})
+    assert gate["replay_given_real_failure"] == pytest.approx(0.4)  # None (no real failure) left out
+    assert gate["pairs"] == 9 and gate["pairs_agree"] == 6 and gate["picks_real_best"] == 1 and gate["skills"] == 3
+    assert gate["ee_error_free_cm"] is None
+
+
+def _toggle_world(n_episodes: int = 60, length: int = 40) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """x random-walks in [0, 1]; the light (dim 1) switches on once x passes 0.8, as a button's light."""
+    rng = np.random.default_rng(1)
+    states, actions = [], []
+    for _ in range(n_episodes):
+        x, light = rng.uniform(0, 1), 0.0
+        s, a = [[x, light]], []
+        for _ in range(length):
+            dx = rng.uniform(-0.1, 0.1)
+            x = float(np.clip(x + dx, 0, 1))
+            light = 1.0 if x > 0.8 else light
+            a.append([dx])
+            s.append([x, light])
+        states.append(np.asarray(s, np.float32))
+        actions.append(np.asarray(a, np.float32))
+    return states, actions
+
+
+def test_the_event_head_learns_a_toggle_and_holds_the_light_elsewhere() -> None:
+    torch.set_num_threads(1)
+    states, actions = _toggle_world()
+    kw = dict(steps=400, batch=256, lr=3e-3, hidden=64, layers=2)
+    gated = train_chunk_dynamics(states, actions, 4, gated=[1], **kw)
+    far = torch.tensor([[0.2, 0.0], [0.3, 1.0]])  # far from the threshold: the light cannot change
+    still = torch.zeros(2, 4, 1)
+    with torch.no_grad():
+        held = gated(far, still)[..., 1]  # (2, 4)
+        on = gated(torch.tensor([[0.75, 0.0]]), torch.full((1, 4, 1), 0.05))[0, -1, 1]  # crosses 0.8
+    torch.testing.assert_close(held, far[:, None, 1].expand(2, 4))  # exactly its value: no drift to add up
+    assert float(on) > 0.5  # and the toggle itself is still predicted
+    assert isinstance(gated, ChunkDynamics) and gated.gated == [1]
