@@ -178,6 +178,7 @@ stages:
       - data/dynamics.pt
       - data/reward/${item.skill}.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
+      - data/demos/${item.skill}.hdf5  # where real successes were seen (imagination.support_radius)
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/imagination
@@ -258,6 +259,7 @@ stages:
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
       - data/reward/${item.skill}.pt
       - data/dynamics.pt
+      - data/demos/${item.skill}.hdf5  # where real successes were seen (imagination.support_radius)
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/policy
@@ -313,6 +315,7 @@ stages:
       - data/metrics/finetune
       - data/metrics/classifier
       - data/metrics/world_model.json
+      - data/metrics/gate.json
       - stages/report.py
       - src/diwa/evaluation/stats.py
     params:

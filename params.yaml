@@ -79,6 +79,7 @@ dynamics:              # MLP on the vector state (proprio, scene): what imaginat
   event_keys: []       # keys whose dims get an event head: a dim it says stays put holds its value
   event_fraction: 0.05 # a move above this fraction of a dim's range is an event
   linear_skip: false   # a linear map from inputs to residuals beside the MLP
+  per_step: false      # predict each frame from the one before, not the chunk from its first frame
 
 classifier:            # latent success classifier, the reward: NT-Xent + cross-entropy (paper [512, 512] + [512, 512])
   embed: [256, 256]    # embedding MLP widths
@@ -127,6 +128,9 @@ imagination:           # what fine-tuning imagines in; evaluate checks imaginati
   success_threshold: 0.5  # P(success) at a chunk's end above which the episode succeeds (reward 1, end)
   success_frames: 1    # last N imagined frames of a chunk that must all succeed (rssm only; <= policy.execute)
   success_chunks: 1    # chunk ends in a row that must succeed (state only)
+  event_threshold: 0.5 # P(event) of the dynamics' event head above which a scene dim moves (dynamics.event_keys)
+  support_radius: null # a success counts only this close (m) to where a demo succeeded (null: off)
+  support_key: proprio # obs key whose first 3 dims are the end effector's xyz
 
 finetune:              # PPO over the denoising chain, in imagination (no simulator steps)
   envs: 200            # imagined envs in parallel (paper 50)

@@ -132,7 +132,21 @@ def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, 
     return build_imagination(cfg, model, success=spec.skills[skill].success,
                              classifier_path=str(root / paths.classifier(skill)),
                              dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
-                             obs_horizon=policy.cfg.obs_horizon, device=policy.device)
+                             obs_horizon=policy.cfg.obs_horizon, device=policy.device,
+                             success_positions=demo_success_positions(cfg, root, skill))
+
+
+def demo_success_positions(cfg: Any, root: Path, skill: str) -> Any:
+    """Where the skill's demos succeeded, end-effector xyz (M, 3), when imagination.support_radius asks for it."""
+    if cfg.support_radius is None:
+        return None
+    from diwa import paths
+    from diwa.data.hdf5 import EpisodeReader
+    from diwa.imagination.support import success_positions
+
+    with EpisodeReader(root / paths.demos(skill), kind="demos", required_obs=[cfg.support_key], skill=skill) as reader:
+        episodes = [ep for ep in reader if ep.success is not None]
+    return success_positions([ep.obs for ep in episodes], [ep.success for ep in episodes], cfg.support_key)
 
 
 def save_figure(fig: Any, path: Path) -> None:

@@ -36,8 +36,8 @@ from diwa.tracking import stage_run
 from diwa.world_model.dynamics import stack_state, state_slices
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (make_env, parse_args, progress, repo_root, run_main, seeded_params, skill_argument,
-                           skill_spec, write_json)
+from stages.common import (demo_success_positions, make_env, parse_args, progress, repo_root, run_main, seeded_params,
+                           skill_argument, skill_spec, write_json)
 from stages.evaluate import imagine_from_real_starts
 
 SECTIONS = ["env", "imagination", "evaluate", "gate", "tracking"]
@@ -72,7 +72,8 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
     policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
     imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
                                     classifier_path=str(root / paths.classifier(skill)), dynamics_path=dynamics_path,
-                                    execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, device=device)
+                                    execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, device=device,
+                                    success_positions=demo_success_positions(params.imagination, root, skill))
     starts = [gate.start_seed + i for i in range(gate.episodes)]
     max_steps, execute = params.evaluate.max_steps, policy.cfg.execute
     space = envs[0].action_space

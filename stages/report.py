@@ -205,6 +205,18 @@ def markdown(summary: dict[str, Any]) -> str:
                  "rssm": "the world model's prior"}
         lines += ["", "Imagination in this table (fine-tuning's and the evaluation's) steps with "
                   + " and ".join(names.get(d, d) for d in dynamics) + " (imagination.dynamics)."]
+    if "gate" in summary:
+        g = summary["gate"]
+
+        def cell(v: Any) -> str:
+            return "—" if v is None else f"{v:.2f}"
+
+        lines += ["", "The fidelity gate, before fine-tuning (validation starts, the base's real episodes replayed in "
+                  f"imagination): P(imagined success | real failure) {cell(g['replay_given_real_failure'])}, "
+                  f"P(imagined success | real success) {cell(g['replay_given_real_success'])}; one chunk ahead, "
+                  f"the end effector is {cell(g['ee_error_free_cm'])} cm off in free space and "
+                  f"{cell(g['ee_error_contact_cm'])} cm at contact; imagination orders {g['pairs_agree']} of "
+                  f"{g['pairs']} policy pairs (base vs action noise) as reality does (data/metrics/gate.json)."]
     return "\n".join(lines) + "\n"
 
 
@@ -268,6 +280,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if world_model is not None:
         summary["world_model_val_loss"] = require_keys(world_model, ["val_loss"], paths.metrics("world_model"),
                                                    "train_world_model")["val_loss"]
+    gate = read_metrics(root, paths.metrics("gate"), "gate")
+    if gate is not None:
+        summary["gate"] = require_keys(gate, ["pooled"], paths.metrics("gate"), "gate")["pooled"]
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
                                                                                "seeds": params.seeds}) as run:
         write_json(root / paths.REPORT_JSON, summary)

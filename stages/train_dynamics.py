@@ -61,12 +61,15 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], None] | None = None,
-                 play: Path | None = None) -> tuple[Any, dict[str, Any]]:
-    """Train the dynamics params ask for on play's training episodes (the world model's split; `play` another play
-    file): the model and its metrics (held-out forecast errors beside copy-last); `on_step(member, step, loss)`."""
+                 play: Sequence[Path] = ()) -> tuple[Any, dict[str, Any]]:
+    """Train the dynamics params ask for on play's training episodes (the world model's split; `play`: other play
+    files, their episodes appended and split with them): the model and its metrics (held-out forecast errors
+    beside copy-last); `on_step(member, step, loss)` after every step."""
     cfg, chunk = params.dynamics, params.policy.execute
-    with EpisodeReader(play or root / paths.PLAY, kind="play", required_obs=cfg.keys) as reader:
-        episodes = list(reader)
+    episodes = []
+    for path in [root / paths.PLAY, *play]:
+        with EpisodeReader(path, kind="play", required_obs=cfg.keys) as reader:
+            episodes += list(reader)
     train_ids, val_ids = split_episodes(len(episodes), params.world_model.val_fraction,
                                         np.random.default_rng(params.seed))  # the world model's split
     states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
@@ -78,6 +81,7 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
                                     layers=cfg.layers, seed=params.seed + m, gated=gated,
                                     event_fraction=cfg.event_fraction, linear_skip=cfg.linear_skip,
+                                    per_step=cfg.per_step,
                                     on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
                for m in range(cfg.members)]
     model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)

@@ -1,7 +1,7 @@
 """Screen a state-dynamics candidate by the fidelity gate, before anyone fine-tunes with it.
 
     python -m bench.probes.gate_screen --name events --set dynamics.event_keys=[scene] [--skills S ...]
-        [--dynamics PATH | --play PLAY.hdf5] [--json OUT] [--threads N]
+        [--dynamics PATH | --play EXTRA.hdf5 ...] [--json OUT] [--threads N]
 
 It trains the dynamics that params.yaml plus the `--set` overrides ask for (train_dynamics' code, on
 play's training episodes), or loads `--dynamics PATH`, then runs the diagnose_imagination stage's
@@ -38,7 +38,7 @@ def main() -> None:
     parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
     parser.add_argument("--skills", nargs="*", default=None, help="default: demos.skills")
     parser.add_argument("--dynamics", default=None, help="a saved dynamics file instead of training one")
-    parser.add_argument("--play", default=None, help="train on this play file instead of data/play.hdf5")
+    parser.add_argument("--play", nargs="*", default=[], help="extra play files to train on beside data/play.hdf5")
     parser.add_argument("--json", default=None, help="write the per-skill and pooled gate here")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
@@ -51,7 +51,7 @@ def main() -> None:
     path = args.dynamics
     metrics: dict = {}
     if path is None:
-        model, metrics = fit_dynamics(params, root, play=Path(args.play) if args.play else None)
+        model, metrics = fit_dynamics(params, root, play=[Path(p) for p in args.play])
         path = str(Path(tempfile.mkdtemp(prefix="gate-screen-")) / "dynamics.pt")
         torch.save(dynamics_checkpoint(model, params.dynamics.keys), path)
         print(f"{args.name}: trained in {metrics['seconds']:.0f} s -> {path}", flush=True)

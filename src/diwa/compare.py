@@ -4,8 +4,8 @@ A *pipeline run* is every MLflow run sharing the tag `diwa.pipeline_run_id`: the
 (`collect_play`, `collect_demos@open_drawer`, ...) and, when the Prefect flow ran it, the parent
 run `pipeline` that holds the whole params.yaml and a snapshot of every DVC metrics file.
 Metric columns are named `<stage>[@item]/<metric>`, e.g. `collect_demos@open_drawer/expert_success_rate`.
-By default a comparison shows the headline ones only (the report's success, the world model's
-validation loss); `all_metrics` or metric globs choose among every column.
+By default a comparison shows the headline ones only (the report's success, the fidelity gate, the
+world model's validation loss); `all_metrics` or metric globs choose among every column.
 """
 from __future__ import annotations
 
@@ -42,6 +42,8 @@ _PAGE = 1000
 # covers) and the world model's validation loss.
 REPORT_MEANS = ("report/mean_base", "report/mean_finetuned", "report/mean_difference")
 WORLD_MODEL_LOSS = "train_world_model/val_loss"
+# The fidelity gate (stage gate): how far imagination can be trusted, known before any fine-tuning.
+GATE = ("gate/replay_given_real_failure", "gate/replay_given_real_success", "gate/pairs_agree")
 POLICIES = ("base", "finetuned")
 _REPORT_SKILL = re.compile(r"report/(?P<skill>[^/]+)/(?P<policy>base|finetuned)")
 _SNAPSHOT_SKILL = re.compile(r"report/skills/(?P<skill>[^/]+)/(?P<policy>base|finetuned)/success_rate")
@@ -207,7 +209,8 @@ def headline(runs: Sequence[PipelineRun]) -> tuple[list[str], dict[str, dict[str
                        if (m := _EVALUATE.fullmatch(c)) and m["skill"] not in reported)
     chosen = [*(c for c in REPORT_MEANS if c in columns),
               *(f"report/{s}/{p}" for s in sorted(reported) for p in POLICIES if f"report/{s}/{p}" in report),
-              *(c for *_, c in evaluated), *([WORLD_MODEL_LOSS] if WORLD_MODEL_LOSS in columns else [])]
+              *(c for *_, c in evaluated), *(c for c in GATE if c in columns),
+              *([WORLD_MODEL_LOSS] if WORLD_MODEL_LOSS in columns else [])]
     return chosen, report
 
 

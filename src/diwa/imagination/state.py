@@ -27,7 +27,8 @@ class StateDreamEnv:
                  start_states: torch.Tensor, *, num_envs: int, max_episode_steps: int,
                  reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
                  obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
-                 success_chunks: int = 1, generator: torch.Generator | None = None) -> None:
+                 success_chunks: int = 1, support: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 generator: torch.Generator | None = None) -> None:
         if (reward_fn is None) == (state_reward is None):
             raise ValueError("give exactly one of reward_fn (on features) and state_reward (on imagined states)")
         if len(start_feats) != len(start_states) or len(start_feats) == 0:
@@ -38,6 +39,7 @@ class StateDreamEnv:
         self.start_feats, self.start_states = start_feats, start_states
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.success_threshold, self.success_chunks, self.generator = success_threshold, success_chunks, generator
+        self.support = support  # states (B, S) -> (B,) bool: may a success be paid here (SuccessSupport)
         self.device = start_feats.device
         self.slices = state_slices({k: model.obs_shapes[k][0] for k in obs_keys}, obs_keys)
         self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
@@ -83,7 +85,10 @@ class StateDreamEnv:
             prob = self.state_reward(self.states, self.episode_states)
         else:
             prob = self.reward_fn(self.feats, self.episode_feats)
-        self.streak = torch.where(prob > self.success_threshold, self.streak + 1, 0)
+        judged = prob > self.success_threshold
+        if self.support is not None:  # a success where no real one was seen is a failure
+            judged = judged & self.support(self.states)
+        self.streak = torch.where(judged, self.streak + 1, 0)
         terminated = self.streak >= self.success_chunks
         truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
         ends = terminated | truncated
