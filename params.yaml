@@ -76,10 +76,6 @@ dynamics:              # MLP on the vector state (proprio, scene): what imaginat
   lr: 1.0e-3           # Adam, cosine decay to lr/100
   eval_chunks: 8       # held-out forecast horizon in chunks
   members: 1           # >1: an ensemble, a random member per imagined chunk (MBPO)
-  event_keys: []       # keys whose dims get an event head: a dim it says stays put holds its value
-  event_fraction: 0.05 # a move above this fraction of a dim's range is an event
-  linear_skip: false   # a linear map from inputs to residuals beside the MLP
-  per_step: false      # predict each frame from the one before, not the chunk from its first frame
 
 classifier:            # latent success classifier, the reward: NT-Xent + cross-entropy (paper [512, 512] + [512, 512])
   embed: [256, 256]    # embedding MLP widths
@@ -127,9 +123,7 @@ imagination:           # what fine-tuning imagines in; evaluate checks imaginati
   reward: classifier   # classifier | decoded_oracle (the skill's oracle on the imagined scene: a privileged ablation)
   success_threshold: 0.5  # P(success) at a chunk's end above which the episode succeeds (reward 1, end)
   success_frames: 1    # last N imagined frames of a chunk that must all succeed (rssm only; <= policy.execute)
-  success_chunks: 1    # chunk ends in a row that must succeed (state only)
-  event_threshold: 0.5 # P(event) of the dynamics' event head above which a scene dim moves (dynamics.event_keys)
-  support_radius: null # a success counts only this close (m) to where a demo succeeded (null: off)
+  support_radius: 0.02 # a success counts only this close (m) to where a demo succeeded, else it fails (state only; null: off)
   support_key: proprio # obs key whose first 3 dims are the end effector's xyz
 
 finetune:              # PPO over the denoising chain, in imagination (no simulator steps)

@@ -75,13 +75,10 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
     actions = [ep.actions.astype(np.float32) for ep in episodes]
     key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
-    gated = [i for k in cfg.event_keys for i in range(key_slices[k].start, key_slices[k].stop)]
     start = time.perf_counter()
     members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
-                                    layers=cfg.layers, seed=params.seed + m, gated=gated,
-                                    event_fraction=cfg.event_fraction, linear_skip=cfg.linear_skip,
-                                    per_step=cfg.per_step,
+                                    layers=cfg.layers, seed=params.seed + m,
                                     on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
                for m in range(cfg.members)]
     model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)

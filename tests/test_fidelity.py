@@ -1,5 +1,4 @@
-"""The fidelity gate's measures on hand-made cases where imagination is known right and known wrong, and the
-dynamics' event head on a toy toggle."""
+"""The fidelity gate's measures on hand-made cases where imagination is known right and known wrong."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +7,6 @@ import torch
 from torch import nn
 
 from diwa.evaluation.fidelity import chunk_fidelity, chunk_windows_at, ordering, pooled
-from diwa.world_model.dynamics import ChunkDynamics, train_chunk_dynamics
 
 CHUNK = 2
 
@@ -100,35 +98,3 @@ def test_pooled_means_rates_and_sums_pairs() -> None:
     assert gate["pairs"] == 9 and gate["pairs_agree"] == 6 and gate["picks_real_best"] == 1 and gate["skills"] == 3
     assert gate["ee_error_free_cm"] is None
 
-
-def _toggle_world(n_episodes: int = 60, length: int = 40) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """x random-walks in [0, 1]; the light (dim 1) switches on once x passes 0.8, as a button's light."""
-    rng = np.random.default_rng(1)
-    states, actions = [], []
-    for _ in range(n_episodes):
-        x, light = rng.uniform(0, 1), 0.0
-        s, a = [[x, light]], []
-        for _ in range(length):
-            dx = rng.uniform(-0.1, 0.1)
-            x = float(np.clip(x + dx, 0, 1))
-            light = 1.0 if x > 0.8 else light
-            a.append([dx])
-            s.append([x, light])
-        states.append(np.asarray(s, np.float32))
-        actions.append(np.asarray(a, np.float32))
-    return states, actions
-
-
-def test_the_event_head_learns_a_toggle_and_holds_the_light_elsewhere() -> None:
-    torch.set_num_threads(1)
-    states, actions = _toggle_world()
-    kw = dict(steps=400, batch=256, lr=3e-3, hidden=64, layers=2)
-    gated = train_chunk_dynamics(states, actions, 4, gated=[1], **kw)
-    far = torch.tensor([[0.2, 0.0], [0.3, 1.0]])  # far from the threshold: the light cannot change
-    still = torch.zeros(2, 4, 1)
-    with torch.no_grad():
-        held = gated(far, still)[..., 1]  # (2, 4)
-        on = gated(torch.tensor([[0.75, 0.0]]), torch.full((1, 4, 1), 0.05))[0, -1, 1]  # crosses 0.8
-    torch.testing.assert_close(held, far[:, None, 1].expand(2, 4))  # exactly its value: no drift to add up
-    assert float(on) > 0.5  # and the toggle itself is still predicted
-    assert isinstance(gated, ChunkDynamics) and gated.gated == [1]

@@ -40,7 +40,8 @@ def parts(tmp_path: Path) -> dict:
 def _build(parts: dict, execute: int = CHUNK, obs_horizon: int = 1, **cfg: object):
     return build_imagination(ImaginationConfig(**cfg), parts["model"], success=_success,
                              classifier_path=parts["classifier"], dynamics_path=parts["dynamics"],
-                             execute=execute, obs_horizon=obs_horizon, device="cpu")
+                             execute=execute, obs_horizon=obs_horizon, device="cpu",
+                             success_positions=[[0.0, 0.0, 0.0]])  # the end effector of every start: in support
 
 
 def _push(obs: torch.Tensor) -> torch.Tensor:
@@ -67,7 +68,7 @@ def test_every_env_batch_satisfies_the_imagined_env_protocol(parts: dict) -> Non
 
 
 def test_the_state_imagination_is_the_state_env_with_the_classifier_and_the_configured_rule(parts: dict) -> None:
-    imagination = _build(parts, success_threshold=0.3)
+    imagination = _build(parts, success_threshold=0.3, support_radius=None)
     assert imagination.state_keys == ["proprio", "scene"] and imagination.success_threshold == 0.3
     assert imagination.state_reward is None  # the classifier reads the filtered features
     got = imagination.successes(_push, parts["feats"], parts["states"], repeats=2, max_episode_steps=6, execute=CHUNK)
@@ -115,3 +116,32 @@ def test_build_imagination_rejects_what_the_state_dynamics_cannot_imagine(parts:
     with pytest.raises(ConfigError, match=r"models \['proprio'\], the world model filters"):
         _build(parts)
     _build(parts, dynamics="rssm", obs_horizon=2)  # the prior has neither limit
+
+
+def test_a_success_claimed_outside_the_support_ends_the_episode_unpaid(parts: dict) -> None:
+    """The decoded oracle says success on every env (its scene jumps); support admits only the env whose end
+    effector sits where a demo succeeded: it is paid, the other halts as a failure (terminated, reward 0)."""
+    with pytest.raises(ConfigError, match="no real success positions"):
+        build_imagination(ImaginationConfig(support_radius=0.02), parts["model"], success=_success,
+                          classifier_path=parts["classifier"], dynamics_path=parts["dynamics"], execute=CHUNK,
+                          obs_horizon=1, device="cpu")
+    imagination = build_imagination(ImaginationConfig(reward="decoded_oracle", support_radius=0.02), parts["model"],
+                                    success=_success, classifier_path=parts["classifier"],
+                                    dynamics_path=parts["dynamics"], execute=CHUNK, obs_horizon=1, device="cpu",
+                                    success_positions=[[0.0, 0.0, 0.0]])
+    states = torch.zeros(2, 5)
+    states[1, :3] = 0.1  # the second env's end effector: 17 cm from the only demo success
+    env = imagination.env(parts["feats"][:2], states, num_envs=2, max_episode_steps=6)
+    env.reset(torch.arange(2))
+    env.dynamics = _Jump()
+    out = env.step(torch.zeros(2, CHUNK, ACTION_DIM))
+    assert out.terminated.tolist() == [True, True] and out.reward.tolist() == [1.0, 0.0]
+
+
+class _Jump(torch.nn.Module):
+    """Dynamics whose scene dim 0 rises by 1 in every chunk, the end effector held where it is."""
+
+    def predict(self, state: torch.Tensor, actions: torch.Tensor, generator: object = None) -> torch.Tensor:
+        frames = state[:, None].repeat(1, actions.shape[1], 1)
+        frames[..., 3] += 1.0
+        return frames

@@ -1,6 +1,6 @@
 """Screen a state-dynamics candidate by the fidelity gate, before anyone fine-tunes with it.
 
-    python -m bench.probes.gate_screen --name events --set dynamics.event_keys=[scene] [--skills S ...]
+    python -m bench.probes.gate_screen --name wide --set dynamics.hidden=1024 [--skills S ...]
         [--dynamics PATH | --play EXTRA.hdf5 ...] [--json OUT] [--threads N]
 
 It trains the dynamics that params.yaml plus the `--set` overrides ask for (train_dynamics' code, on

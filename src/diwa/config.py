@@ -172,22 +172,6 @@ class DynamicsConfig(_Section):
     eval_chunks: int = Field(8, ge=1, description="Held-out forecast horizon in chunks (chained predictions).")
     members: int = Field(1, ge=1, description="Models trained (member i at seed + i): more than one makes an "
                          "ensemble, and imagination steps each chunk with a member drawn at random.")
-    event_keys: Annotated[list[ObsKey], Unique] = Field(
-        [], description="Keys of `keys` whose dims get an event head: a dim it says stays put holds its value.")
-    event_fraction: float = Field(0.05, gt=0.0, lt=1.0, description="A dim's move in a chunk is an event above "
-                                  "this fraction of its training range.")
-    linear_skip: bool = Field(False, description="Add a linear map from inputs to residuals beside the MLP.")
-    per_step: bool = Field(False, description="Predict each frame from the one before (StepDynamics) instead of "
-                           "the whole chunk from its first frame.")
-
-    @model_validator(mode="after")
-    def _check_events(self) -> DynamicsConfig:
-        stray = [k for k in self.event_keys if k not in self.keys]
-        if stray:
-            raise ValueError(f"event_keys {stray} are not in keys {self.keys}")
-        if self.per_step and self.event_keys:
-            raise ValueError("per_step dynamics have no event head: set event_keys to []")
-        return self
 
 
 class ClassifierConfig(_Section):
@@ -320,12 +304,10 @@ class ImaginationConfig(_Section):
                                      description="P(success) above which an imagined chunk succeeds (reward 1, end).")
     success_frames: int = Field(1, ge=1, description="Imagined frames at a chunk's end that must all be successful "
                                 "(1: the chunk's last frame only; the RSSM prior only).")
-    event_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="P(event) of the dynamics' event head above "
-                                   "which a gated dim moves (higher: pessimistic about contact).")
-    success_chunks: int = Field(1, ge=1, description="Chunk ends in a row that must be successful before an imagined "
-                                "episode succeeds (state dynamics only).")
-    support_radius: float | None = Field(None, gt=0.0, description="An imagined success counts only within this "
-                                         "distance (m) of an end-effector position where a demo succeeded (null: off).")
+    support_radius: float | None = Field(0.02, gt=0.0, description="An imagined success counts only within this "
+                                         "distance (m) of an end-effector position where a demo succeeded; one "
+                                         "claimed farther away ends the episode as a failure (null: off). State "
+                                         "dynamics only: the RSSM prior imagines no end-effector position.")
     support_key: str = Field("proprio", description="Obs key whose first 3 dims are the end effector's xyz.")
 
 

@@ -23,7 +23,7 @@ class DreamStep:
     final_obs: torch.Tensor  # (B, To, D) the condition the chunk reached, before any reset (for bootstrapping)
     reward: torch.Tensor  # (B,) 1.0 where the chunk ended in success
     success_prob: torch.Tensor  # (B,) the reward's probability of success
-    terminated: torch.Tensor  # (B,) bool: success
+    terminated: torch.Tensor  # (B,) bool: the episode ended, in success (reward 1) or halted as a failure (reward 0)
     truncated: torch.Tensor  # (B,) bool: episode step limit reached without success
 
 
@@ -57,7 +57,7 @@ def imagine_episodes(env: ImaginedEnv, act: ChunkFn, starts: torch.Tensor,
     while not done.all():
         out = env.step(act(obs)[:, :execute])
         steps += execute
-        newly = out.terminated & ~done
+        newly = out.terminated & (out.reward > 0) & ~done
         success |= newly
         length[newly] = steps
         done |= out.terminated | out.truncated

@@ -47,7 +47,6 @@ class Imagination:
     state_reward: StateRewardFn | None
     success_threshold: float
     success_frames: int
-    success_chunks: int = 1
     support: Any = None  # SuccessSupport: successes count only near real ones (state dynamics only)
 
     @property
@@ -58,7 +57,7 @@ class Imagination:
     def _state_kwargs(self) -> dict:
         return dict(model=self.model, dynamics=self.dynamics, obs_keys=self.obs_keys, reward_fn=self.reward_fn,
                     state_reward=self.state_reward, success_threshold=self.success_threshold,
-                    success_chunks=self.success_chunks, support=self.support)
+                    support=self.support)
 
     def env(self, start_feats: torch.Tensor, start_states: torch.Tensor | None, *, num_envs: int,
             max_episode_steps: int, obs_horizon: int = 1, generator: torch.Generator | None = None) -> ImaginedEnv:
@@ -94,11 +93,6 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     `success_positions` (M, 3): where the skill's real successes had the end effector (imagination.support_radius)."""
     reward_fn = build_reward(cfg.reward, model, success, classifier_path, device)
     if cfg.dynamics == "rssm":
-        if cfg.support_radius is not None:
-            raise ConfigError("imagination.support_radius needs imagination.dynamics state (the prior has no state)")
-        if cfg.success_chunks != 1:
-            raise ConfigError(f"imagination.success_chunks {cfg.success_chunks} needs imagination.dynamics state "
-                              "(the RSSM prior judges frames: imagination.success_frames)")
         return Imagination(model, None, tuple(model.obs_shapes), reward_fn, None, cfg.success_threshold,
                            cfg.success_frames)
     if obs_horizon != 1 or cfg.success_frames != 1:
@@ -108,8 +102,6 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     if set(keys) != set(model.obs_shapes):
         raise ConfigError(f"{dynamics_path} models {keys}, the world model filters {list(model.obs_shapes)}: "
                           "set dynamics.keys to the world model's obs_keys")
-    for member in getattr(dynamics, "members", [dynamics]):
-        member.event_threshold = cfg.event_threshold
     if dynamics.chunk != execute:
         raise ConfigError(f"{dynamics_path} predicts chunks of {dynamics.chunk} actions, the policy executes "
                           f"{execute}: re-run train_dynamics")
@@ -132,4 +124,4 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
         at = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)[cfg.support_key].start
         support = SuccessSupport(success_positions, cfg.support_radius, slice(at, at + 3))
     return Imagination(model, dynamics, tuple(keys), reward_fn, state_reward, cfg.success_threshold,
-                       cfg.success_frames, cfg.success_chunks, support)
+                       cfg.success_frames, support)

@@ -27,7 +27,7 @@ class StateDreamEnv:
                  start_states: torch.Tensor, *, num_envs: int, max_episode_steps: int,
                  reward_fn: RewardFn | None = None, state_reward: StateRewardFn | None = None,
                  obs_keys: tuple[str, ...] = ("proprio", "scene"), success_threshold: float = 0.5,
-                 success_chunks: int = 1, support: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 support: Callable[[torch.Tensor], torch.Tensor] | None = None,
                  generator: torch.Generator | None = None) -> None:
         if (reward_fn is None) == (state_reward is None):
             raise ValueError("give exactly one of reward_fn (on features) and state_reward (on imagined states)")
@@ -38,12 +38,11 @@ class StateDreamEnv:
         self.reward_fn, self.state_reward = reward_fn, state_reward
         self.start_feats, self.start_states = start_feats, start_states
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
-        self.success_threshold, self.success_chunks, self.generator = success_threshold, success_chunks, generator
+        self.success_threshold, self.generator = success_threshold, generator
         self.support = support  # states (B, S) -> (B,) bool: may a success be paid here (SuccessSupport)
         self.device = start_feats.device
         self.slices = state_slices({k: model.obs_shapes[k][0] for k in obs_keys}, obs_keys)
         self.elapsed = torch.zeros(num_envs, dtype=torch.long, device=self.device)
-        self.streak = torch.zeros(num_envs, dtype=torch.long, device=self.device)  # chunks in a row judged successful
         self._assign(torch.zeros(num_envs, dtype=torch.long, device=self.device))
 
     def _assign(self, idx: torch.Tensor, where: torch.Tensor | None = None) -> None:
@@ -64,7 +63,6 @@ class StateDreamEnv:
         """Start every env from random starts (or start indices (B,)); returns the condition (B, 1, D)."""
         self._assign(self._draw(self.num_envs) if starts is None else starts.to(self.device))
         self.elapsed.zero_()
-        self.streak.zero_()
         return self.feats[:, None].clone()
 
     def _split(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -85,19 +83,19 @@ class StateDreamEnv:
             prob = self.state_reward(self.states, self.episode_states)
         else:
             prob = self.reward_fn(self.feats, self.episode_feats)
-        judged = prob > self.success_threshold
-        if self.support is not None:  # a success where no real one was seen is a failure
-            judged = judged & self.support(self.states)
-        self.streak = torch.where(judged, self.streak + 1, 0)
-        terminated = self.streak >= self.success_chunks
+        claimed = prob > self.success_threshold
+        halted = torch.zeros_like(claimed)
+        if self.support is not None:  # a success claimed where no real one was seen ends the episode as a failure
+            halted = claimed & ~self.support(self.states)
+        succeeded = claimed & ~halted
+        terminated = succeeded | halted
         truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
         ends = terminated | truncated
         final_obs = self.feats[:, None].clone()
         if ends.any():
             self._assign(self._draw(int(ends.sum())), ends)
             self.elapsed[ends] = 0
-            self.streak[ends] = 0
-        return DreamStep(obs=self.feats[:, None].clone(), final_obs=final_obs, reward=terminated.float(),
+        return DreamStep(obs=self.feats[:, None].clone(), final_obs=final_obs, reward=succeeded.float(),
                          success_prob=prob, terminated=terminated, truncated=truncated)
 
 

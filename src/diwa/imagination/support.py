@@ -3,7 +3,7 @@
 The state dynamics invents contact: it turns the light on while the gripper presses the table 4 cm
 beside the button (measured on the base policy's real failures, bench/probes/gate_screen.py). A
 success whose end-effector position is farther than `radius` from every end-effector position at
-which the demos succeeded is outside the data's support, and imagination judges it a failure
+which the demos succeeded is outside the data's support, and the imagined episode ends there as a failure
 (MOReL's halt on unknown states, asked only of the states that would be paid).
 """
 from __future__ import annotations

@@ -13,49 +13,25 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from diwa.guards import check_finite_checkpoint, check_finite_loss, check_finite_params, read_checkpoint, rebuilding
 from diwa.nn import mlp
 
 
 class ChunkDynamics(nn.Module):
-    """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals.
+    """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals."""
 
-    With `gated` dims (e.g. the scene's), an event head classifies per gated dim whether it moves in the chunk
-    (by more than `event_fraction` of its range in the training data at some frame); where it says no, the
-    dim holds its value through the chunk. Without it, the regression's small residuals on an object nobody
-    touches add up over chunks: a light drifts off in imagination while the gripper hovers beside its button.
-    """
-
-    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3,
-                 gated: Sequence[int] = (), event_fraction: float = 0.05, linear_skip: bool = False) -> None:
+    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3) -> None:
         super().__init__()
         self.state_dim, self.chunk, self.action_dim = state_dim, chunk, action_dim
         self.hidden, self.layers = hidden, layers
-        self.gated, self.event_fraction, self.linear_skip = [int(i) for i in gated], event_fraction, linear_skip
-        self.event_threshold = 0.5  # P(event) above which a gated dim moves (imagination.event_threshold sets it)
-        inputs, outputs = state_dim + chunk * action_dim, chunk * state_dim
-        self.net = mlp(inputs, [hidden] * layers, outputs, act=nn.SiLU)
-        self.skip = nn.Linear(inputs, outputs) if linear_skip else None  # a linear map beside the MLP
-        self.events = mlp(inputs, [hidden] * layers, len(self.gated), act=nn.SiLU) if self.gated else None
-        self.register_buffer("x_mean", torch.zeros(inputs))
-        self.register_buffer("x_std", torch.ones(inputs))
-        self.register_buffer("d_mean", torch.zeros(outputs))
-        self.register_buffer("d_std", torch.ones(outputs))
+        self.net = mlp(state_dim + chunk * action_dim, [hidden] * layers, chunk * state_dim, act=nn.SiLU)
+        self.register_buffer("x_mean", torch.zeros(state_dim + chunk * action_dim))
+        self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
+        self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
+        self.register_buffer("d_std", torch.ones(chunk * state_dim))
         self.register_buffer("low", torch.full((state_dim,), -torch.inf))  # the training states' range per dim
         self.register_buffer("high", torch.full((state_dim,), torch.inf))
-
-    @property
-    def event_size(self) -> torch.Tensor:
-        """How far a gated dim must move in a chunk to be an event (G,): event_fraction of its training range."""
-        idx = torch.as_tensor(self.gated, dtype=torch.long, device=self.low.device)
-        return self.event_fraction * (self.high - self.low)[idx]
-
-    def moved(self, state: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        """Whether each gated dim moves by more than its event size at some frame of the chunk: (B, G) bool."""
-        idx = torch.as_tensor(self.gated, dtype=torch.long, device=state.device)
-        return ((frames[..., idx] - state[:, None, idx]).abs().amax(1) > self.event_size)
 
     def _inputs(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
@@ -73,18 +49,10 @@ class ChunkDynamics(nn.Module):
         self.d_mean.copy_(delta.mean(0))
         self.d_std.copy_(delta.std(0).clamp_min(1e-4))
 
-    def _residuals(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.net(x)  # (B, Ta*S) normalised
-        return out + self.skip(x) if self.skip is not None else out
-
     def loss(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        """Mean squared error of the normalised residuals of every frame (+ the event head's cross-entropy)."""
-        x = self._inputs(state, actions)
+        """Mean squared error of the normalised residuals of every frame."""
         target = ((frames - state[:, None]).flatten(1) - self.d_mean) / self.d_std
-        loss = (self._residuals(x) - target).pow(2).mean()
-        if self.events is not None:
-            loss = loss + F.binary_cross_entropy_with_logits(self.events(x), self.moved(state, frames).float())
-        return loss
+        return (self.net(self._inputs(state, actions)) - target).pow(2).mean()
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The predicted state after each action of the chunk (B, Ta, S), inside the training states' range.
@@ -93,14 +61,8 @@ class ChunkDynamics(nn.Module):
         the gripper pushed against the workspace's edge would otherwise carry it on through, and it
         extrapolates freely out there (it closed a drawer 20 cm beyond the reachable space).
         """
-        x = self._inputs(state, actions)
-        delta = self._residuals(x) * self.d_std + self.d_mean  # (B, Ta*S)
+        delta = self.net(self._inputs(state, actions)) * self.d_std + self.d_mean  # (B, Ta*S)
         frames = state[:, None] + delta.view(len(state), self.chunk, self.state_dim)
-        if self.events is not None:  # a gated dim the event head says stays put holds its value exactly
-            idx = torch.as_tensor(self.gated, dtype=torch.long, device=state.device)
-            p_event = torch.sigmoid(self.events(x))  # (B, G)
-            hold = (p_event <= self.event_threshold)[:, None].expand(-1, self.chunk, -1)  # (B, Ta, G)
-            frames[..., idx] = torch.where(hold, state[:, None, idx].expand_as(hold), frames[..., idx])
         return torch.maximum(torch.minimum(frames, self.high), self.low)
 
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -120,63 +82,6 @@ class ChunkDynamics(nn.Module):
                 generator: torch.Generator | None = None) -> torch.Tensor:
         """The frames (B, Ta, S) imagination steps with: forward's (one model has nothing to draw)."""
         return self(state, actions)
-
-
-class StepDynamics(ChunkDynamics):
-    """ChunkDynamics stepping one action at a time: state (B, S) and action (B, A) -> the next state, Ta times.
-
-    Each frame is predicted from the frame before it, so a variable that changes when another crosses a
-    threshold within the chunk (a light when its button bottoms out) can follow that frame rather than
-    the chunk's first one. Trained on the chunk rolled out from its first state (errors compound as in use).
-    """
-
-    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3,
-                 linear_skip: bool = False) -> None:
-        nn.Module.__init__(self)
-        self.state_dim, self.chunk, self.action_dim = state_dim, chunk, action_dim
-        self.hidden, self.layers = hidden, layers
-        self.gated, self.event_fraction, self.linear_skip, self.event_threshold = [], 0.05, linear_skip, 0.5
-        inputs = state_dim + action_dim
-        self.net = mlp(inputs, [hidden] * layers, state_dim, act=nn.SiLU)
-        self.skip = nn.Linear(inputs, state_dim) if linear_skip else None
-        self.events = None
-        self.register_buffer("x_mean", torch.zeros(inputs))
-        self.register_buffer("x_std", torch.ones(inputs))
-        self.register_buffer("d_mean", torch.zeros(state_dim))
-        self.register_buffer("d_std", torch.ones(state_dim))
-        self.register_buffer("low", torch.full((state_dim,), -torch.inf))
-        self.register_buffer("high", torch.full((state_dim,), torch.inf))
-
-    def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
-        """Per-dim mean and std of (frame, action) inputs and of one-step residuals, and the states' range."""
-        before = torch.cat([state[:, None], frames[:, :-1]], 1)  # (N, Ta, S) the frame before each action
-        x = torch.cat([before, actions], -1).flatten(0, 1)  # (N*Ta, S+A)
-        delta = (frames - before).flatten(0, 1)  # (N*Ta, S)
-        seen = torch.cat([state, frames.flatten(0, 1)])
-        self.low.copy_(seen.amin(0))
-        self.high.copy_(seen.amax(0))
-        self.x_mean.copy_(x.mean(0))
-        self.x_std.copy_(x.std(0).clamp_min(1e-4))
-        self.d_mean.copy_(delta.mean(0))
-        self.d_std.copy_(delta.std(0).clamp_min(1e-4))
-
-    def _frames(self, state: torch.Tensor, actions: torch.Tensor, clamp: bool) -> torch.Tensor:
-        frames, s = [], state
-        for t in range(self.chunk):
-            x = (torch.cat([s, actions[:, t]], -1) - self.x_mean) / self.x_std  # (B, S+A)
-            s = s + self._residuals(x) * self.d_std + self.d_mean  # (B, S)
-            if clamp:
-                s = torch.maximum(torch.minimum(s, self.high), self.low)
-            frames.append(s)
-        return torch.stack(frames, 1)  # (B, Ta, S)
-
-    def loss(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        """Mean squared error of the rolled-out frames, in units of each dim's one-step residual std."""
-        return ((self._frames(state, actions, clamp=False) - frames) / self.d_std).pow(2).mean()
-
-    def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The predicted state after each action of the chunk (B, Ta, S), each step inside the training range."""
-        return self._frames(state, actions, clamp=True)
 
 
 class DynamicsEnsemble(nn.Module):
@@ -257,22 +162,14 @@ def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
 
 def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int, *, steps: int,
                          batch: int = 1024, lr: float = 1e-3, hidden: int = 512, layers: int = 3, seed: int = 0,
-                         gated: Sequence[int] = (), event_fraction: float = 0.05, linear_skip: bool = False,
-                         per_step: bool = False, on_step: Any = None) -> ChunkDynamics:
+                         on_step: Any = None) -> ChunkDynamics:
     """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step.
 
     A NaN/Inf loss or final weight is a NonFiniteError.
     """
     torch.manual_seed(seed)
     start, acts, frames = chunk_windows(states, actions, chunk)
-    if per_step:
-        if gated:
-            raise ValueError("per-step dynamics have no event head (dynamics.event_keys must be empty)")
-        model: ChunkDynamics = StepDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers,
-                                            linear_skip=linear_skip)
-    else:
-        model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers, gated=gated,
-                              event_fraction=event_fraction, linear_skip=linear_skip)
+    model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers)
     model.fit_normalisers(start, acts, frames)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps, eta_min=lr / 100)
@@ -318,9 +215,7 @@ def dynamics_checkpoint(model: ChunkDynamics | DynamicsEnsemble, keys: Sequence[
     if isinstance(model, DynamicsEnsemble):
         return {"keys": list(keys), "members": [dynamics_checkpoint(m, keys) for m in model.members]}
     return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
-            "hidden": model.hidden, "layers": model.layers, "gated": model.gated, "event_fraction": model.event_fraction,
-            "linear_skip": model.linear_skip, "per_step": isinstance(model, StepDynamics), "keys": list(keys),
-            "state_dict": model.state_dict()}
+            "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict()}
 
 
 def load_dynamics(path: str, device: torch.device | str = "cpu",
@@ -339,13 +234,6 @@ def load_dynamics(path: str, device: torch.device | str = "cpu",
 
 
 def _from_checkpoint(ckpt: dict) -> ChunkDynamics:
-    if ckpt.get("per_step", False):
-        step = StepDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"],
-                            linear_skip=ckpt.get("linear_skip", False))
-        step.load_state_dict(ckpt["state_dict"])
-        return step
-    model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"],
-                          gated=ckpt.get("gated", ()), event_fraction=ckpt.get("event_fraction", 0.05),
-                          linear_skip=ckpt.get("linear_skip", False))
+    model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"])
     model.load_state_dict(ckpt["state_dict"])
     return model
