@@ -137,8 +137,9 @@ def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, 
 
 
 def demo_success_positions(cfg: Any, root: Path, skill: str) -> Any:
-    """Where the skill's demos succeeded, end-effector xyz (M, 3), when imagination.support_radius asks for it."""
-    if cfg.support_radius is None:
+    """Where the skill's demos succeeded, end-effector xyz (M, 3), when imagination.support_radius asks for it
+    (state dynamics only: the RSSM prior imagines no end-effector position)."""
+    if cfg.support_radius is None or cfg.dynamics != "state":
         return None
     from diwa import paths
     from diwa.data.hdf5 import EpisodeReader
