@@ -60,8 +60,8 @@ def main() -> None:
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=seed)
             torch.manual_seed(seed)
             imagination = skill_imagination(params.imagination, model, spec, skill, policy, root)
-            imagined = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
-            rates = imagination_calibration(result.successes, imagined.cpu().numpy())
+            outcomes = imagine_from_real_starts(imagination, policy, result, cfg.imagined_repeats, cfg.max_steps)
+            rates = imagination_calibration(result.successes, outcomes.cpu().numpy())
             real[name], imagined[name] = float(np.mean(result.successes)), rates["imagined_success_rate"]
             means[name].append(real[name])
             print(f"{skill:20s} {name[-12:]:12s} {real[name]:6.2f} {imagined[name]:9.2f} "
