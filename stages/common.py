@@ -124,14 +124,16 @@ def skill_spec(env_name: str, skill: str) -> Any:
     return spec
 
 
-def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, root: Path) -> Any:
-    """The `imagination` params' imagination of `skill` for `policy`, from this repo's classifier and dynamics files."""
+def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, root: Path,
+                      dynamics_path: str | None = None) -> Any:
+    """The `imagination` params' imagination of `skill` for `policy`, from this repo's classifier, demos and dynamics
+    files (`dynamics_path`: another dynamics file, e.g. a candidate a bench screen scores)."""
     from diwa import paths
     from diwa.imagination import build_imagination
 
     return build_imagination(cfg, model, success=spec.skills[skill].success,
                              classifier_path=str(root / paths.classifier(skill)),
-                             dynamics_path=str(root / paths.DYNAMICS), execute=policy.cfg.execute,
+                             dynamics_path=dynamics_path or str(root / paths.DYNAMICS), execute=policy.cfg.execute,
                              obs_horizon=policy.cfg.obs_horizon, device=policy.device,
                              success_positions=demo_success_positions(cfg, root, skill))
 
@@ -146,8 +148,20 @@ def demo_success_positions(cfg: Any, root: Path, skill: str) -> Any:
     from diwa.imagination.support import success_positions
 
     with EpisodeReader(root / paths.demos(skill), kind="demos", required_obs=[cfg.support_key], skill=skill) as reader:
-        episodes = [ep for ep in reader if ep.success is not None]
+        episodes = list(reader)  # a demos file holds per-frame success
     return success_positions([ep.obs for ep in episodes], [ep.success for ep in episodes], cfg.support_key)
+
+
+def feature_reward(cfg: Any, imagination: Any, spec: Any, skill: str, root: Path, device: Any) -> Any:
+    """The imagination's reward on features (B, D): its own, or where it reads imagined states (decoded_oracle on
+    state dynamics) the one `build_reward` makes for features; what the checks on real filtered frames use."""
+    if imagination.reward_fn is not None:
+        return imagination.reward_fn
+    from diwa import paths
+    from diwa.imagination import build_reward
+
+    return build_reward(cfg.reward, imagination.model, spec.skills[skill].success,
+                        str(root / paths.classifier(skill)), device)
 
 
 def save_figure(fig: Any, path: Path) -> None:

@@ -28,16 +28,16 @@ from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.errors import ConfigError
 from diwa.evaluation import evaluate_policy, imagination_calibration
-from diwa.evaluation.fidelity import chunk_fidelity, ordering
+from diwa.evaluation.fidelity import chunk_fidelity, ordering, reward_on_real_frames
+from diwa.evaluation.rollout import numpy_act
 from diwa.evaluation.sensitivity import with_action_noise
-from diwa.imagination import build_imagination, build_reward, filtered_successes
 from diwa.policy import load_policy
 from diwa.tracking import stage_run
 from diwa.world_model.dynamics import stack_state, state_slices
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
-from stages.common import (demo_success_positions, make_env, parse_args, progress, repo_root, run_main, seeded_params,
-                           skill_argument, skill_spec, write_json)
+from stages.common import (feature_reward, make_env, parse_args, progress, repo_root, run_main, seeded_params,
+                           skill_argument, skill_imagination, skill_spec, write_json)
 from stages.evaluate import imagine_from_real_starts
 
 SECTIONS = ["env", "imagination", "evaluate", "gate", "tracking"]
@@ -52,7 +52,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("diagnose_imagination", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "imagination", "gate"])) as run:
         metrics = diagnose_skill(params, root, args.skill, str(root / paths.DYNAMICS))
-        run.log_metrics(_flat(metrics))
+        run.log_metrics(metrics)  # nested blocks as a/b names; lists and strings left out
         write_json(root / paths.metrics("gate", key), metrics)
 
 
@@ -70,10 +70,7 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(params.evaluate.num_envs, gate.episodes))]
     policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
-    imagination = build_imagination(params.imagination, model, success=spec.skills[skill].success,
-                                    classifier_path=str(root / paths.classifier(skill)), dynamics_path=dynamics_path,
-                                    execute=policy.cfg.execute, obs_horizon=policy.cfg.obs_horizon, device=device,
-                                    success_positions=demo_success_positions(params.imagination, root, skill))
+    imagination = skill_imagination(params.imagination, model, spec, skill, policy, root, dynamics_path)
     starts = [gate.start_seed + i for i in range(gate.episodes)]
     max_steps, execute = params.evaluate.max_steps, policy.cfg.execute
     space = envs[0].action_space
@@ -86,29 +83,23 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
             name = "base" if noise == 0.0 else f"noise{noise:g}"
             torch.manual_seed(params.seed)
             act_batch = with_action_noise(policy.act_batch, noise, space.low, space.high) if noise else policy.act_batch
-
-            def act(cond: np.ndarray, act_batch: Any = act_batch) -> np.ndarray:  # (B, To, D) -> (B, Ta, A)
-                return act_batch(torch.as_tensor(cond, dtype=torch.float32, device=device)).cpu().numpy()
-
-            result = evaluate_policy(envs, act, featurizer, skill=skill, start_seeds=starts, max_steps=max_steps,
-                                     execute=execute, obs_horizon=policy.cfg.obs_horizon)
+            result = evaluate_policy(envs, numpy_act(act_batch, device), featurizer, skill=skill, start_seeds=starts,
+                                     max_steps=max_steps, execute=execute, obs_horizon=policy.cfg.obs_horizon)
             torch.manual_seed(params.seed)
             imagined = imagine_from_real_starts(imagination, policy, result, gate.repeats, max_steps, act=act_batch)
             calibration = imagination_calibration(result.successes, imagined.cpu().numpy())
-            real_rates[name], imagined_rates[name] = float(np.mean(result.successes)), calibration["imagined_success_rate"]
+            real_rates[name] = float(np.mean(result.successes))
+            imagined_rates[name] = calibration["imagined_success_rate"]
             if noise == 0.0:
                 out["real"] = result.summary()
                 out["imagined"] = calibration
                 replayed = imagine_from_real_starts(imagination, policy, result, 1, max_steps, replay=True)
                 out["replay"] = imagination_calibration(result.successes, replayed.cpu().numpy())
-                reward_fn = imagination.reward_fn or build_reward(params.imagination.reward, model,
-                                                                  spec.skills[skill].success,
-                                                                  str(root / paths.classifier(skill)), device)
-                fired = filtered_successes(reward_fn, [torch.from_numpy(f).to(device) for f in result.features],
-                                           execute=execute, success_threshold=params.imagination.success_threshold,
-                                           success_frames=params.imagination.success_frames)  # (N,)
-                out["filtered"] = imagination_calibration(result.successes, fired.cpu().numpy()[None])
-                out["chunks"] = _chunks(imagination, result, gate)
+                out["filtered"] = reward_on_real_frames(
+                    feature_reward(params.imagination, imagination, spec, skill, root, device), result,
+                    execute=execute, success_threshold=params.imagination.success_threshold,
+                    success_frames=params.imagination.success_frames, device=device)
+                out["chunks"] = _chunks(imagination, result, gate, spec)
             bar.advance(task)
     out["policies"] = {name: {"real": real_rates[name], "imagined": imagined_rates[name]} for name in real_rates}
     out["ordering"] = ordering(real_rates, imagined_rates)
@@ -116,7 +107,7 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
     return out
 
 
-def _chunks(imagination: Any, result: Any, gate: Any) -> dict[str, Any] | None:
+def _chunks(imagination: Any, result: Any, gate: Any, spec: Any) -> dict[str, Any] | None:
     """chunk_fidelity of the state dynamics on the real episodes (None when the RSSM prior imagines: no state)."""
     if imagination.dynamics is None:
         return None
@@ -129,32 +120,18 @@ def _chunks(imagination: Any, result: Any, gate: Any) -> dict[str, Any] | None:
     position = slice(slices[gate.position_key].start, slices[gate.position_key].start + 3)
     scene = slices[gate.scene_key]
     dynamics = imagination.dynamics
-    low, high = (getattr(dynamics, "members", [dynamics])[0].low, getattr(dynamics, "members", [dynamics])[0].high)
-    event_size = (gate.event_fraction * (high - low)[scene]).cpu().numpy()  # (K,) of each variable's range
+    first = getattr(dynamics, "members", [dynamics])[0]  # an ensemble's members share the training range
+    event_size = (gate.event_fraction * (first.high - first.low)[scene]).cpu().numpy()  # (K,) of each range
     states = [stack_state(o, keys) for o in result.observations]  # (L+1, S) each
-    names = _scene_names(sizes[gate.scene_key])
     return chunk_fidelity(dynamics, states, result.actions, position=position, scene=scene, event_size=event_size,
-                          names=names)
+                          names=_scene_names(spec, gate.scene_key, sizes[gate.scene_key]))
 
 
-def _scene_names(dim: int) -> list[str]:
-    """PlayTable's scene variable names where the scene is PlayTable's, else scene[i]."""
-    from diwa.envs.layout import SCENE_INDEX
-
-    if dim == len(SCENE_INDEX):
-        return sorted(SCENE_INDEX, key=SCENE_INDEX.get)
-    return [f"scene[{i}]" for i in range(dim)]
-
-
-def _flat(metrics: dict[str, Any], prefix: str = "") -> dict[str, float]:
-    """Numbers of a nested dict as MLflow metric names a/b/c (bools and lists left out)."""
-    flat: dict[str, float] = {}
-    for k, v in metrics.items():
-        if isinstance(v, dict):
-            flat.update(_flat(v, f"{prefix}{k}/"))
-        elif isinstance(v, (int, float)) and not isinstance(v, bool):
-            flat[f"{prefix}{k}"] = float(v)
-    return flat
+def _scene_names(spec: Any, key: str, dim: int) -> list[str]:
+    """The name of each dim of obs `key`: the env's tracked object there (EnvSpec.tracked_objects), else key[i]."""
+    named = {where.start: name for name, (k, where) in spec.tracked_objects.items()
+             if k == key and where.stop - where.start == 1}
+    return [named.get(i, f"{key}[{i}]") for i in range(dim)]
 
 
 if __name__ == "__main__":

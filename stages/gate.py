@@ -39,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> None:
            "per_run": {key: {"real": r["real"]["success_rate"], "replay": r["replay"], "ordering": r["ordering"]}
                        for key, r in runs.items()}}
     with stage_run("gate", repo_root=root, cfg=params.tracking, params={"seeds": params.seeds}) as run:
-        run.log_metrics({k: float(v) for k, v in gate.items() if isinstance(v, (int, float))})
+        run.log_metrics(gate)
         write_json(root / paths.metrics("gate"), out)
     print("gate: " + ", ".join(f"{k} {gate[k]:.3f}" for k in ("replay_given_real_failure", "replay_given_real_success")
                                 if gate[k] is not None)

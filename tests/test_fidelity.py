@@ -6,7 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from diwa.evaluation.fidelity import chunk_fidelity, chunk_windows_at, ordering, pooled
+from diwa.evaluation.fidelity import chunk_fidelity, ordering, pooled
+from diwa.world_model.dynamics import chunk_windows
 
 CHUNK = 2
 
@@ -52,12 +53,14 @@ def _score(model: nn.Module) -> dict:
 
 def test_windows_are_the_executed_chunks() -> None:
     states, actions = _episodes()
-    first, acts, end = chunk_windows_at(states, actions, CHUNK)
+    first, acts, frames = chunk_windows(states, actions, CHUNK, stride=CHUNK)  # what chunk_fidelity scores
+    end = frames[:, -1]
     assert first.shape == (6, 4) and acts.shape == (6, CHUNK, 4)  # 3 chunks per episode
     np.testing.assert_array_equal(first[1], states[0][2])
     np.testing.assert_array_equal(end[1], states[0][4])
     with pytest.raises(ValueError, match="whole chunk"):
-        chunk_windows_at([states[0][:2]], [actions[0][:1]], CHUNK)
+        chunk_fidelity(Integrator(), [states[0][:2]], [actions[0][:1]], position=slice(0, 3), scene=slice(3, 4),
+                       event_size=np.array([0.5]), names=["light"])
 
 
 def test_a_faithful_model_scores_perfectly() -> None:

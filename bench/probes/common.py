@@ -27,9 +27,10 @@ def policy_path(root: Path, name: str, skill: str, seed: int) -> Path:
     return Path(name.format(skill=skill)) if "{skill}" in name else root / paths.policy(skill, seed, name)
 
 
-def cell(value: float | None, width: int = 6) -> str:
-    """A rate right-aligned in `width` characters, '—' where undefined."""
-    return f"{'—' if value is None else f'{value:.2f}':>{width}s}"
+def cell(value: float | None, width: int = 6, digits: int = 2) -> str:
+    """A rate right-aligned in `width` characters with `digits` decimals (a count as it is), '—' where undefined."""
+    text = "—" if value is None else str(value) if isinstance(value, int) else f"{value:.{digits}f}"
+    return f"{text:>{width}s}"
 
 
 @dataclass

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from bench.probes.common import cell
 from diwa.config import load_stage_params
 from diwa.evaluation.fidelity import pooled
 from diwa.world_model.dynamics import dynamics_checkpoint
@@ -59,19 +60,16 @@ def main() -> None:
     for skill in args.skills or params.demos.skills:
         skills[skill] = diagnose_skill(params, root, skill, path)
         s = skills[skill]
+        replay = s["replay"]
         print(f"  {skill:20s} real {s['real']['success_rate']:.2f}  replay P(im|fail) "
-              f"{_cell(s['replay']['given_real_failure'])}  P(im|ok) {_cell(s['replay']['given_real_success'])}  "
+              f"{cell(replay['given_real_failure'], 0, 3)}  P(im|ok) {cell(replay['given_real_success'], 0, 3)}  "
               f"pairs {s['ordering']['pairs_agree']}/{s['ordering']['pairs']}", flush=True)
     gate = pooled(skills)
-    print(f"{args.name}: " + "  ".join(f"{k} {_cell(gate[k])}" for k in ROW)
+    print(f"{args.name}: " + "  ".join(f"{k} {cell(gate[k], 0, 3)}" for k in ROW)
           + f"  ({time.perf_counter() - clock:.0f} s)")
     if args.json:
         Path(args.json).write_text(json.dumps({"name": args.name, "overrides": args.overrides, "gate": gate,
                                                "skills": skills, "dynamics": metrics.get("forecast")}, indent=2))
-
-
-def _cell(v: object) -> str:
-    return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
 
 
 if __name__ == "__main__":

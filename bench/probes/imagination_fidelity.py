@@ -37,14 +37,15 @@ import numpy as np
 import torch
 
 from bench.probes.common import cell, open_probe, policy_path
-from diwa import paths
 from diwa.evaluation import EvalResult, evaluate_from_starts, evaluate_policy, imagination_calibration
 from diwa.evaluation.branching import branch_episodes, branch_summary, supports_branching
 from diwa.evaluation.sensitivity import sensitivity_summary, with_action_noise
-from diwa.imagination import Imagination, RewardFn, build_reward, filtered_successes
+from diwa.evaluation.fidelity import reward_on_real_frames
+from diwa.evaluation.rollout import numpy_act
+from diwa.imagination import Imagination, RewardFn
 from diwa.policy import load_policy
 from diwa.world_model.featurizer import Featurizer
-from stages.common import make_env, repo_root, skill_imagination, skill_spec, write_json
+from stages.common import feature_reward, make_env, repo_root, skill_imagination, skill_spec, write_json
 from stages.evaluate import imagine_from_real_starts
 
 BLOCKS = ("imagined", "replay", "filtered")
@@ -65,13 +66,10 @@ class Skill:
 
     def imagination(self, policy: Any) -> tuple[Imagination, RewardFn]:
         """The params' imagination for this policy, and its reward on features (the filtered and branch checks')."""
-        classifier_path = str(self.root / paths.classifier(self.name))
-        success = self.spec.skills[self.name].success
         imagination = skill_imagination(self.params.imagination, self.featurizer.model, self.spec, self.name, policy,
                                         self.root)
-        reward_fn = imagination.reward_fn or build_reward(self.params.imagination.reward, self.featurizer.model,
-                                                          success, classifier_path, policy.device)
-        return imagination, reward_fn
+        return imagination, feature_reward(self.params.imagination, imagination, self.spec, self.name, self.root,
+                                           policy.device)
 
 
 def imagined_block(skill: Skill, imagination: Imagination, policy: Any, result: EvalResult,
@@ -88,13 +86,12 @@ def policy_blocks(skill: Skill, policy: Any, imagination: Imagination, reward_fn
     result = evaluate_from_starts(skill.envs, policy, skill.featurizer, skill=skill.name, cfg=skill.cfg,
                                   seed=skill.seed)
     rule = skill.params.imagination
-    fired = filtered_successes(reward_fn, [torch.from_numpy(f).to(policy.device) for f in result.features],
-                               execute=policy.cfg.execute, success_threshold=rule.success_threshold,
-                               success_frames=rule.success_frames)  # (N,)
     return {"real": result.summary(),
             "imagined": imagined_block(skill, imagination, policy, result),
             "replay": imagined_block(skill, imagination, policy, result, replay=True),
-            "filtered": imagination_calibration(result.successes, fired.cpu().numpy()[None])}
+            "filtered": reward_on_real_frames(reward_fn, result, execute=policy.cfg.execute,
+                                              success_threshold=rule.success_threshold,
+                                              success_frames=rule.success_frames, device=policy.device)}
 
 
 def sensitivity(skill: Skill, policy: Any, imagination: Imagination, base: dict, noises: list[float]) -> list[dict]:
@@ -105,12 +102,8 @@ def sensitivity(skill: Skill, policy: Any, imagination: Imagination, base: dict,
     for noise in noises:
         torch.manual_seed(skill.seed)
         noisy = with_action_noise(policy.act_batch, noise, space.low, space.high)
-
-        def act(cond: np.ndarray, noisy: Any = noisy) -> np.ndarray:  # (B, To, D) -> (B, Ta, A), as policy.act
-            return noisy(torch.as_tensor(cond, dtype=torch.float32, device=policy.device)).cpu().numpy()
-
-        result = evaluate_policy(skill.envs, act, skill.featurizer, skill=skill.name, start_seeds=starts,
-                                 max_steps=skill.cfg.max_steps, execute=policy.cfg.execute,
+        result = evaluate_policy(skill.envs, numpy_act(noisy, policy.device), skill.featurizer, skill=skill.name,
+                                 start_seeds=starts, max_steps=skill.cfg.max_steps, execute=policy.cfg.execute,
                                  obs_horizon=policy.cfg.obs_horizon)
         imagined = imagined_block(skill, imagination, policy, result, act=noisy)
         levels.append({"noise": noise, **sensitivity_summary(

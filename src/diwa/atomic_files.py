@@ -32,27 +32,26 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
+def _remove_if_stale(candidate: Path, pid_text: str) -> bool:
+    """Delete `candidate`, a temporary written by process `pid_text`, if that process is gone; whether it was."""
+    if not pid_text.isdigit() or int(pid_text) == os.getpid() or _process_alive(int(pid_text)):
+        return False
+    candidate.unlink(missing_ok=True)
+    return True
+
+
 def remove_stale_temporaries(path: Path) -> list[Path]:
     """Delete `path`'s temporary siblings left by processes that no longer run; returns what was removed."""
-    removed = []
-    for candidate in path.parent.glob(f"{path.name}{_MARK}*"):
-        pid_text = candidate.name[len(path.name) + len(_MARK):]
-        if not pid_text.isdigit() or int(pid_text) == os.getpid() or _process_alive(int(pid_text)):
-            continue
-        candidate.unlink(missing_ok=True)
-        removed.append(candidate)
-    return removed
+    return [candidate for candidate in path.parent.glob(f"{path.name}{_MARK}*")
+            if _remove_if_stale(candidate, candidate.name[len(path.name) + len(_MARK):])]
 
 
 def sweep_stale_temporaries(folder: Path) -> list[Path]:
     """Delete every `*.tmp-<pid>` under `folder` whose writing process is gone (e.g. left beside an output that
     DVC then restored from its cache without running the stage); returns what was removed."""
-    removed = []
-    for candidate in folder.rglob(f"*{_MARK}*") if folder.is_dir() else ():
-        name, _, pid_text = candidate.name.rpartition(_MARK)
-        if name and candidate.is_file():
-            removed += remove_stale_temporaries(candidate.with_name(name))
-    return removed
+    candidates = folder.rglob(f"*{_MARK}*") if folder.is_dir() else ()
+    return [c for c in candidates
+            if c.name.rpartition(_MARK)[0] and c.is_file() and _remove_if_stale(c, c.name.rpartition(_MARK)[2])]
 
 
 @contextmanager

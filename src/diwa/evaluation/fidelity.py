@@ -19,20 +19,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-
-def chunk_windows_at(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
-                     chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The executed chunks of episodes (states (L+1, S), actions (L, A)): first states (N, S), actions (N, Ta, A)
-    and the state after the chunk (N, S), for chunks starting at steps 0, Ta, 2 Ta, ... that end inside the episode."""
-    firsts, acts, ends = [], [], []
-    for s, a in zip(states, actions):
-        for t in range(0, len(a) - chunk + 1, chunk):
-            firsts.append(s[t])
-            acts.append(a[t: t + chunk])
-            ends.append(s[t + chunk])
-    if not firsts:
-        raise ValueError(f"no episode has a whole chunk of {chunk} actions")
-    return np.stack(firsts), np.stack(acts), np.stack(ends)
+from diwa.evaluation.rollout import EvalResult
+from diwa.evaluation.stats import imagination_calibration
+from diwa.imagination.base import RewardFn, filtered_successes
+from diwa.world_model.dynamics import chunk_windows
 
 
 @torch.no_grad()
@@ -45,10 +35,12 @@ def chunk_fidelity(dynamics: Any, states: Sequence[np.ndarray], actions: Sequenc
     Returns the chunk counts, the EE error (cm) at the chunk's end in free space and at contact, and per
     variable the events seen for real, in the prediction, in both.
     """
-    first, acts, end = chunk_windows_at(states, actions, dynamics.chunk)
+    first, acts, frames = chunk_windows(states, actions, dynamics.chunk, stride=dynamics.chunk)  # executed chunks
+    if len(first) == 0:
+        raise ValueError(f"no episode has a whole chunk of {dynamics.chunk} actions")
     device = next(dynamics.parameters()).device
-    predicted = dynamics(torch.as_tensor(first, device=device), torch.as_tensor(acts, device=device))
-    predicted = predicted[:, -1].cpu().numpy()  # (N, S) the members' mean for an ensemble
+    predicted = dynamics(first.to(device), acts.to(device))[:, -1].cpu().numpy()  # (N, S) an ensemble's mean
+    first, end = first.numpy(), frames[:, -1].numpy()  # (N, S) before and after each chunk
     size = np.asarray(event_size, dtype=np.float64)
     real_event = np.abs(end[:, scene] - first[:, scene]) > size  # (N, K)
     imagined_event = np.abs(predicted[:, scene] - first[:, scene]) > size  # (N, K)
@@ -68,6 +60,15 @@ def chunk_fidelity(dynamics: Any, states: Sequence[np.ndarray], actions: Sequenc
         "false_events_per_100_chunks": 100 * (im_n - both_n) / len(first),
         "events": events,
     }
+
+
+def reward_on_real_frames(reward_fn: RewardFn, result: EvalResult, *, execute: int, success_threshold: float,
+                          success_frames: int, device: Any) -> dict[str, float | None]:
+    """imagination_calibration of the success rule on each real episode's own filtered frames (the dynamics taken
+    out): how often the reward fires on real failures (`filtered`)."""
+    fired = filtered_successes(reward_fn, [torch.from_numpy(f).to(device) for f in result.features], execute=execute,
+                               success_threshold=success_threshold, success_frames=success_frames)  # (N,)
+    return imagination_calibration(result.successes, fired.cpu().numpy()[None])
 
 
 def _mean(x: np.ndarray) -> float | None:

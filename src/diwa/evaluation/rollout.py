@@ -22,6 +22,11 @@ from diwa.world_model.featurizer import Featurizer
 ActFn = Callable[[np.ndarray], np.ndarray]  # features (B, To, D) -> action chunk (B, Ta, A)
 
 
+def numpy_act(act_batch: Callable[[torch.Tensor], torch.Tensor], device: Any) -> ActFn:
+    """A torch chunk function (condition (B, To, D) -> chunk (B, Ta, A)) as the numpy ActFn rollouts call."""
+    return lambda cond: act_batch(torch.as_tensor(cond, dtype=torch.float32, device=device)).cpu().numpy()
+
+
 @dataclass
 class EvalResult:
     """Per-episode outcome of an evaluation, in start-seed order."""
@@ -32,13 +37,17 @@ class EvalResult:
     frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
     features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
-    start_obs: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each reset observation
     observations: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each episode's (L+1, d)
 
     @property
     def start_features(self) -> list[np.ndarray]:
         """Each episode's filtered first frame (D,)."""
         return [f[0] for f in self.features]
+
+    @property
+    def start_obs(self) -> list[dict[str, np.ndarray]]:
+        """Each episode's reset observation, key -> (d,)."""
+        return [{k: v[0] for k, v in o.items()} for o in self.observations]
 
     def summary(self) -> dict[str, float | int]:
         """Success rate with its 95% Wilson interval and episode lengths."""
@@ -121,7 +130,6 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         result.frames += frames
         result.actions += executed
         result.features += filtered
-        result.start_obs += [{k: v[0] for k, v in o.items()} for o in observations]
         result.observations += observations
         if on_batch is not None:
             on_batch(len(seeds))

@@ -57,7 +57,7 @@ def imagine_episodes(env: ImaginedEnv, act: ChunkFn, starts: torch.Tensor,
     while not done.all():
         out = env.step(act(obs)[:, :execute])
         steps += execute
-        newly = out.terminated & (out.reward > 0) & ~done
+        newly = (out.reward > 0) & ~done  # a success (a halted episode ends unpaid)
         success |= newly
         length[newly] = steps
         done |= out.terminated | out.truncated

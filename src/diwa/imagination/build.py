@@ -16,6 +16,7 @@ from diwa.errors import ConfigError
 from diwa.imagination.base import ChunkFn, ImaginedEnv, RewardFn
 from diwa.imagination.prior import DreamEnv, imagined_successes, replayed_successes
 from diwa.imagination.state import StateDreamEnv, StateRewardFn, state_imagined_successes
+from diwa.imagination.support import SuccessSupport
 from diwa.world_model.dynamics import ChunkDynamics, DynamicsEnsemble, load_dynamics, state_slices
 from diwa.world_model.rssm import WorldModel
 
@@ -47,7 +48,7 @@ class Imagination:
     state_reward: StateRewardFn | None
     success_threshold: float
     success_frames: int
-    support: Any = None  # SuccessSupport: successes count only near real ones (state dynamics only)
+    support: SuccessSupport | None = None  # successes count only near real ones (state dynamics only)
 
     @property
     def state_keys(self) -> list[str] | None:
@@ -105,23 +106,21 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     if dynamics.chunk != execute:
         raise ConfigError(f"{dynamics_path} predicts chunks of {dynamics.chunk} actions, the policy executes "
                           f"{execute}: re-run train_dynamics")
+    slices = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)
     state_reward = None
     if cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
         if "scene" not in keys:
             raise ConfigError("imagination.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
         from diwa.reward.oracle import StateSceneOracle
 
-        scene = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)["scene"]
-        state_reward, reward_fn = StateSceneOracle(success, scene).probability, None
+        state_reward, reward_fn = StateSceneOracle(success, slices["scene"]).probability, None
     support = None
     if cfg.support_radius is not None:
         if cfg.support_key not in keys:
             raise ConfigError(f"imagination.support_key {cfg.support_key!r} is not in the dynamics' state {keys}")
         if success_positions is None or len(success_positions) == 0:
             raise ConfigError("imagination.support_radius: no real success positions given (the skill's demos)")
-        from diwa.imagination.support import SuccessSupport
-
-        at = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)[cfg.support_key].start
+        at = slices[cfg.support_key].start
         support = SuccessSupport(success_positions, cfg.support_radius, slice(at, at + 3))
     return Imagination(model, dynamics, tuple(keys), reward_fn, state_reward, cfg.success_threshold,
                        cfg.success_frames, support)

@@ -83,12 +83,8 @@ class StateDreamEnv:
             prob = self.state_reward(self.states, self.episode_states)
         else:
             prob = self.reward_fn(self.feats, self.episode_feats)
-        claimed = prob > self.success_threshold
-        halted = torch.zeros_like(claimed)
-        if self.support is not None:  # a success claimed where no real one was seen ends the episode as a failure
-            halted = claimed & ~self.support(self.states)
-        succeeded = claimed & ~halted
-        terminated = succeeded | halted
+        terminated = prob > self.success_threshold  # a claimed success ends the episode, paid only where
+        succeeded = terminated if self.support is None else terminated & self.support(self.states)  # real ones were
         truncated = ~terminated & (self.elapsed >= self.max_episode_steps)
         ends = terminated | truncated
         final_obs = self.feats[:, None].clone()

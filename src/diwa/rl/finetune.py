@@ -60,7 +60,7 @@ def finetune(ppo: DiffusionPPO, env: ImaginedEnv, cfg: FinetuneConfig, *, execut
         stats = ppo.update(flat["cond"], flat["chain"], flat["log_probs"], advantages.flatten(), returns.flatten(),
                            actor=actor, generator=generator)
         episodes = int(ends.sum())
-        successes = int((roll["terminated"] & (roll["rewards"] > 0)).sum())
+        successes = int((roll["rewards"] > 0).sum())  # an episode halted as a failure ends unpaid
         row = {"iteration": iteration, "episodes": episodes,
                "imagined_success_rate": successes / episodes if episodes else float("nan"),
                "imagined_return": float(roll["rewards"].sum() / max(episodes, 1)),

@@ -142,21 +142,25 @@ def state_slices(sizes: Mapping[str, int], keys: Sequence[str]) -> dict[str, sli
     return {k: slice(a, b) for k, a, b in zip(keys, bounds[:-1], bounds[1:])}
 
 
-def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray],
-                  chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every window of episodes' states (T, S) and actions (T, A): start (N, S), actions (N, Ta, A), frames (N, Ta, S).
+def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int,
+                  stride: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Windows of episodes' states (T or T+1, S) and actions (T, A), one every `stride` steps: start (N, S),
+    actions (N, Ta, A), frames (N, Ta, S); N is 0 when no episode holds a whole window.
 
     states[t] is observed before actions[t]; frames are states t+1..t+chunk.
     """
     starts, acts, frames = [], [], []
     for s, a in zip(states, actions):
-        n = len(a) - chunk
+        n = min(len(a), len(s) - 1) - chunk + 1  # windows whose frames are all recorded
         if n <= 0:
             continue
-        idx = np.arange(n)[:, None] + np.arange(chunk)[None]  # (n, Ta)
-        starts.append(s[:n])
+        idx = np.arange(0, n, stride)[:, None] + np.arange(chunk)[None]  # (n', Ta)
+        starts.append(s[idx[:, 0]])
         acts.append(a[idx])
         frames.append(s[idx + 1])
+    if not starts:
+        s_dim, a_dim = (np.shape(states[0])[-1], np.shape(actions[0])[-1]) if len(states) else (0, 0)
+        return torch.zeros(0, s_dim), torch.zeros(0, chunk, a_dim), torch.zeros(0, chunk, s_dim)
     return tuple(torch.as_tensor(np.concatenate(x)).float() for x in (starts, acts, frames))  # type: ignore
 
 
