@@ -308,6 +308,97 @@ stages:
       - data/metrics/finetune/${item.skill}/online-seed${item.seed}.json:
           cache: false
 
+  embed_instructions:  # every skill's phrasings through the frozen sentence encoder (no other stage loads it)
+    cmd: python -m stages.embed_instructions
+    deps:
+      - src/diwa/language/instructions.py
+      - src/diwa/language/encoder.py
+      - stages/embed_instructions.py
+    params:
+      - demos.skills
+      - language.skills
+      - language.encoder
+    outs:
+      - data/language/instructions.npz
+    metrics:
+      - data/metrics/language/instructions.json:
+          cache: false
+
+  train_planner:  # LAD: one language-conditioned latent planner for every skill, on all skills' encoded demos
+    cmd: python -m stages.train_planner
+    deps:
+      - data/language/instructions.npz
+      - data/latents
+      - src/diwa/language
+      - src/diwa/policy/backbones.py
+      - src/diwa/policy/normalizer.py
+      - src/diwa/policy/schedule.py
+      - stages/train_planner.py
+    params:
+      - seed
+      - device
+      - demos.skills
+      - language
+    outs:
+      - data/language/planner.pt
+    metrics:
+      - data/metrics/language/planner.json:
+          cache: false
+    plots:
+      - data/plots/language/planner_loss.png:
+          cache: false
+
+  train_language_policy:  # the plan-free language baseline: the policy section's network + the instruction embedding
+    cmd: python -m stages.train_language_policy
+    deps:
+      - data/language/instructions.npz
+      - data/latents
+      - src/diwa/nn.py
+      - src/diwa/policy
+      - src/diwa/language/flat.py
+      - stages/train_language_policy.py
+      - stages/train_planner.py
+    params:
+      - seed
+      - device
+      - demos.skills
+      - policy
+      - language.skills
+      - language.baseline_epochs
+    outs:
+      - data/language/policy.pt
+    metrics:
+      - data/metrics/language/policy.json:
+          cache: false
+
+  evaluate_language:  # the planner in the real env from the evaluation starts, training and held-out phrasings
+    cmd: python -m stages.evaluate_language
+    deps:
+      - data/language/planner.pt
+      - data/language/policy.pt
+      - data/language/instructions.npz
+      - data/world_model.pt
+      - src/diwa/envs
+      - src/diwa/evaluation
+      - src/diwa/language
+      - src/diwa/policy
+      - src/diwa/world_model
+      - stages/evaluate_language.py
+      - stages/train_planner.py
+      - stages/common.py
+    params:
+      - seed
+      - device
+      - env
+      - language
+      - evaluate.episodes
+      - evaluate.start_seed
+      - evaluate.max_steps
+      - evaluate.num_envs
+    metrics:
+      - data/metrics/language/eval.json:
+          cache: false
+
   report:
     cmd: python -m stages.report
     deps:
@@ -316,6 +407,7 @@ stages:
       - data/metrics/classifier
       - data/metrics/world_model.json
       - data/metrics/gate.json
+      - data/metrics/language/eval.json
       - stages/report.py
       - src/diwa/evaluation/stats.py
     params:

@@ -217,7 +217,27 @@ def markdown(summary: dict[str, Any]) -> str:
                   f"the end effector is {cell(g['ee_error_free_cm'])} cm off in free space and "
                   f"{cell(g['ee_error_contact_cm'])} cm at contact; imagination orders {g['pairs_agree']} of "
                   f"{g['pairs']} policy pairs (base vs action noise) as reality does (data/metrics/gate.json)."]
+    if "language" in summary:
+        lines += ["", *language_lines(summary)]
     return "\n".join(lines) + "\n"
+
+
+def language_lines(summary: dict[str, Any]) -> list[str]:
+    """The language models' table: one model for all skills from an instruction, beside each skill's own policy."""
+    models = summary["language"]["models"]
+    names = {"planner": "LAD planner", "policy": "plan-free policy"}
+    head = " | ".join(f"{names.get(m, m)}, {split} phrasings" for m in models for split in ("training", "held-out"))
+    lines = ["One language-conditioned model for every skill (data/metrics/language/eval.json), the same evaluation "
+             "starts, seed 0:", "", f"| skill | its own base policy | {head} |",
+             "| --- | --- |" + " --- |" * (2 * len(models))]
+    for skill in next(iter(models.values()))["skills"]:
+        own = summary["skills"].get(skill, {}).get("base")
+        cells = [f"{_pct(r['success_rate'])} [{_pct(r['ci_low'])}, {_pct(r['ci_high'])}]"
+                 for m in models.values() for r in (m["skills"][skill]["train"], m["skills"][skill]["heldout"])]
+        lines.append(f"| {skill} | {_pct(own['success_rate']) if own else '—'} | " + " | ".join(cells) + " |")
+    means = [f"**{_pct(m[k])}**" for m in models.values() for k in ("mean_train", "mean_heldout")]
+    lines.append(f"| **mean** | {_pct(summary['mean_base'])} | " + " | ".join(means) + " |")
+    return lines
 
 
 def _success_plot(summary: dict[str, Any]):
@@ -283,6 +303,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     gate = read_metrics(root, paths.metrics("gate"), "gate")
     if gate is not None:
         summary["gate"] = require_keys(gate, ["pooled"], paths.metrics("gate"), "gate")["pooled"]
+    language = read_metrics(root, paths.metrics("language/eval"), "evaluate_language")
+    if language is not None:
+        summary["language"] = require_keys(language, ["models"], paths.metrics("language/eval"), "evaluate_language")
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
                                                                                "seeds": params.seeds}) as run:
         write_json(root / paths.REPORT_JSON, summary)

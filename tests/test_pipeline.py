@@ -125,6 +125,14 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert online["online_success_rate"] == sum(o["successes"] for o in online_evals) / 6
     assert online["online_evaluated_seeds"] == 2
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
+    instructions = np.load(work / "data/language/instructions.npz")
+    assert set(instructions["skill"]) == set(TINY["demos"]["skills"]) and instructions["tokens"].shape[2] == 384
+    language = json.loads((work / "data/metrics/language/eval.json").read_text())
+    assert set(language["models"]) == {"planner", "policy"} and language["start_seeds"] == evaluation["start_seeds"]
+    for block in language["models"].values():
+        assert set(block["skills"]) == set(TINY["demos"]["skills"])
+        assert all(block["skills"][s][split]["episodes"] == 3 for s in block["skills"] for split in ("train", "heldout"))
+    assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)
     assert "Data and pipelines are up to date" in second.stdout

@@ -9,6 +9,9 @@ PLAY_LATENTS = "data/latents/play.hdf5"  # play encoded by the world model (enco
 WORLD_MODEL = "data/world_model.pt"  # the frozen RSSM every downstream stage reads
 WORLD_MODEL_RESUME = "data/checkpoints/world_model.pt"  # train_world_model's resume checkpoint (not a DVC out)
 DYNAMICS = "data/dynamics.pt"  # the state dynamics MLP that imagination steps with (imagination.dynamics: state)
+INSTRUCTIONS = "data/language/instructions.npz"  # every skill's phrasings through the frozen text encoder
+PLANNER = "data/language/planner.pt"  # the language-conditioned latent planner (train_planner)
+LANGUAGE_POLICY = "data/language/policy.pt"  # the plan-free language baseline (train_language_policy)
 REPORT_MD = "data/report/summary.md"
 REPORT_JSON = "data/report/summary.json"
 

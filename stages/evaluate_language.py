@@ -1,0 +1,102 @@
+"""Stage evaluate_language: the language planner in the real env, per skill, from the evaluation starts.
+
+Each model (the planner; the plan-free baseline policy when train_language_policy made one) runs
+evaluate.episodes episodes per skill (the same starts as evaluate) twice: with the skill's training
+phrasings and with its held-out ones (episode i gets phrasing i mod n). The planner samples a plan of
+language.horizon steps, executes language.execute actions, and re-plans. → data/metrics/language/eval.json
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from diwa import paths
+from diwa.config import LanguageConfig, load_stage_params, params_hash, resolve_device
+from diwa.errors import DataError
+from diwa.evaluation.rollout import evaluate_policy
+from diwa.evaluation.stats import success_summary
+from diwa.language.flat import instruction_act
+from diwa.language.train import load_planner
+from diwa.policy import load_policy
+from diwa.tracking import stage_run
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import make_env, parse_args, progress, repo_root, run_main, skill_spec, write_json
+from stages.train_planner import load_instructions
+
+SPLITS = ("train", "heldout")
+
+
+def _models(root: Path, cfg: LanguageConfig, device: torch.device
+            ) -> dict[str, tuple[Callable[..., Any], int, int, list[str]]]:
+    """Each trained language model: (act builder from instruction rows, execute, obs horizon, skills). The
+    planner samples with cfg's guidance, DDIM steps and execute (sampling settings, not the checkpoint's)."""
+    planner, skills = load_planner(root / paths.PLANNER, device, made_by="train_planner")
+    if cfg.horizon != planner.horizon or cfg.execute > planner.horizon:
+        raise DataError(f"{paths.PLANNER} plans {planner.horizon} steps, params say language.horizon "
+                        f"{cfg.horizon} (execute {cfg.execute}): re-run train_planner")
+    models = {"planner": (lambda tab, pick: planner.bind(tab.tokens[pick].to(device), tab.mask[pick].to(device),
+                                                         guidance=cfg.guidance, ddim_steps=cfg.ddim_steps),
+                          cfg.execute, 1, skills)}
+    if (root / paths.LANGUAGE_POLICY).exists():
+        policy = load_policy(str(root / paths.LANGUAGE_POLICY), device, made_by="train_language_policy")
+        skills_p = list(torch.load(root / paths.LANGUAGE_POLICY, weights_only=True)["skills"])
+        models["policy"] = (lambda tab, pick: instruction_act(policy, tab.pooled[pick]), policy.cfg.execute,
+                            policy.cfg.obs_horizon, skills_p)
+    return models
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    params = load_stage_params(args.params, ["env", "demos", "language", "evaluate", "tracking"], args.overrides)
+    cfg, ev, root = params.language, params.evaluate, repo_root()
+    device = resolve_device(params.device)
+    models = _models(root, cfg, device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
+    featurizer = Featurizer(model, device)
+    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    seeds = [ev.start_seed + i for i in range(ev.episodes)]
+    skills = models["planner"][3]
+    table = {split: load_instructions(root, skills, split) for split in SPLITS}
+    section = {"seed": params.seed, "device": params.device, "language": cfg.model_dump(), "evaluate": ev.model_dump(),
+               "models": list(models)}
+    metrics: dict = {"start_seeds": [seeds[0], seeds[-1]], "models": {name: {"skills": {}} for name in models}}
+    with stage_run("evaluate_language", repo_root=root, cfg=params.tracking, params=section, seed=params.seed,
+                   params_hash=params_hash(params, ["env", "language", "evaluate"])) as run, progress() as bar:
+        task = bar.add_task("evaluate language", total=len(models) * len(skills) * len(SPLITS) * len(seeds))
+        for skill in skills:
+            envs = [make_env(skill_spec(params.env.name, skill), env_cfg, skill=skill)
+                    for _ in range(min(ev.num_envs, ev.episodes))]
+            for name, (bind, execute, obs_horizon, model_skills) in models.items():
+                if skill not in model_skills:
+                    raise DataError(f"the language {name} was trained on {model_skills}, not {skill}: re-run it")
+                out = metrics["models"][name]["skills"].setdefault(skill, {})
+                for split in SPLITS:
+                    phrasings = table[split].rows[skills.index(skill)]
+                    torch.manual_seed(params.seed)  # every split and model draws the same noise
+                    successes, lengths = [], []
+                    for lo in range(0, len(seeds), len(envs)):
+                        batch = seeds[lo: lo + len(envs)]
+                        pick = [phrasings[(lo + i) % len(phrasings)] for i in range(len(batch))]
+                        result = evaluate_policy(envs, bind(table[split], pick), featurizer, skill=skill,
+                                                 start_seeds=batch, max_steps=ev.max_steps, execute=execute,
+                                                 obs_horizon=obs_horizon)
+                        successes += result.successes
+                        lengths += result.lengths
+                        bar.advance(task, len(batch))
+                    out[split] = success_summary(successes, lengths)
+                    run.log_metrics({f"{name}/{skill}/{split}/success_rate": out[split]["success_rate"]})
+            for env in envs:
+                env.close()
+        for name, block in metrics["models"].items():
+            for split in SPLITS:
+                block[f"mean_{split}"] = float(np.mean([block["skills"][s][split]["success_rate"] for s in skills]))
+                run.log_metrics({f"{name}/mean_{split}": block[f"mean_{split}"]})
+        write_json(root / paths.metrics("language/eval"), metrics)
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,68 @@
+"""Stage train_language_policy: the plan-free language baseline → data/language/policy.pt.
+
+The per-skill policy's network (the `policy` section: backbone, chunk, horizons) trained once on
+every skill's encoded demos, its condition the features and the pooled embedding of a training
+phrasing of the demo's skill (each sample draws one phrasing, fixed for the run). LAD compares its
+planner with such a policy; so does evaluate_language.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from diwa import paths
+from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import EpisodeReader
+from diwa.language.flat import with_instruction
+from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
+from diwa.tracking import stage_run
+from stages.common import parse_args, progress, repo_root, run_main, save_torch, write_json
+from stages.train_planner import load_instructions
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    params = load_stage_params(args.params, ["demos", "policy", "language", "tracking"], args.overrides)
+    root, lang = repo_root(), params.language
+    cfg = params.policy.model_copy(update={"epochs": lang.baseline_epochs,
+                                           "ema_start_epoch": min(params.policy.ema_start_epoch,
+                                                                  lang.baseline_epochs - 1)})
+    skills = lang.skills or params.demos.skills
+    device = resolve_device(params.device)
+    table = load_instructions(root, skills, "train")
+    rng = np.random.default_rng(params.seed)
+    conds, acts = [], []
+    for i, skill in enumerate(skills):
+        with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill,
+                           required_obs=["features"]) as reader:
+            demos = list(reader)
+        cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
+                                    cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)
+        rows = rng.choice(table.rows[i], size=len(cond))
+        conds.append(with_instruction(cond, table.pooled[rows]))  # (N, To, D + E)
+        acts.append(actions)
+    cond, actions = np.concatenate(conds), np.concatenate(acts)
+    policy = build_policy(cfg, cond.shape[2], actions.shape[2], seed=params.seed)
+    section = {"seed": params.seed, "device": params.device, "policy": cfg.model_dump(), "skills": skills}
+    with stage_run("train_language_policy", repo_root=root, cfg=params.tracking, params=section, seed=params.seed,
+                   params_hash=params_hash(params, ["policy", "language"])) as run:
+        with progress() as bar:
+            task = bar.add_task("train language policy", total=cfg.epochs)
+
+            def on_epoch(epoch: int, loss: float) -> None:
+                bar.advance(task)
+                run.log_metrics({"train/loss": loss}, step=epoch)
+
+            summary = train_policy(policy, cond, actions, cfg, seed=params.seed, device=device, on_epoch=on_epoch)
+        checkpoint = policy_checkpoint(policy, cfg, cond.shape[2], actions.shape[2])
+        checkpoint["skills"] = list(skills)
+        save_torch(checkpoint, root / paths.LANGUAGE_POLICY)
+        metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
+                   "samples": int(len(cond)), "skills": len(skills), "backbone": cfg.backbone}
+        write_json(root / paths.metrics("language/policy"), metrics)
+        run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,160 @@
+"""The language planner (LAD) on toys: windows, instruction sampling, following an instruction, CFG, checkpoints."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from diwa.config import LanguageConfig
+from diwa.guards import CheckpointError
+from diwa.language.instructions import HELDOUT, TRAIN, all_instructions, instructions
+from diwa.language.planner import LatentPlanner
+from diwa.language.train import InstructionSampler, load_planner, plan_windows, planner_checkpoint, train_planner
+
+SKILLS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right",
+          "turn_on_lightbulb", "turn_off_lightbulb", "turn_on_led", "turn_off_led"]
+
+
+def test_instruction_sets_are_large_and_apart():
+    for skill in SKILLS:
+        assert len(instructions(skill, "train")) >= 10 and len(instructions(skill, "heldout")) >= 5
+        assert not set(TRAIN[skill]) & set(HELDOUT[skill])
+    every = [t for _, t in all_instructions(SKILLS)] + [t for _, t in all_instructions(SKILLS, "heldout")]
+    assert len(every) == len(set(every)), "a phrasing serves two skills"
+    with pytest.raises(KeyError, match="no instructions"):
+        instructions("fly")
+    with pytest.raises(ValueError, match="unknown instruction split"):
+        instructions("open_drawer", "test")  # type: ignore[arg-type]
+
+
+def test_plan_windows_pad_at_the_end():
+    feats = np.arange(4, dtype=np.float32)[:, None]  # T+1 = 4 frames, D = 1
+    actions = np.arange(3, dtype=np.float32)[:, None] * 10  # T = 3
+    w = plan_windows([(1, feats, actions)], horizon=3)
+    assert w.state[:, 0].tolist() == [0, 1, 2]
+    assert w.next_features[0, :, 0].tolist() == [1, 2, 3] and w.next_features[2, :, 0].tolist() == [3, 3, 3]
+    assert w.actions[1, :, 0].tolist() == [10, 20, 20] and w.skill.tolist() == [1, 1, 1]
+    with pytest.raises(ValueError, match="episode 0"):
+        plan_windows([(0, feats[:2], actions)], horizon=2)
+
+
+def test_instruction_sampler_draws_only_the_skills_phrasings():
+    tokens = torch.arange(5, dtype=torch.float32)[:, None, None].expand(5, 2, 3)  # row i is all i
+    mask = torch.ones(5, 2, dtype=torch.bool)
+    sampler = InstructionSampler(tokens, mask, [[0, 1], [2, 3, 4]])
+    skill = torch.tensor([0] * 200 + [1] * 200)
+    got, _ = sampler(skill, torch.Generator().manual_seed(0))
+    rows = got[:, 0, 0].long()
+    assert set(rows[:200].tolist()) == {0, 1} and set(rows[200:].tolist()) == {2, 3, 4}
+
+
+def _toy(seed: int = 0):
+    """Two skills from the same states: skill 0's demos push action +1, skill 1's push -1; the state moves with it."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for skill, sign in ((0, 1.0), (1, -1.0)):
+        for _ in range(20):
+            start = rng.normal(size=6).astype(np.float32)
+            actions = np.full((6, 2), sign, np.float32) + 0.05 * rng.normal(size=(6, 2)).astype(np.float32)
+            feats = start + np.cumsum(np.concatenate([np.zeros((1, 2)), actions]), 0).repeat(3, 1)[:, :6] * 0.3
+            episodes.append((skill, feats.astype(np.float32), actions))
+    tokens = torch.zeros(2, 3, 8)
+    tokens[0, :, 0], tokens[1, :, 1] = 1.0, 1.0  # two distinct "instructions"
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    return plan_windows(episodes, horizon=4), tokens, mask
+
+
+CFG = LanguageConfig(horizon=4, execute=2, plan_state_dim=3, model_dim=64, unet_dims=[16, 32], text_dim=16, heads=2,
+                     time_dim=8, denoising_steps=10, ddim_steps=5, epochs=100, batch=32, lr=3e-3, lr_final=1e-4,
+                     cond_drop=0.1)
+
+
+def test_planner_follows_the_instruction_and_guidance_sharpens_it():
+    windows, tokens, mask = _toy()
+    torch.manual_seed(0)
+    planner = LatentPlanner(CFG, feature_dim=6, action_dim=2, token_dim=8)
+    out = train_planner(planner, windows, InstructionSampler(tokens, mask, [[0], [1]]), CFG, seed=0)
+    assert out["losses"][-1] < out["losses"][0] / 2
+    state = torch.as_tensor(windows.state[::6][:32])  # episodes' first frames: the same for both skills
+    means = {}
+    for w in (0.0, 1.0, 2.0):
+        for skill in (0, 1):
+            acts, plan = planner.sample(state, tokens[[skill] * 32], mask[[skill] * 32], guidance=w,
+                                        generator=torch.Generator().manual_seed(1))
+            assert acts.shape == (32, 4, 2) and plan.shape == (32, 4, 3)
+            means[w, skill] = acts.mean().item()
+    assert means[1.0, 0] > 0.6 and means[1.0, 1] < -0.6, means
+    assert means[0.0, 0] == means[0.0, 1], "w = 0 must ignore the instruction"
+    assert means[2.0, 0] - means[2.0, 1] >= means[1.0, 0] - means[1.0, 1] - 0.05, means
+    act = planner.bind(tokens[[1, 0]], mask[[1, 0]], guidance=1.0)
+    chunk = act(windows.state[:2, None])  # (2, H, A)
+    assert chunk.shape == (2, 4, 2) and chunk[0].mean() < 0 < chunk[1].mean()
+
+
+@pytest.mark.parametrize("backbone", ["transformer", "unet"])
+def test_plan_denoisers_read_the_text_and_ignore_its_padding(backbone):
+    cfg = CFG.model_copy(update={"backbone": backbone})
+    torch.manual_seed(0)
+    planner = LatentPlanner(cfg, feature_dim=6, action_dim=2, token_dim=8)
+    x, t, state = torch.randn(2, 4, 5), torch.tensor([3, 3]), torch.randn(2, 6)
+    text = torch.randn(2, 3, 16)
+    mask = torch.tensor([[True, True, False], [True, True, False]])
+    out = planner.net(x, t, state, text, mask)
+    assert out.shape == x.shape
+    padded = text.clone()
+    padded[:, 2] = 100.0  # only the masked token changes
+    assert torch.allclose(planner.net(x, t, state, padded, mask), out, atol=1e-5)
+    other = text.clone()
+    other[:, 0] += 1.0
+    assert not torch.allclose(planner.net(x, t, state, other, mask), out, atol=1e-3)
+
+
+def test_planner_checkpoint_round_trip_and_damage(tmp_path):
+    planner = LatentPlanner(CFG, feature_dim=6, action_dim=2, token_dim=8)
+    ckpt = planner_checkpoint(planner, ["a", "b"])
+    again, skills = load_planner(ckpt)
+    assert skills == ["a", "b"]
+    for k, v in planner.state_dict().items():
+        assert torch.equal(v, again.state_dict()[k]), k
+    del ckpt["skills"]
+    with pytest.raises(CheckpointError, match="missing skills"):
+        load_planner(ckpt)
+
+
+def test_language_config_checks():
+    with pytest.raises(ValueError, match="execute"):
+        LanguageConfig(horizon=2, execute=3)
+    with pytest.raises(ValueError, match="multiple of heads"):
+        LanguageConfig(model_dim=10, heads=4)
+
+
+def test_the_plan_free_baseline_sees_features_and_the_instruction():
+    from diwa.config import PolicyConfig
+    from diwa.language.flat import instruction_act, with_instruction
+    from diwa.policy import build_policy
+
+    cond = np.arange(12, dtype=np.float32).reshape(2, 2, 3)  # (N, To, D)
+    emb = np.array([[1.0, -1.0], [2.0, -2.0]], np.float32)  # (N, E)
+    both = with_instruction(cond, emb)
+    assert both.shape == (2, 2, 5) and both[1, 0, 3:].tolist() == [2.0, -2.0] and both[1, 1, :3].tolist() == [9, 10, 11]
+    with pytest.raises(ValueError, match="expected cond"):
+        with_instruction(cond, emb[:1])
+    policy = build_policy(PolicyConfig(hidden=[16], denoising_steps=3, obs_horizon=2, chunk=2, execute=2), 5, 2,
+                          seed=0)
+    seen = []
+    policy.act = lambda c: seen.append(c) or np.zeros((len(c), 2, 2), np.float32)  # record what the policy gets
+    out = instruction_act(policy, emb)(cond[:1])
+    assert out.shape == (1, 2, 2) and seen[0].shape == (1, 2, 5) and seen[0][0, 0, 3:].tolist() == [1.0, -1.0]
+
+
+def test_the_report_puts_each_language_model_beside_the_skills_own_policy():
+    from stages.report import language_lines
+
+    cell = {"success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
+    models = {name: {"skills": {"open_drawer": {"train": cell, "heldout": {**cell, "success_rate": 0.25}}},
+                     "mean_train": 0.5, "mean_heldout": 0.25} for name in ("planner", "policy")}
+    lines = language_lines({"language": {"models": models}, "mean_base": 0.8,
+                            "skills": {"open_drawer": {"base": {"success_rate": 0.8}}}})
+    assert "LAD planner, training phrasings" in lines[2] and "plan-free policy, held-out phrasings" in lines[2]
+    assert lines[4] == "| open_drawer | 80% | 50% [30%, 70%] | 25% [30%, 70%] | 50% [30%, 70%] | 25% [30%, 70%] |"
+    assert lines[-1] == "| **mean** | 80% | **50%** | **25%** | **50%** | **25%** |"
