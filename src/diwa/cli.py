@@ -3,6 +3,8 @@
   diwa experts --episodes N [--json]   success table of each skill's scripted expert
   diwa inspect FILE                    validate an HDF5 dataset and summarise it
   diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
+  diwa rollout --policy PATH --skill S
+               [--video OUT.gif]       watch a policy in the simulator: success per episode, a two-camera video
 
 Running the pipeline is the checkout's `pipelines` package, from the repository root:
 `python -m pipelines.flow` runs it once, `python -m pipelines.schedule` serves it on a schedule.
@@ -11,11 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
 
 from diwa.errors import DiwaError
+
+RECORD_AT_MOST = 10  # episodes `diwa rollout` puts in its video unless --record says otherwise
 
 
 def _env_and_demos(params_path: str, overrides: Sequence[str]):
@@ -87,6 +92,80 @@ def cmd_inspect(args: argparse.Namespace) -> None:
             print(f"  obs/{key}: {value.shape[1:]} {value.dtype}")
 
 
+def cmd_rollout(args: argparse.Namespace) -> None:
+    """Run a policy in the real simulator: success per episode, its Wilson interval, a video of both cameras."""
+    import secrets
+    import tempfile
+
+    from diwa import paths
+    from diwa.config import load_stage_params, resolve_device
+    from diwa.errors import ConfigError
+    from diwa.evaluation import watch
+    from diwa.evaluation.video import check_video_path, write_video
+    from diwa.policy import load_policy
+    from diwa.tracking import log_rollout, tracking_uri
+
+    for flag, value, low in (("--start-seed", args.start_seed, 0), ("--record", args.record, 0),
+                             ("--scale", args.scale, 1)):
+        if value is not None and value < low:
+            raise ConfigError(f"{flag}: must be >= {low}, got {value}")
+    if args.fps <= 0:
+        raise ConfigError(f"--fps: must be positive, got {args.fps}")
+    video = check_video_path(args.video) if args.video else None
+    cameras = args.cameras or list(watch.DEFAULT_CAMERAS)
+    if args.model:
+        watch.parse_model_ref(args.model)  # a malformed reference fails before anything loads
+    if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
+        import torch
+
+        torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
+    params = load_stage_params(args.params, ["env", "evaluate", "tracking"], args.overrides)
+    root = Path(args.params).resolve().parent
+    render = video is not None or args.mlflow
+    spec = watch.skill_env_spec(params.env, args.skill, render, key="--skill")
+    device = resolve_device(params.device)
+    if args.model:
+        uri = tracking_uri(root, params.tracking.tracking_uri)
+        policy, version = watch.load_registered_policy(uri, args.model, device)
+        source = f"{args.model} (version {version['version']})"
+        if version.get("diwa.skill", args.skill) != args.skill:
+            print(f"note: {args.model} was registered for {version['diwa.skill']}, run here on {args.skill}",
+                  file=sys.stderr)
+    else:
+        policy, source = load_policy(args.policy, device), args.policy
+    featurizer = watch.load_featurizer(args.world_model or root / paths.WORLD_MODEL, device)
+    start = args.start_seed if args.start_seed is not None else secrets.randbelow(1_000_000)
+    record = min(RECORD_AT_MOST if args.record is None else args.record, args.episodes) if render else 0
+    envs = watch.make_envs(spec, params.env, args.skill, list(featurizer.model.obs_shapes),
+                           min(params.evaluate.num_envs, args.episodes))
+    if render:
+        watch.check_cameras(envs[0], cameras, key="--cameras")
+    print(f"{source} on {args.skill}: {args.episodes} episode(s) from start seed {start} "
+          f"(--start-seed {start} repeats them), at most {params.evaluate.max_steps} steps each", flush=True)
+    result = watch.watch_policy(envs, policy, featurizer, skill=args.skill, start_seed=start, episodes=args.episodes,
+                                max_steps=params.evaluate.max_steps, cameras=cameras, record=record)
+    for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
+        print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
+    summary = result.summary()
+    print(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f}, "
+          f"95% CI [{summary['ci_low']:.2f}, {summary['ci_high']:.2f}]")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = video or Path(tmp) / "rollout.gif"  # --mlflow without --video logs a GIF
+        if render:
+            frames = watch.episodes_video(result, scale=args.scale, pause=max(1, round(args.fps / 2)))  # (T, H, W, 3)
+            write_video(frames, out, args.fps)
+            if video is not None:
+                print(f"video: {video} ({record} episode(s), {len(frames)} frames of {frames.shape[2]}x"
+                      f"{frames.shape[1]}, {' | '.join(cameras)})")
+        if args.mlflow:
+            run_params = {"policy": source, "skill": args.skill, "start_seed": start, "episodes": args.episodes,
+                          "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
+            episodes = {"seeds": result.seeds, "successes": result.successes, "lengths": result.lengths}
+            run_id = log_rollout(root, params.tracking, skill=args.skill, params=run_params, metrics=summary,
+                                 episodes=episodes, files=[out])
+            print(f"MLflow run {run_id} (rollout@{args.skill}, experiment {params.tracking.experiment!r})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `diwa` and its subcommands."""
     parser = argparse.ArgumentParser(prog="diwa", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -104,6 +183,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="an HDF5 file written by collect_play, collect_demos, encode_play or encode_demos")
     p.add_argument("--kind", choices=["play", "demos", "latents"], help="fail unless the file is of this kind")
     p.set_defaults(func=cmd_inspect)
+    p = sub.add_parser("rollout", help=cmd_rollout.__doc__, description=cmd_rollout.__doc__)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--policy", metavar="PATH", help="a policy checkpoint, e.g. data/policy/open_drawer/seed0/"
+                       "finetuned.pt")
+    which.add_argument("--model", metavar="NAME@ALIAS", help="a registered policy, e.g. diwa-open_drawer@champion")
+    p.add_argument("--skill", required=True, help="the skill whose starts and success the episodes use")
+    p.add_argument("--episodes", type=int, default=5, metavar="N", help="episodes to run (default 5)")
+    p.add_argument("--start-seed", type=int, metavar="K", help="seed of the first episode, episode i uses K+i "
+                   "(default: random, printed)")
+    p.add_argument("--video", metavar="OUT", help="write the episodes as a video, OUT.gif or OUT.mp4")
+    p.add_argument("--record", type=int, metavar="N", help=f"episodes in the video, the first N (default: all, at most "
+                   f"{RECORD_AT_MOST}: a frame at scale 4 is 0.4 MB in memory)")
+    p.add_argument("--cameras", nargs="+", metavar="CAMERA", help="cameras side by side in the video, left to right "
+                   "(default: PlayTable's static_cam gripper_cam)")
+    p.add_argument("--scale", type=int, default=4, metavar="N", help="upscale each rendered pixel to NxN in the "
+                   "video (default 4)")
+    p.add_argument("--fps", type=float, default=25.0, help="video frames per second (default 25, real time)")
+    p.add_argument("--mlflow", action="store_true", help="log the outcome and the video to a new MLflow run")
+    p.add_argument("--world-model", metavar="PATH", help="the world model (default: data/world_model.pt beside "
+                   "the params file)")
+    p.add_argument("--params", default="params.yaml", help="params file for env, evaluate.max_steps, "
+                   "evaluate.num_envs, tracking and device (default params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a param, e.g. --set evaluate.max_steps=40 (repeatable)")
+    p.set_defaults(func=cmd_rollout)
     from diwa.cli_orchestration import add_subcommands
 
     add_subcommands(sub)

@@ -9,7 +9,7 @@ import socket
 import subprocess
 import time
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +25,7 @@ HOST_TAG = "diwa.host"
 PID_TAG = "diwa.pid"
 PROCESS_START_TAG = "diwa.process_start"  # the process's start time (Linux clock ticks): tells a reused pid apart
 KILLED_TAG = "diwa.killed_reason"
+ROLLOUT_KIND = "rollout"  # diwa.run_kind of `diwa rollout` runs (no pipeline run id: `diwa compare` skips them)
 STALE_AFTER_S = 7 * 24 * 3600  # another host's RUNNING run older than this is taken as dead
 _log = logging.getLogger(__name__)
 
@@ -310,3 +311,25 @@ def stage_run(stage: str, *, repo_root: Path, cfg: TrackingConfig, params: Mappi
                 mlflow.end_run(status=status)
             else:
                 client.set_terminated(handle.run_id, status=status)
+
+
+def log_rollout(repo_root: Path, cfg: TrackingConfig, *, skill: str, params: Mapping[str, Any],
+                metrics: Mapping[str, Any], episodes: Mapping[str, Any], files: Sequence[Path] = ()) -> str:
+    """A finished MLflow run `rollout@<skill>` with a watched policy's params, metrics, per-episode outcomes
+    (rollout/episodes.json) and `files` (its video) under rollout/; returns its run id."""
+    experiment_id = ensure_experiment(cfg.experiment, repo_root, cfg.tracking_uri)
+    client = open_store(tracking_uri(repo_root, cfg.tracking_uri))
+    tags = {**process_tags(), "diwa.run_kind": ROLLOUT_KIND, "diwa.skill": skill,
+            "diwa.git_commit": git_commit(repo_root)}
+    run = client.create_run(experiment_id, tags=tags, run_name=f"rollout@{skill}")
+    handle, status = StageRun(client, run.info.run_id), "FAILED"
+    try:
+        handle.log_params(params)
+        handle.log_metrics(metrics)
+        handle.log_dict(episodes, "rollout/episodes.json")
+        for path in files:
+            handle.log_artifact(path, "rollout")
+        status = "FINISHED"
+    finally:
+        client.set_terminated(handle.run_id, status=status)
+    return handle.run_id

@@ -17,9 +17,18 @@ import torch
 
 from diwa.config import EvaluateConfig
 from diwa.evaluation.stats import success_summary
+from diwa.evaluation.video import side_by_side
 from diwa.world_model.featurizer import Featurizer
 
 ActFn = Callable[[np.ndarray], np.ndarray]  # features (B, To, D) -> action chunk (B, Ta, A)
+Cameras = str | Sequence[str]  # one camera, or several rendered side by side
+
+
+def render_views(env: Any, camera: Cameras) -> np.ndarray:
+    """The env's current frame from one camera (H, W, 3), or from several left to right (H, n*W, 3)."""
+    if isinstance(camera, str):
+        return env.unwrapped.render_camera(camera)
+    return side_by_side([env.unwrapped.render_camera(c) for c in camera])
 
 
 def numpy_act(act_batch: Callable[[torch.Tensor], torch.Tensor], device: Any) -> ActFn:
@@ -34,7 +43,7 @@ class EvalResult:
     seeds: list[int] = field(default_factory=list)
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
-    frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, W, 3) uint8
+    frames: list[np.ndarray] = field(default_factory=list)  # rendered episodes, each (T, H, n*W, 3) uint8, n cameras
     actions: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's executed actions (L, A)
     features: list[np.ndarray] = field(default_factory=list, compare=False)  # each episode's filtered frames (L+1, D)
     observations: list[dict[str, np.ndarray]] = field(default_factory=list, compare=False)  # each episode's (L+1, d)
@@ -60,8 +69,8 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: str) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray],
-                                     list[dict[str, np.ndarray]]]:
+               camera: Cameras) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
+                                         list[np.ndarray], list[dict[str, np.ndarray]]]:
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
     each episode executed, its filtered features (start frame first) and its observations (start frame first,
     each key (L+1, d), the world model's keys)."""
@@ -79,7 +88,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
     done = np.zeros(n, dtype=bool)
     success = np.zeros(n, dtype=bool)
     lengths = np.full(n, max_steps)
-    frames: list[list[np.ndarray]] = [[env.unwrapped.render_camera(camera)] if r else []
+    frames: list[list[np.ndarray]] = [[render_views(env, camera)] if r else []
                                       for env, r in zip(envs, render)]
     executed: list[list[np.ndarray]] = [[] for _ in range(n)]
     steps = 0
@@ -96,7 +105,7 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
                 obs[i], _, _, _, info = env.step(actions[i])
                 executed[i].append(actions[i])
                 if render[i]:
-                    frames[i].append(env.unwrapped.render_camera(camera))
+                    frames[i].append(render_views(env, camera))
                 if info.get("success", False):
                     done[i], success[i], lengths[i] = True, True, steps + 1
             steps += 1
@@ -112,9 +121,10 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
                     start_seeds: Sequence[int], max_steps: int, execute: int, obs_horizon: int = 1,
-                    render_episodes: int = 0, camera: str = "static_cam",
+                    render_episodes: int = 0, camera: Cameras = "static_cam",
                     on_batch: Callable[[int], None] | None = None) -> EvalResult:
-    """Roll `act` out from every seeded start (skill precondition met), len(envs) episodes at a time."""
+    """Roll `act` out from every seeded start (skill precondition met), len(envs) episodes at a time; the first
+    `render_episodes` are rendered from `camera` (several cameras: side by side in each frame)."""
     if not envs:
         raise ValueError("evaluate_policy needs at least one env")
     result = EvalResult()
