@@ -279,7 +279,7 @@ def test_stage_params_reject_an_unknown_top_level_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as e:
         load_stage_params(path, ["env", "play"])
     assert str(e.value) == (f"{path}: dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env, "
-                            "evaluate, finetune, gate, imagination, online, play, policy, seed, seeds, tracking, "
+                            "evaluate, finetune, gate, imagination, language, online, play, policy, seed, seeds, tracking, "
                             "world_model)")
     data["dynamics"] = data.pop("dynamcs")
     path.write_text(yaml.safe_dump(data))
