@@ -7,7 +7,6 @@ stage loads the encoder. The metrics say how close the encoder puts different sk
 """
 from __future__ import annotations
 
-import io
 import time
 from typing import Sequence
 
@@ -50,10 +49,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         skill_col = np.array([s for s, _, _ in rows])
         arrays = {"tokens": emb.tokens, "mask": emb.mask, "pooled": emb.pooled, "skill": skill_col,
                   "split": np.array([s for _, s, _ in rows]), "text": np.array([t for _, _, t in rows])}
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        with replaced_atomically(root / paths.INSTRUCTIONS) as tmp:
-            tmp.write_bytes(buffer.getvalue())
+        with replaced_atomically(root / paths.INSTRUCTIONS) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)  # a file object: np.savez would append .npz to the temporary's name
         metrics = {"instructions": len(rows), "skills": len(skills), "max_tokens": int(emb.tokens.shape[1]),
                    "embedding_dim": int(emb.tokens.shape[2]), "seconds": round(seconds, 2),
                    **_cosines(emb.pooled, skill_col)}

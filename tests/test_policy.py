@@ -266,3 +266,12 @@ def test_config_checks_ddim_steps() -> None:
         PolicyConfig(ddim_steps=30)
     with pytest.raises(ValueError, match="transformer_heads"):
         PolicyConfig(transformer_dim=30, transformer_heads=4)
+
+
+def test_a_per_dimension_clip_bounds_each_part_of_x0() -> None:
+    bound = torch.tensor([1.0, 5.0])
+    sched = NoiseSchedule(10, "cosine", clip=bound)
+    assert "clip" in dict(sched.named_buffers()) and "clip" not in sched.state_dict()  # follows .to(), not saved
+    x, eps = torch.zeros(3, 4, 2), torch.full((3, 4, 2), -100.0)  # x_0 far above both bounds
+    x0 = sched.ddim_step(x, 9, -1, eps)  # the last step returns the clipped x_0
+    assert torch.allclose(x0, bound.expand(3, 4, 2))

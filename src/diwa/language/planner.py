@@ -144,7 +144,8 @@ class LatentPlanner(nn.Module):
         self.register_buffer("state_scale", torch.ones(self.state_dim))  # std along each axis
         self.text_proj = nn.Sequential(nn.Linear(token_dim, cfg.text_dim), nn.LayerNorm(cfg.text_dim))
         self.null_text = nn.Parameter(0.02 * torch.randn(1, 1, cfg.text_dim))
-        self.schedule = NoiseSchedule(cfg.denoising_steps, "cosine", clip=None)
+        bound = torch.cat([torch.ones(action_dim), torch.full((self.state_dim,), STATE_CLIP)])  # (A + k,)
+        self.schedule = NoiseSchedule(cfg.denoising_steps, "cosine", clip=bound)
         self.net = make_plan_denoiser(cfg, action_dim + self.state_dim, feature_dim)
 
     @property
@@ -178,10 +179,14 @@ class LatentPlanner(nn.Module):
         text = self.text_proj(tokens)
         if drop is None:
             return text, mask
-        null = self.null_text.expand(text.shape[0], text.shape[1], -1)
-        null_mask = torch.zeros_like(mask)
-        null_mask[:, 0] = True
+        null, null_mask = self.null_instruction(*mask.shape)
         return torch.where(drop[:, None, None], null, text), torch.where(drop[:, None], null_mask, mask)
+
+    def null_instruction(self, batch: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The learned null instruction (B, S, text_dim) and its mask (B, S): one token, the rest padding."""
+        mask = torch.zeros(batch, length, dtype=torch.bool, device=self.device)
+        mask[:, 0] = True
+        return self.null_text.expand(batch, length, -1), mask
 
     def loss(self, state: torch.Tensor, next_features: torch.Tensor, actions: torch.Tensor, tokens: torch.Tensor,
              mask: torch.Tensor, *, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -205,34 +210,22 @@ class LatentPlanner(nn.Module):
         batch = state.shape[0]
         s = self.feature_norm(state.to(self.device))
         text, text_mask = self.encode_text(tokens.to(self.device), mask.to(self.device))
-        null, null_mask = self.encode_text(tokens.to(self.device), mask.to(self.device),
-                                           torch.ones(batch, dtype=torch.bool, device=self.device))
+        if w != 1.0:  # both passes in one batch: the instruction's rows, then the null instruction's
+            null, null_mask = self.null_instruction(*text_mask.shape)
+            s, text, text_mask = torch.cat([s, s]), torch.cat([text, null]), torch.cat([text_mask, null_mask])
         x = torch.randn((batch, self.horizon, self.action_dim + self.state_dim), generator=generator,
                         device=self.device)  # (B, H, P)
         ts = ddim_timesteps(self.schedule.steps, ddim_steps or self.cfg.ddim_steps)
         for t, t_prev in zip(ts, [*ts[1:], -1], strict=True):
-            tt = torch.full((batch,), t, dtype=torch.long, device=self.device)
+            tt = torch.full((len(s),), t, dtype=torch.long, device=self.device)
             if w == 1.0:
                 eps = self.net(x, tt, s, text, text_mask)
-            else:  # both passes in one batch
-                pair = self.net(torch.cat([x, x]), torch.cat([tt, tt]), torch.cat([s, s]), torch.cat([text, null]),
-                                torch.cat([text_mask, null_mask]))
-                eps_text, eps_null = pair.chunk(2)
+            else:
+                eps_text, eps_null = self.net(torch.cat([x, x]), tt, s, text, text_mask).chunk(2)
                 eps = eps_null + w * (eps_text - eps_null)
-            x = self._ddim_step(x, t, t_prev, eps)
+            x = self.schedule.ddim_step(x, t, t_prev, eps)  # x_0 clipped per part (the schedule's bound)
         actions = self.action_norm.inverse(x[..., :self.action_dim].clamp(-1.0, 1.0))
         return actions, x[..., self.action_dim:]
-
-    def _ddim_step(self, x: torch.Tensor, t: int, t_prev: int, eps: torch.Tensor) -> torch.Tensor:
-        """Deterministic DDIM with x_0 clipped per part (actions to [-1, 1], states to ±STATE_CLIP z-units)
-        and the epsilon re-derived from the clipped x_0."""
-        ac = self.schedule.alphas_cumprod[t]
-        ac_prev = self.schedule.alphas_cumprod[t_prev] if t_prev >= 0 else torch.ones_like(ac)
-        x0 = (x - (1.0 - ac).sqrt() * eps) / ac.sqrt()
-        x0 = torch.cat([x0[..., :self.action_dim].clamp(-1.0, 1.0),
-                        x0[..., self.action_dim:].clamp(-STATE_CLIP, STATE_CLIP)], dim=-1)
-        eps = (x - ac.sqrt() * x0) / (1.0 - ac).sqrt()
-        return ac_prev.sqrt() * x0 + (1.0 - ac_prev).sqrt() * eps
 
     def bind(self, tokens: torch.Tensor, mask: torch.Tensor, **sample_kwargs) -> Callable[[np.ndarray], np.ndarray]:
         """A rollout ActFn for instructions fixed per env: features (B, 1, D) -> planned actions (B, H, A).

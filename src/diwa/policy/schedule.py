@@ -54,7 +54,9 @@ def _at(buf: torch.Tensor, t: torch.Tensor, ndim: int) -> torch.Tensor:
 class NoiseSchedule(nn.Module):
     """DDPM schedule tensors as (non-persistent) buffers, so they follow the module's device."""
 
-    def __init__(self, steps: int, schedule: Literal["cosine", "linear"] = "cosine", clip: float = 1.0) -> None:
+    def __init__(self, steps: int, schedule: Literal["cosine", "linear"] = "cosine",
+                 clip: float | torch.Tensor | None = 1.0) -> None:
+        """clip bounds x_0 at every step: one float, a per-dimension tensor (broadcast over the last axis), or None."""
         super().__init__()
         if schedule == "cosine":
             betas = cosine_betas(steps)
@@ -62,7 +64,11 @@ class NoiseSchedule(nn.Module):
             betas = linear_betas(steps)
         else:
             raise ValueError(f"unknown schedule {schedule!r} (allowed: cosine, linear)")
-        self.steps, self.clip = steps, clip
+        self.steps = steps
+        if isinstance(clip, torch.Tensor):  # a buffer, so the bound follows the module's device
+            self.register_buffer("clip", clip.float(), persistent=False)
+        else:
+            self.clip = clip
         alphas = 1.0 - betas
         ac = torch.cumprod(alphas, 0)
         ac_prev = torch.cat([torch.ones(1, dtype=torch.float64), ac[:-1]])
