@@ -54,7 +54,7 @@ language:              # LAD: one diffusion planner over latent plans for every 
   batch: 256           # samples per batch
   epochs: 100          # epochs over the pooled demos
   ema_decay: 0.995     # EMA of the weights (warmed up)
-  baseline_epochs: 50  # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
+  baseline_epochs: 200 # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
 
 tracking:
   experiment: diwa     # MLflow experiment

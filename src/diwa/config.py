@@ -388,7 +388,7 @@ class LanguageConfig(_Section):
     batch: int = Field(256, ge=1, description="Samples per batch.")
     epochs: int = Field(100, ge=1, description="Training epochs over the pooled demos.")
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
-    baseline_epochs: int = Field(50, ge=1, description="Epochs of the plan-free baseline (the policy section's "
+    baseline_epochs: int = Field(200, ge=1, description="Epochs of the plan-free baseline (the policy section's "
                                  "network with the instruction's embedding as extra conditioning).")
 
     @model_validator(mode="after")
