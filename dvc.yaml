@@ -259,7 +259,8 @@ stages:
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
       - data/reward/${item.skill}.pt
       - data/dynamics.pt
-      - data/demos/${item.skill}.hdf5  # where real successes were seen (imagination.support_radius)
+      - data/demos/${item.skill}.hdf5  # where real successes were seen (imagination.support_radius); strategies
+      - src/diwa/data/hdf5.py  # the demos' reader
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/policy
@@ -410,6 +411,7 @@ stages:
       - data/metrics/language/eval.json
       - stages/report.py
       - src/diwa/evaluation/stats.py
+      - src/diwa/evaluation/modes.py
     params:
       - demos.skills
       - seeds

@@ -10,10 +10,15 @@ With evaluate.imagined_repeats > 0 each policy is also run in fine-tuning's imag
 the imagined success rate beside the real one, and whether imagination succeeds on the starts that
 succeed for real, say how far the fine-tuning signal can be trusted. The deeper probes of imagination
 (replayed actions, the reward on real frames, action noise, branching) are bench/probes/imagination_fidelity.py.
+
+On PlayTable each policy's entry also has `modes`: which of the expert's two strategies its successful
+episodes followed (diwa.evaluation.modes, from the observations the rollouts already keep), beside the
+strategies recorded in the demos and the recogniser's accuracy on those demos.
 """
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -22,7 +27,9 @@ import torch
 from diwa import paths
 from diwa.compare import register_policy
 from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.data.hdf5 import EpisodeReader
 from diwa.evaluation import EvalResult, evaluate_from_starts, imagination_calibration
+from diwa.evaluation.modes import RULES, mode_coverage, recogniser_accuracy, rollout_modes
 from diwa.evaluation.rollout import rollout_strip
 from diwa.guards import CheckpointError, rerun_hint
 from diwa.imagination import Imagination
@@ -62,6 +69,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                               f"{rerun_hint(MADE_BY['base'], missing=True)}")
     section = {"seed": params.seed, "device": params.device, "evaluate": cfg.model_dump(), "policies": present}
     metrics: dict = {"start_seeds": [seeds[0], seeds[-1]], "imagination_dynamics": params.imagination.dynamics}
+    demo_modes = demo_mode_labels(root / paths.demos(skill), spec.name, skill, obs_keys)
     with stage_run("evaluate", repo_root=root, cfg=params.tracking, params=section, skill=skill,
                    seed=params.seed, params_hash=params_hash(params, ["env", "evaluate"])) as run, progress() as bar:
         imagination: Imagination | None = None
@@ -81,6 +89,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 summary["imagination"] = imagination_calibration(result.successes, imagined.cpu().numpy())
                 run.log_metrics({f"{name}/imagination/{k}": v for k, v in summary["imagination"].items()
                                  if isinstance(v, float)})
+            if demo_modes is not None:
+                labels, accuracy = demo_modes
+                summary["modes"] = mode_coverage(RULES[skill].modes, rollout_modes(skill, result.observations,
+                                                                                   result.successes), labels, accuracy)
+                run.log_metrics({f"{name}/modes/{k}": v for k, v in (("between", summary["modes"]["between"]),
+                                                                     *summary["modes"]["rollout_share"].items())
+                                 if v is not None})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
             for i, frames in enumerate(result.frames):
@@ -97,6 +112,20 @@ def main(argv: Sequence[str] | None = None) -> None:
             metrics["registered"] = {"name": version.name, "version": version.version, "champion": version.champion}
             print(f"registered {version.name} v{version.version}" + (" (champion)" if version.champion else ""))
         write_json(root / paths.metrics("eval", key), metrics)
+
+
+def demo_mode_labels(path: Path, env_name: str, skill: str,
+                     obs_keys: Sequence[str]) -> tuple[list[str | None], float | None] | None:
+    """The demos' recorded strategies and the recogniser's accuracy on the labelled ones (None without any);
+    None where the recogniser does not apply (not PlayTable, or the rollouts do not observe proprio and scene)."""
+    needed = {"proprio", "scene"}
+    if env_name != "playtable" or skill not in RULES or not needed <= set(obs_keys):
+        return None
+    with EpisodeReader(path, kind="demos", skill=skill) as demos:
+        labels = demos.strategies()
+        labelled = [i for i, y in enumerate(labels) if y is not None] if needed <= set(demos.obs_keys) else []
+        accuracy = recogniser_accuracy(skill, [demos.episode(i).obs for i in labelled], [labels[i] for i in labelled])
+    return labels, accuracy
 
 
 def imagine_from_real_starts(imagination: Imagination, policy: Any, result: EvalResult, repeats: int, max_steps: int,

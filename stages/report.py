@@ -3,7 +3,8 @@
 Reads only metrics files (data/metrics/eval, finetune, classifier, world_model), for every seed of
 params `seeds`: a skill's success pools the episodes of all its seeds (Wilson and Newcombe
 intervals on the pooled counts) and, with several seeds, the spread of the difference over seeds
-is given too. It writes
+is given too. Where the evaluations recognised strategies (evaluate's `modes`), a mode-coverage table
+follows: each strategy's share in the demos and among each policy's successful episodes. It writes
 data/report/summary.json and summary.md, and plots of real success per skill and of imagined
 against real success before and after fine-tuning.
 """
@@ -18,6 +19,7 @@ from diwa import paths
 from diwa.config import load_stage_params
 from diwa.errors import DataError
 from diwa.evaluation import difference_interval, wilson_interval
+from diwa.evaluation.modes import BETWEEN
 from diwa.tracking import stage_run
 from stages.common import (parse_args, read_metrics, repo_root, require_keys, run_main, save_figure, write_json,
                            write_text)
@@ -79,12 +81,31 @@ def skill_row(root: Path, skill: str, seeds: Sequence[int] = (0,)) -> dict[str, 
         if imagined is not None:
             row.setdefault("imagined_at_eval", {})[name] = imagined
     row["by_seed"] = by_seed
+    row.update(_modes_part(evaluations))
     row.update(_finetune_part(root, skill, seeds))
     classifier = read_metrics(root, paths.metrics("classifier", skill), f"train_classifier@{skill}")
     if classifier is not None:
         row["classifier_f1"] = classifier.get("f1")
     row.update(_online_part(root, skill, seeds))
     return row
+
+
+def _modes_part(evaluations: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mode coverage pooled over seeds: each policy's recognised counts summed; the demos' shares and the
+    recogniser's accuracy are the first seed's (every seed reads the same demos); {} without `modes`."""
+    first = evaluations[0]["base"].get("modes")
+    if first is None:
+        return {}
+    out: dict[str, Any] = {"modes": first["modes"], "demo_share": first["demo_share"], "accuracy": first["accuracy"]}
+    for name in ("base", "finetuned"):
+        blocks = [e.get(name, {}).get("modes") for e in evaluations]
+        if any(b is None for b in blocks):
+            continue
+        n = sum(b["rollouts"] for b in blocks)
+        counts = {m: sum(b["rollout_counts"][m] for b in blocks) for m in (*first["modes"], BETWEEN)}
+        out[name] = {"share": {m: counts[m] / n if n else None for m in first["modes"]},
+                     "between": counts[BETWEEN] / n if n else None, "rollouts": n}
+    return {"modes": out}
 
 
 def _finetune_part(root: Path, skill: str, seeds: Sequence[int]) -> dict[str, Any]:
@@ -205,6 +226,8 @@ def markdown(summary: dict[str, Any]) -> str:
                  "rssm": "the world model's prior"}
         lines += ["", "Imagination in this table (fine-tuning's and the evaluation's) steps with "
                   + " and ".join(names.get(d, d) for d in dynamics) + " (imagination.dynamics)."]
+    if any("modes" in r for r in summary["skills"].values()):
+        lines += ["", *mode_lines(summary)]
     if "gate" in summary:
         g = summary["gate"]
 
@@ -220,6 +243,33 @@ def markdown(summary: dict[str, Any]) -> str:
     if "language" in summary:
         lines += ["", *language_lines(summary)]
     return "\n".join(lines) + "\n"
+
+
+def mode_lines(summary: dict[str, Any]) -> list[str]:
+    """The mode-coverage table: each strategy's share in the demos and among each policy's successful episodes."""
+    def shares(block: dict[str, float | None], modes: list[str]) -> str:  # in the order of `modes` (JSON sorts keys)
+        return " / ".join("—" if block[k] is None else _pct(block[k]) for k in modes)
+
+    def policy(m: dict[str, Any], name: str) -> str:
+        if name not in m:
+            return "—"
+        p = m[name]
+        between = "" if p["between"] is None else f", {_pct(p['between'])} between"
+        return f"{shares(p['share'], m['modes'])}{between} (of {p['rollouts']})"
+
+    lines = ["Mode coverage: which of the expert's two strategies the successful evaluation episodes followed "
+             "(recognised from the observations by diwa.evaluation.modes; 'between' fits neither), beside the "
+             "strategies the demos recorded:", "",
+             "| skill | strategies | demos | base | fine-tuned | recogniser accuracy on the demos |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for skill, r in summary["skills"].items():
+        if "modes" not in r:
+            continue
+        m = r["modes"]
+        accuracy = "—" if m["accuracy"] is None else _pct(m["accuracy"])
+        lines.append(f"| {skill} | {' / '.join(m['modes'])} | {shares(m['demo_share'], m['modes'])} "
+                     f"| {policy(m, 'base')} | {policy(m, 'finetuned')} | {accuracy} |")
+    return lines
 
 
 def language_lines(summary: dict[str, Any]) -> list[str]:

@@ -119,3 +119,28 @@ def test_online_baseline_steps_to_match_are_shown_per_seed(tmp_path: Path) -> No
     table = markdown(summary)
     assert "| 90% · 2,880, not reached (of 14,400, —) |" in table
     assert next(line for line in table.splitlines() if line.startswith("| **mean**")).endswith("| | | 90% |")
+
+
+def test_mode_coverage_pools_the_seeds_counts_beside_the_demos(tmp_path: Path) -> None:
+    from diwa.evaluation.modes import mode_coverage
+
+    # strategies not in alphabetical order: the metrics JSON sorts keys, the table keeps the rule's order
+    for seed, base, tuned in ((0, ["push", "push", "between"], ["grasp"]), (1, ["grasp"], ["grasp", "push"])):
+        path = _eval(tmp_path, "a", seed, base=10, tuned=20)
+        evaluation = json.loads(path.read_text())
+        for name, modes in (("base", base), ("finetuned", tuned)):
+            evaluation[name]["modes"] = mode_coverage(("push", "grasp"), modes, ["push", "grasp", "grasp", "grasp"],
+                                                      0.95)
+        path.write_text(json.dumps(evaluation, sort_keys=True))
+    _eval(tmp_path, "b", 0, base=10, tuned=20)  # no modes recognised (another env): no row in the modes table
+    _eval(tmp_path, "b", 1, base=10, tuned=20)
+    rows = {s: skill_row(tmp_path, s, [0, 1]) for s in ("a", "b")}
+    modes = rows["a"]["modes"]
+    assert modes["demo_share"] == {"push": 0.25, "grasp": 0.75} and modes["accuracy"] == 0.95
+    assert modes["base"] == {"share": {"push": 0.5, "grasp": 0.25}, "between": 0.25, "rollouts": 4}  # 2+1 of 4
+    assert modes["finetuned"] == {"share": {"push": 1 / 3, "grasp": 2 / 3}, "between": 0.0, "rollouts": 3}
+    assert "modes" not in rows["b"]
+    table = markdown(summarise(rows))
+    assert "| a | push / grasp | 25% / 75% | 50% / 25%, 25% between (of 4) | 33% / 67%, 0% between (of 3) | 95% |" \
+        in table.splitlines()
+    assert not any(line.startswith("| b | push") for line in table.splitlines())

@@ -33,7 +33,8 @@ def record_episode(
     """Run one episode; with `post_success_steps` set, stop that many frames after the first success.
 
     Frame t holds the observation and state before action t; the last frame's action is the one the
-    agent chose there (not executed), so every stored frame has an action.
+    agent chose there (not executed), so every stored frame has an action. An agent's `strategy` attribute
+    (the scripted experts') is kept as the episode's strategy.
     """
     obs, info = env.reset(seed=seed, options=options)
     agent = agent_factory(env)
@@ -58,6 +59,7 @@ def record_episode(
         actions=np.stack(actions),  # (T, A)
         states=np.stack(states),  # (T, S)
         success=np.array(success, dtype=bool),  # (T,)
+        strategy=getattr(agent, "strategy", None),
     )
     return episode, first_success is not None
 
@@ -77,7 +79,7 @@ def play_episodes(spec: EnvSpec, env: gym.Env, *, episodes: int, steps: int, see
         else:
             agent = spec.make_play_agent(rng, noise, **(agent_options or {}))
         episode, _ = record_episode(env, lambda e: agent, seed=reset_seed, max_steps=steps)
-        episode.success = None
+        episode.success = episode.strategy = None
         yield episode
 
 

@@ -30,6 +30,7 @@ class Episode:
     actions: np.ndarray  # (T, A)
     states: np.ndarray  # (T, S) full simulator state before each action
     success: np.ndarray | None = None  # (T,) bool, per-frame oracle success
+    strategy: str | None = None  # the strategy the expert drew (demos); stored as the group's attr 'strategy'
 
     @property
     def length(self) -> int:
@@ -154,6 +155,8 @@ class EpisodeWriter:
         g.create_dataset("dones", data=dones, track_times=False)
         if episode.success is not None:
             g.create_dataset("success", data=np.asarray(episode.success, bool), track_times=False)  # (T,)
+        if episode.strategy is not None:
+            g.attrs["strategy"] = str(episode.strategy)
         self.num_episodes += 1
         self.total_frames += T
 
@@ -308,6 +311,7 @@ class EpisodeReader:
                 actions=g["actions"][()],  # (T, A)
                 states=g["states"][()],  # (T, S)
                 success=g["success"][()] if "success" in g else None,  # (T,)
+                strategy=self.strategy(i),
             )
         except OSError as e:
             raise DataError(f"{where}: cannot read its data (file is corrupt): {e}") from None
@@ -315,6 +319,17 @@ class EpisodeReader:
         for key, value in episode.obs.items():
             check_finite(where, f"obs/{key}", value)
         return episode
+
+    def strategy(self, i: int) -> str | None:
+        """The strategy recorded for episode `i` (its expert's draw); None when the file does not record one."""
+        if not 0 <= i < self.num_episodes:
+            raise IndexError(f"{self.path}: episode {i} out of range (0..{self.num_episodes - 1})")
+        value = self._file[f"data/demo_{i}"].attrs.get("strategy")
+        return None if value is None else str(_attr(value))
+
+    def strategies(self) -> list[str | None]:
+        """Every episode's recorded strategy in order (None where not recorded), without reading any arrays."""
+        return [self.strategy(i) for i in range(self.num_episodes)]
 
     def dones(self, i: int) -> np.ndarray:
         """Load the stored (T,) dones of episode `i`."""
