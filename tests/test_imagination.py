@@ -109,13 +109,13 @@ def test_the_decoded_oracle_with_state_dynamics_reads_the_imagined_scene(parts: 
 def test_build_imagination_rejects_what_the_state_dynamics_cannot_imagine(parts: dict) -> None:
     with pytest.raises(ConfigError, match="predicts chunks of 2 actions, the policy executes 4"):
         _build(parts, execute=4)
-    with pytest.raises(ConfigError, match="obs_horizon 1 and imagination.success_frames 1"):
-        _build(parts, obs_horizon=2)
+    with pytest.raises(ConfigError, match="supports imagination.success_frames 1"):
+        _build(parts, success_frames=2)
     other = ChunkDynamics(3, CHUNK, ACTION_DIM, hidden=8, layers=1)
     torch.save(dynamics_checkpoint(other, ["proprio"]), parts["dynamics"])
     with pytest.raises(ConfigError, match=r"models \['proprio'\], the world model filters"):
         _build(parts)
-    _build(parts, dynamics="rssm", obs_horizon=2)  # the prior has neither limit
+    _build(parts, dynamics="rssm", success_frames=2)  # the prior has no such limit
 
 
 def test_a_success_claimed_outside_the_support_ends_the_episode_unpaid(parts: dict) -> None:
@@ -145,3 +145,22 @@ class _Jump(torch.nn.Module):
         frames = state[:, None].repeat(1, actions.shape[1], 1)
         frames[..., 3] += 1.0
         return frames
+
+
+def test_state_imagination_conditions_on_the_last_obs_horizon_filtered_frames(parts: dict) -> None:
+    """policy.obs_horizon 2 with the default imagination: the condition is (B, 2, D), the start padded at reset,
+    then the chunk's last two filtered frames; its last frame is what obs_horizon 1 sees, bit for bit."""
+    one = _build(parts).env(parts["feats"], parts["states"], num_envs=3, max_episode_steps=6)
+    two = _build(parts, obs_horizon=2).env(parts["feats"], parts["states"], num_envs=3, max_episode_steps=6,
+                                           obs_horizon=2)
+    starts = torch.arange(3)
+    cond1, cond2 = one.reset(starts), two.reset(starts)
+    assert cond1.shape == (3, 1, parts["feats"].shape[1]) and cond2.shape == (3, 2, parts["feats"].shape[1])
+    assert torch.equal(cond2[:, 0], cond2[:, 1]) and torch.equal(cond2[:, 1], cond1[:, 0])
+    step1, step2 = one.step(_push(cond1)), two.step(_push(cond2))
+    assert torch.equal(step2.obs[:, -1], step1.obs[:, 0])
+    assert not torch.equal(step2.obs[:, 0], step2.obs[:, 1])  # two different filtered frames of the chunk
+    torch.testing.assert_close(step2.success_prob, step1.success_prob, atol=0, rtol=0)
+    outcomes = _build(parts, obs_horizon=2).successes(lambda c: _push(c), parts["feats"], parts["states"],
+                                                      repeats=2, max_episode_steps=4, execute=CHUNK, obs_horizon=2)
+    assert outcomes.shape == (2, 3)

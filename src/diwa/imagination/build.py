@@ -69,7 +69,8 @@ class Imagination:
                             success_threshold=self.success_threshold, success_frames=self.success_frames,
                             generator=generator)
         return StateDreamEnv(start_feats=start_feats, start_states=start_states, num_envs=num_envs,
-                             max_episode_steps=max_episode_steps, generator=generator, **self._state_kwargs())
+                             max_episode_steps=max_episode_steps, obs_horizon=obs_horizon, generator=generator,
+                             **self._state_kwargs())
 
     @torch.no_grad()
     def successes(self, act: ChunkFn | None, start_feats: torch.Tensor, start_states: torch.Tensor | None, *,
@@ -79,7 +80,8 @@ class Imagination:
         or with act None of replaying each episode's actions (L_i, A) in `replay`."""
         if self.dynamics is not None:
             return state_imagined_successes(self._state_kwargs(), act, start_feats, start_states, repeats=repeats,
-                                            max_episode_steps=max_episode_steps, execute=execute, replay=replay)
+                                            max_episode_steps=max_episode_steps, execute=execute,
+                                            obs_horizon=obs_horizon, replay=replay)
         rule = dict(repeats=repeats, max_episode_steps=max_episode_steps, execute=execute,
                     success_threshold=self.success_threshold, success_frames=self.success_frames)
         if act is None:
@@ -96,9 +98,9 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     if cfg.dynamics == "rssm":
         return Imagination(model, None, tuple(model.obs_shapes), reward_fn, None, cfg.success_threshold,
                            cfg.success_frames)
-    if obs_horizon != 1 or cfg.success_frames != 1:
-        raise ConfigError("imagination.dynamics: state supports policy.obs_horizon 1 and imagination.success_frames 1 "
-                          f"(got {obs_horizon} and {cfg.success_frames}); use imagination.dynamics=rssm")
+    if cfg.success_frames != 1:
+        raise ConfigError(f"imagination.dynamics: state supports imagination.success_frames 1 (got "
+                          f"{cfg.success_frames}); use imagination.dynamics=rssm")
     dynamics, keys = load_dynamics(dynamics_path, device, made_by="train_dynamics")
     if set(keys) != set(model.obs_shapes):
         raise ConfigError(f"{dynamics_path} models {keys}, the world model filters {list(model.obs_shapes)}: "
