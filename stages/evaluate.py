@@ -17,6 +17,7 @@ strategies recorded in the demos and the recogniser's accuracy on those demos.
 """
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -31,6 +32,7 @@ from diwa.data.hdf5 import EpisodeReader
 from diwa.evaluation import EvalResult, evaluate_from_starts, imagination_calibration
 from diwa.evaluation.modes import RULES, mode_coverage, recogniser_accuracy, rollout_modes
 from diwa.evaluation.rollout import rollout_strip
+from diwa.evaluation.video import caption, ffmpeg_executable, upscale, write_video
 from diwa.guards import CheckpointError, rerun_hint
 from diwa.imagination import Imagination
 from diwa.policy import load_policy
@@ -43,6 +45,13 @@ from stages.common import (make_env, parse_args, progress, repo_root, run_main, 
 
 POLICIES = ("base", "finetuned")
 MADE_BY = {"base": "pretrain_policy", "finetuned": "finetune"}  # the stage that writes each policy
+
+
+def _rollout_video(frames: np.ndarray, stem: Path, *, outcome: bool) -> Path:
+    """One rendered episode (T, H, W, 3) as a short captioned video at `stem` + .mp4 where an ffmpeg exists
+    (imageio-ffmpeg's, a dependency), else .gif; at the env's 25 frames per second, upscaled 2x."""
+    clip = caption(upscale(frames, 2), f"{stem.name}: {'success' if outcome else 'failure'}")
+    return write_video(clip, stem.with_suffix(".mp4" if ffmpeg_executable() else ".gif"), fps=25.0)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -98,8 +107,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                                  if v is not None})
             metrics[name] = summary
             run.log_metrics({f"{name}/{k}": v for k, v in summary.items() if isinstance(v, (int, float))})
-            for i, frames in enumerate(result.frames):
-                run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
+            with tempfile.TemporaryDirectory(prefix="diwa-eval-video-") as tmp:
+                for i, frames in enumerate(result.frames):  # the first render_episodes episodes
+                    run.log_image(rollout_strip(frames), f"rollouts/{name}_{i}.png")
+                    video = _rollout_video(frames, Path(tmp) / f"{name}_{i}", outcome=result.successes[i])
+                    run.log_artifact(video, "rollouts")
         if "base" in metrics and "finetuned" in metrics:
             metrics["difference"] = metrics["finetuned"]["success_rate"] - metrics["base"]["success_rate"]
             run.log_metrics({"difference": metrics["difference"]})

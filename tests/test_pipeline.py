@@ -155,5 +155,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
             "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
             "pretrain_policy@turn_on_led-0", "pretrain_policy@turn_on_led-1", "finetune@open_drawer-1",
             "evaluate@turn_on_led-0", "report", "train_dynamics", "diagnose_imagination@open_drawer-1", "gate"} <= names
+    eval_run = next(r for r in runs if r.info.run_name == "evaluate@turn_on_led-0")
+    rollouts = {a.path for a in client.list_artifacts(eval_run.info.run_id, "rollouts")}
+    assert {"rollouts/base_0.png", "rollouts/base_0.mp4", "rollouts/finetuned_0.mp4"} <= rollouts  # strips and videos
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"
