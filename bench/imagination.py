@@ -1,13 +1,15 @@
 """Benchmark: imagined env steps per second with the whole denoising chain, against the machine's matmul rate.
 
-    python -m bench.imagination [--params params.yaml] [--envs 50 1024] [--iters N] [--threads N]
+    python -m bench.imagination [--params params.yaml] [--envs 50 1024] [--paths state rssm] [--iters N] [--threads N]
 
 Untrained models at the params' sizes (world model on proprio + scene, action dim 7; diffusion
 policy conditioned on the world model's features; success classifier), normalisers fitted on
 features the untrained prior itself imagines. One decision is what the fine-tuning loop does per
 chunk step minus the critic: `DiffusionPPO.sample` (K denoising steps, K-K' by the frozen base and
-K' by the tuned copy) and `DreamEnv.step` on the first `execute` actions (that many prior steps,
-then the classifier, then resets). Per env count it prints decisions/s, imagined env steps/s
+K' by the tuned copy) and the imagined env's step on the first `execute` actions: `state` (the default
+imagination, StateDreamEnv: the dynamics MLP at the params' sizes predicts the chunk, each frame is
+filtered by the RSSM posterior, the classifier and the success support, then resets) and `rssm`
+(DreamEnv: that many prior steps, then the classifier, then resets). Per env count it prints decisions/s, imagined env steps/s
 (decisions x execute x envs), the FLOPs of one decision (counted by torch's FlopCounterMode, i.e.
 2 x multiply-accumulates of the matmuls actually run, GRU cells included; a hand count from the
 Linear/GRUCell shapes is printed beside it as a check), the achieved FLOP/s, and that rate as a
@@ -26,10 +28,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
-from diwa.imagination import DreamEnv
+from diwa.imagination import DreamEnv, StateDreamEnv
+from diwa.imagination.support import SuccessSupport
 from diwa.policy import build_policy
 from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
 from diwa.rl.ppo import DiffusionPPO
+from diwa.world_model.dynamics import ChunkDynamics
 from diwa.world_model.train import build_world_model
 
 ACTION_DIM = 7
@@ -89,6 +93,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml")
     parser.add_argument("--envs", type=int, nargs="+", default=[50, 1024], help="imagined envs in parallel")
+    parser.add_argument("--paths", nargs="+", choices=["state", "rssm"], default=["state", "rssm"],
+                        help="imagination paths timed: state (the default, StateDreamEnv) and rssm (the prior)")
     parser.add_argument("--iters", type=int, default=10, help="timed decisions per env count")
     parser.add_argument("--warmup", type=int, default=2, help="untimed decisions first")
     parser.add_argument("--threads", type=int, default=1,
@@ -97,7 +103,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["world_model", "policy", "classifier", "imagination", "finetune"])
+    params = load_stage_params(args.params, ["world_model", "policy", "classifier", "imagination", "finetune",
+                                             "dynamics"])
     wm_cfg, pol_cfg, ft_cfg = params.world_model, params.policy, params.finetune
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
@@ -124,10 +131,20 @@ def main() -> None:
     ppo = DiffusionPPO(policy, ft_cfg, device)
     ppo.policy.eval()
     execute = pol_cfg.execute
+    state_dim = PROPRIO_DIM + SCENE_DIM
+    dynamics = ChunkDynamics(state_dim, execute, ACTION_DIM, hidden=params.dynamics.hidden,
+                             layers=params.dynamics.layers).to(device)
+    start_states = torch.rand(len(feats), state_dim, device=device)  # (N, S) paired with feats
+    dynamics.fit_normalisers(start_states, torch.rand(len(feats), execute, ACTION_DIM, device=device) * 2 - 1,
+                             start_states[:, None] + 0.01 * torch.randn(len(feats), execute, state_dim, device=device))
+    dynamics.eval().requires_grad_(False)
+    radius = params.imagination.support_radius or 0.02
+    support = SuccessSupport(torch.rand(50, 3), radius, slice(0, 3))  # 50 demo successes, as demos.episodes
 
     n_params = {"world model": sum(p.numel() for p in model.parameters()),
                 "policy": sum(p.numel() for p in policy.parameters()),
-                "classifier": sum(p.numel() for p in classifier.parameters())}
+                "classifier": sum(p.numel() for p in classifier.parameters()),
+                "dynamics": sum(p.numel() for p in dynamics.parameters())}
     print(f"device {device}, torch threads {torch.get_num_threads()}, features D {feat_dim} "
           f"(deter {wm_cfg.deter} + {wm_cfg.stoch}x{wm_cfg.classes}), hidden {wm_cfg.hidden}")
     print(f"policy {pol_cfg.backbone} {list(pol_cfg.hidden)}, chunk {pol_cfg.chunk}x{ACTION_DIM}, execute {execute}, "
@@ -137,11 +154,17 @@ def main() -> None:
 
     peak = _mm_gflops(1024, 1024, 1024, device)
     rows, checks = [], []
-    for envs in args.envs:
-        env = DreamEnv(model, reward_fn, feats, num_envs=envs,
-                       max_episode_steps=ft_cfg.max_episode_steps, obs_horizon=pol_cfg.obs_horizon,
-                       success_threshold=params.imagination.success_threshold,
-                       generator=torch.Generator().manual_seed(params.seed))
+    for path, envs in [(p, e) for p in args.paths for e in args.envs]:
+        if path == "rssm":
+            env = DreamEnv(model, reward_fn, feats, num_envs=envs,
+                           max_episode_steps=ft_cfg.max_episode_steps, obs_horizon=pol_cfg.obs_horizon,
+                           success_threshold=params.imagination.success_threshold,
+                           generator=torch.Generator().manual_seed(params.seed))
+        else:
+            env = StateDreamEnv(model, dynamics, feats, start_states, num_envs=envs,
+                                max_episode_steps=ft_cfg.max_episode_steps, reward_fn=reward_fn,
+                                success_threshold=params.imagination.success_threshold, support=support,
+                                obs_horizon=pol_cfg.obs_horizon, generator=torch.Generator().manual_seed(params.seed))
         with torch.inference_mode():
             obs = env.reset()
 
@@ -156,26 +179,26 @@ def main() -> None:
                 obs = decide(obs)
             _sync(device)
             elapsed = time.perf_counter() - start
-            hand = _HandCount([model, ppo.base, ppo.policy, classifier])
+            hand = _HandCount([model, ppo.base, ppo.policy, classifier, dynamics])
             with FlopCounterMode(display=False) as counter:
                 obs = decide(obs)
             hand.remove()
         flops = counter.get_total_flops()
-        checks.append((envs, flops, hand.flops))
+        checks.append((path, envs, flops, hand.flops))
         mm = _mm_gflops(envs, 512, 256, device)
         rate = args.iters / elapsed
         achieved = flops * rate / 1e9
-        rows.append((envs, rate, rate * execute * envs, flops / 1e9, achieved, mm, peak))
+        rows.append((path, envs, rate, rate * execute * envs, flops / 1e9, achieved, mm, peak))
 
-    header = (f"{'envs':>6}{'decisions/s':>13}{'env steps/s':>13}{'GFLOP/decision':>16}{'achieved GFLOP/s':>18}"
+    header = (f"{'path':>6}{'envs':>6}{'decisions/s':>13}{'env steps/s':>13}{'GFLOP/decision':>16}{'achieved GFLOP/s':>18}"
               f"{'mm(Bx512x256) GFLOP/s':>23}{'mm peak GFLOP/s':>17}{'vs peak':>9}{'vs mm(B)':>10}")
     print(header)
     print("-" * len(header))
-    for envs, rate, steps, gflop, achieved, mm, peak in rows:
-        print(f"{envs:>6}{rate:>13.2f}{steps:>13.0f}{gflop:>16.4f}{achieved:>18.2f}{mm:>23.2f}{peak:>17.2f}"
+    for path, envs, rate, steps, gflop, achieved, mm, peak in rows:
+        print(f"{path:>6}{envs:>6}{rate:>13.2f}{steps:>13.0f}{gflop:>16.4f}{achieved:>18.2f}{mm:>23.2f}{peak:>17.2f}"
               f"{achieved / peak:>9.3f}{achieved / mm:>10.3f}")
-    for envs, flops, hand_flops in checks:
-        print(f"FLOPs per decision at {envs} envs: FlopCounterMode {flops / 1e6:.2f} M, hand count from "
+    for path, envs, flops, hand_flops in checks:
+        print(f"FLOPs per decision, {path} at {envs} envs: FlopCounterMode {flops / 1e6:.2f} M, hand count from "
               f"Linear/GRUCell shapes {hand_flops / 1e6:.2f} M ({flops / envs / 1e6:.3f} M per env)")
     print(f"peak = float32 torch.mm 1024x1024x1024; total wall {time.perf_counter() - wall_start:.1f} s")
 
