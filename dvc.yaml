@@ -426,3 +426,5 @@ stages:
           cache: false
       - data/plots/report_imagined_vs_real.png:
           cache: false
+      - data/plots/report_language_chains.png:
+          cache: false

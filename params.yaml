@@ -55,6 +55,9 @@ language:              # LAD: one diffusion planner over latent plans for every 
   epochs: 100          # epochs over the pooled demos
   ema_decay: 0.995     # EMA of the weights (warmed up)
   baseline_epochs: 200 # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
+  chains: 100          # CALVIN-style chains per model and phrasing split in evaluate_language (0: none)
+  chain_length: 5      # instructions in a row per chain
+  chain_start_seed: 8000  # chain i starts from the reset scene of seed 8000 + i (evaluate: 1000+, validation: 5000-6999)
 
 tracking:
   experiment: diwa     # MLflow experiment

@@ -15,9 +15,11 @@ import torch
 
 from diwa import paths
 from diwa.config import LanguageConfig, load_stage_params, params_hash, resolve_device
+from diwa.envs import get_env_spec
 from diwa.errors import DataError
 from diwa.evaluation.rollout import evaluate_policy
 from diwa.evaluation.stats import success_summary
+from diwa.language.chains import BindFn, Chain, chain_summary, rollout_chains, sample_chains
 from diwa.language.flat import instruction_act
 from diwa.language.train import load_planner
 from diwa.policy import load_policy
@@ -47,6 +49,21 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
         models["policy"] = (lambda tab, pick: instruction_act(policy, tab.pooled[pick]), policy.cfg.execute,
                             policy.cfg.obs_horizon, skills_p)
     return models
+
+
+def chain_picks(chains: Sequence[Chain], indices: Sequence[int], k: int, skills: Sequence[str],
+                rows: Sequence[Sequence[int]]) -> list[int]:
+    """The instruction row of subtask k of each chain in `indices`: phrasing (chain * length + k) mod n of its skill."""
+    picks = []
+    for c in indices:
+        phrasings = rows[skills.index(chains[c].skills[k])]
+        picks.append(phrasings[(c * len(chains[c].skills) + k) % len(phrasings)])
+    return picks
+
+
+def chain_bind(bind: Callable[..., Any], tab: Any, chains: Sequence[Chain], skills: Sequence[str]) -> BindFn:
+    """rollout_chains' binder: the model bound to each live chain's subtask-k instruction from table `tab`."""
+    return lambda alive, k: bind(tab, chain_picks(chains, alive, k, skills, tab.rows))
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -89,6 +106,23 @@ def main(argv: Sequence[str] | None = None) -> None:
                         bar.advance(task, len(batch))
                     out[split] = success_summary(successes, lengths)
                     run.log_metrics({f"{name}/{skill}/{split}/success_rate": out[split]["success_rate"]})
+            for env in envs:
+                env.close()
+        if cfg.chains:
+            spec = get_env_spec(params.env.name)
+            envs = [make_env(spec, env_cfg) for _ in range(min(ev.num_envs, cfg.chains))]
+            chains = sample_chains(envs[0], cfg.chain_start_seed, cfg.chains, skills, cfg.chain_length)
+            metrics["chain_seeds"] = [chains[0].seed, chains[-1].seed]  # scenes admitting no chain are skipped
+            task = bar.add_task("language chains", total=len(models) * len(SPLITS) * len(chains))
+            for name, (bind, execute, obs_horizon, _) in models.items():
+                out = metrics["models"][name].setdefault("chains", {})
+                for split in SPLITS:
+                    torch.manual_seed(params.seed)
+                    lengths = rollout_chains(envs, chain_bind(bind, table[split], chains, skills), featurizer, chains,
+                                             max_steps=ev.max_steps, execute=execute, obs_horizon=obs_horizon)
+                    bar.advance(task, len(chains))
+                    out[split] = chain_summary(lengths, cfg.chain_length)
+                    run.log_metrics({f"{name}/chains/{split}/average_length": out[split]["average_length"]})
             for env in envs:
                 env.close()
         for name, block in metrics["models"].items():

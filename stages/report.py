@@ -5,8 +5,8 @@ params `seeds`: a skill's success pools the episodes of all its seeds (Wilson an
 intervals on the pooled counts) and, with several seeds, the spread of the difference over seeds
 is given too. Where the evaluations recognised strategies (evaluate's `modes`), a mode-coverage table
 follows: each strategy's share in the demos and among each policy's successful episodes. It writes
-data/report/summary.json and summary.md, and plots of real success per skill and of imagined
-against real success before and after fine-tuning.
+data/report/summary.json and summary.md, and plots of real success per skill, of imagined
+against real success before and after fine-tuning, and of the language models' chain success per position.
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from stages.common import (parse_args, read_metrics, repo_root, require_keys, ru
 
 SUCCESS_PLOT = paths.plot("report_success")
 IMAGINED_PLOT = paths.plot("report_imagined_vs_real")
+CHAINS_PLOT = paths.plot("report_language_chains")
 _COUNTS = ("success_rate", "successes", "episodes")  # what pooling needs of an evaluated policy
 
 
@@ -242,6 +243,8 @@ def markdown(summary: dict[str, Any]) -> str:
                   f"{g['pairs']} policy pairs (base vs action noise) as reality does (data/metrics/gate.json)."]
     if "language" in summary:
         lines += ["", *language_lines(summary)]
+        if any("chains" in m for m in summary["language"]["models"].values()):
+            lines += ["", *chain_lines(summary)]
     return "\n".join(lines) + "\n"
 
 
@@ -288,6 +291,60 @@ def language_lines(summary: dict[str, Any]) -> list[str]:
     means = [f"**{_pct(m[k])}**" for m in models.values() for k in ("mean_train", "mean_heldout")]
     lines.append(f"| **mean** | {_pct(summary['mean_base'])} | " + " | ".join(means) + " |")
     return lines
+
+
+_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy"}
+_SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
+
+
+def chain_lines(summary: dict[str, Any]) -> list[str]:
+    """The language models' chains table: per model and phrasing split, CALVIN's average length and rates 1..L."""
+    models = {n: m["chains"] for n, m in summary["language"]["models"].items() if "chains" in m}
+    first = next(iter(next(iter(models.values())).values()))
+    length, seeds = first["length"], summary["language"].get("chain_seeds")
+    where = f" (seeds {seeds[0]}-{seeds[1]})" if seeds else ""
+    lines = [f"Chains of {length} instructions in a row from {first['chains']} reset scenes{where}, each feasible "
+             "after the previous ones (CALVIN's average successful length, 0-" f"{length}; the share of chains "
+             "completing at least k, 95% Wilson interval):", "",
+             "| model | phrasings | average length | " + " | ".join(f"{k}" for k in range(1, length + 1)) + " |",
+             "| --- | --- | --- |" + " --- |" * length]
+    for name, splits in models.items():
+        for split, r in splits.items():
+            cells = [f"{_pct(p['success_rate'])} [{_pct(p['ci_low'])}, {_pct(p['ci_high'])}]" for p in r["positions"]]
+            lines.append(f"| {_MODEL_NAMES.get(name, name)} | {_SPLIT_NAMES.get(split, split)} | "
+                         f"**{r['average_length']:.2f}** | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _chains_plot(summary: dict[str, Any]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    models = summary.get("language", {}).get("models", {})
+    drawn = False
+    for name, m in models.items():
+        for split, r in m.get("chains", {}).items():
+            k = [p["position"] for p in r["positions"]]
+            rate = np.array([p["success_rate"] for p in r["positions"]])
+            err = np.array([[p["success_rate"] - p["ci_low"] for p in r["positions"]],
+                            [p["ci_high"] - p["success_rate"] for p in r["positions"]]])
+            ax.errorbar(k, rate, yerr=err, capsize=3, marker="o", linestyle="-" if split == "train" else "--",
+                        label=f"{_MODEL_NAMES.get(name, name)}, {_SPLIT_NAMES.get(split, split)} "
+                              f"(avg len {r['average_length']:.2f})")
+            ax.set_xticks(k)
+            drawn = True
+    if drawn:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no language chains evaluated", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("chain position k")
+    ax.set_ylabel("chains completing ≥ k (real simulator)")
+    fig.tight_layout()
+    return fig
 
 
 def _success_plot(summary: dict[str, Any]):
@@ -363,7 +420,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_text(root / paths.REPORT_MD, table)
         save_figure(_success_plot(summary), root / SUCCESS_PLOT)
         save_figure(_imagined_plot(summary), root / IMAGINED_PLOT)
-        for path in (SUCCESS_PLOT, IMAGINED_PLOT, paths.REPORT_MD, paths.REPORT_JSON):
+        save_figure(_chains_plot(summary), root / CHAINS_PLOT)
+        for path in (SUCCESS_PLOT, IMAGINED_PLOT, CHAINS_PLOT, paths.REPORT_MD, paths.REPORT_JSON):
             run.log_artifact(root / path)
         flat = {"mean_base": summary["mean_base"]}
         for key in ("mean_finetuned", "mean_difference"):

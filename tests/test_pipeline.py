@@ -132,6 +132,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     for block in language["models"].values():
         assert set(block["skills"]) == set(TINY["demos"]["skills"])
         assert all(block["skills"][s][split]["episodes"] == 3 for s in block["skills"] for split in ("train", "heldout"))
+        assert all(block["chains"][split]["chains"] == 2 for split in ("train", "heldout"))
     assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)

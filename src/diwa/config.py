@@ -390,6 +390,11 @@ class LanguageConfig(_Section):
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
     baseline_epochs: int = Field(200, ge=1, description="Epochs of the plan-free baseline (the policy section's "
                                  "network with the instruction's embedding as extra conditioning).")
+    chains: int = Field(100, ge=0, description="CALVIN-style chains evaluate_language runs per model and phrasing "
+                        "split (0: none).")
+    chain_length: int = Field(5, ge=1, description="Instructions in a row per chain.")
+    chain_start_seed: int = Field(8000, ge=0, description="Chain i starts from the reset scene of seed "
+                                  "chain_start_seed + i (apart from evaluate's and the validation starts).")
 
     @model_validator(mode="after")
     def _check(self) -> LanguageConfig:
