@@ -309,7 +309,8 @@ def chain_lines(summary: dict[str, Any]) -> list[str]:
              "| model | phrasings | average length | " + " | ".join(f"{k}" for k in range(1, length + 1)) + " |",
              "| --- | --- | --- |" + " --- |" * length]
     for name, splits in models.items():
-        for split, r in splits.items():
+        for split, r in sorted(splits.items(), key=lambda item: list(_SPLIT_NAMES).index(item[0])
+                               if item[0] in _SPLIT_NAMES else len(_SPLIT_NAMES)):  # training first (JSON sorts keys)
             cells = [f"{_pct(p['success_rate'])} [{_pct(p['ci_low'])}, {_pct(p['ci_high'])}]" for p in r["positions"]]
             lines.append(f"| {_MODEL_NAMES.get(name, name)} | {_SPLIT_NAMES.get(split, split)} | "
                          f"**{r['average_length']:.2f}** | " + " | ".join(cells) + " |")
@@ -324,19 +325,18 @@ def _chains_plot(summary: dict[str, Any]):
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
     models = summary.get("language", {}).get("models", {})
-    drawn = False
-    for name, m in models.items():
-        for split, r in m.get("chains", {}).items():
-            k = [p["position"] for p in r["positions"]]
-            rate = np.array([p["success_rate"] for p in r["positions"]])
-            err = np.array([[p["success_rate"] - p["ci_low"] for p in r["positions"]],
-                            [p["ci_high"] - p["success_rate"] for p in r["positions"]]])
-            ax.errorbar(k, rate, yerr=err, capsize=3, marker="o", linestyle="-" if split == "train" else "--",
-                        label=f"{_MODEL_NAMES.get(name, name)}, {_SPLIT_NAMES.get(split, split)} "
-                              f"(avg len {r['average_length']:.2f})")
-            ax.set_xticks(k)
-            drawn = True
-    if drawn:
+    lines = [(name, split, r) for name, m in models.items() for split, r in sorted(m.get("chains", {}).items())]
+    for i, (name, split, r) in enumerate(lines):  # shifted a little sideways so that the intervals do not hide
+        k = [p["position"] + 0.06 * (i - (len(lines) - 1) / 2) for p in r["positions"]]
+        rate = np.array([p["success_rate"] for p in r["positions"]])
+        err = np.array([[p["success_rate"] - p["ci_low"] for p in r["positions"]],
+                        [p["ci_high"] - p["success_rate"] for p in r["positions"]]])
+        ax.errorbar(k, rate, yerr=err, capsize=3, marker="o", linestyle="-" if split == "train" else "--",
+                    color=f"C{list(models).index(name)}", alpha=1.0 if split == "train" else 0.6,
+                    label=f"{_MODEL_NAMES.get(name, name)}, {_SPLIT_NAMES.get(split, split)} "
+                          f"(avg len {r['average_length']:.2f})")
+        ax.set_xticks(range(1, len(r["positions"]) + 1))
+    if lines:
         ax.legend(fontsize=7)
     else:
         ax.text(0.5, 0.5, "no language chains evaluated", ha="center", va="center", transform=ax.transAxes)

@@ -141,7 +141,8 @@ def test_the_report_tables_and_plots_the_chains(tmp_path):
     from stages.common import save_figure
     from stages.report import _chains_plot, chain_lines
 
-    chains = {split: chain_summary(lengths, 3) for split, lengths in (("train", [3, 1, 0, 2]), ("heldout", [0, 0, 1, 1]))}
+    chains = {split: chain_summary(lengths, 3)
+              for split, lengths in (("heldout", [0, 0, 1, 1]), ("train", [3, 1, 0, 2]))}  # JSON order
     summary = {"language": {"chain_seeds": [8000, 8003], "models": {"planner": {"chains": chains}, "policy": {}}}}
     lines = chain_lines(summary)
     assert "3 instructions in a row from 4 reset scenes (seeds 8000-8003)" in lines[0]
