@@ -330,16 +330,34 @@ stages:
     deps:
       - data/language/instructions.npz
       - data/latents
-      - src/diwa/language
+      - src/diwa/language/planner.py
+      - src/diwa/language/train.py
       - src/diwa/policy/backbones.py
       - src/diwa/policy/normalizer.py
       - src/diwa/policy/schedule.py
       - stages/train_planner.py
-    params:
+    params:  # what training reads (sampling's guidance, ddim_steps and execute, and the chains, are evaluate_language's)
       - seed
       - device
       - demos.skills
-      - language
+      - language.skills
+      - language.horizon
+      - language.plan_state_dim
+      - language.backbone
+      - language.model_dim
+      - language.layers
+      - language.unet_dims
+      - language.text_dim
+      - language.heads
+      - language.time_dim
+      - language.denoising_steps
+      - language.cond_drop
+      - language.lr
+      - language.lr_final
+      - language.weight_decay
+      - language.batch
+      - language.epochs
+      - language.ema_decay
     outs:
       - data/language/planner.pt
     metrics:
