@@ -2,6 +2,7 @@
 text file as the MLflow store, a writer that raises), each in its own copy of the repository."""
 from __future__ import annotations
 
+import functools
 import importlib.util
 import sys
 from pathlib import Path
@@ -14,7 +15,9 @@ CHEAP = ["params/out-of-range agent option", "params/misspelt section dynamcs ->
          "params/garbage YAML", "experts/--skills fly", "compare/sqlite:/// URI of a text file", "atomic/writer raises"]
 
 
+@functools.cache
 def _faults():
+    """scripts/faults.py, loaded once (the background phase and test_refusal_verdicts share it)."""
     spec = importlib.util.spec_from_file_location("faults", REPO / "scripts" / "faults.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules["faults"] = module  # dataclasses look their module up by name
@@ -22,8 +25,8 @@ def _faults():
     return module
 
 
-@pytest.mark.slow
-def test_cheap_fault_cases_are_clean(tmp_path: Path) -> None:
+def _cheap_cases(tmp_path: Path, phase: object) -> list:
+    """The cases' subprocesses, in the background while the other tests run."""
     faults = _faults()
     base = tmp_path / "base"
     base.mkdir()
@@ -31,7 +34,13 @@ def test_cheap_fault_cases_are_clean(tmp_path: Path) -> None:
     faults.tiny_params(base)
     cases = [c for c in faults.all_cases() if c.name in CHEAP]
     assert sorted(c.name for c in cases) == sorted(CHEAP)
-    results = [r for case in cases for r in faults.run_case(case, base, tmp_path / "cases")]
+    return [r for case in cases for r in faults.run_case(case, base, tmp_path / "cases")]
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_cheap_cases)
+def test_cheap_fault_cases_are_clean(background: object) -> None:
+    results = background.result()
     bad = [f"{r.name}: {r.verdict} ({r.got})\n{r.tail}" for r in results if r.verdict != "clean"]
     assert not bad, "\n".join(bad)
     assert all(r.got.startswith("rc 2: error: ") for r in results if r.name != "atomic/writer raises")

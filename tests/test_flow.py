@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, copy_repo
+from conftest import REPO, Phase, copy_repo
 
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -164,7 +164,8 @@ def flow_env(monkeypatch: pytest.MonkeyPatch, mlflow_uri: str) -> None:
 
 def killed_parent(script: str, env: dict[str, str] | None = None, timeout_s: float = 120) -> list[int]:
     """Run `script` (which prints pids on one line, then waits), SIGKILL it, and return the pids it printed."""
-    env = {**(env or os.environ), "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    env = dict(os.environ if env is None else env)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
     try:
@@ -319,12 +320,19 @@ def test_tied_children_and_process_groups_end_when_their_parent_is_killed() -> N
     assert gone_within(pids, timeout_s=10) == []
 
 
-@pytest.mark.slow
-def test_the_flows_temporary_prefect_server_ends_when_the_flow_process_is_killed(tmp_path: Path) -> None:
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+def _killed_flow_process(tmp_path: Path, phase: Phase) -> list[int]:
+    """A flow process's temporary Prefect server, the flow process SIGKILLed, in the background while the other
+    tests run: the server's pid if it was still running 15 s later."""
+    env = {k: v for k, v in phase.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
     (server,) = killed_parent(EPHEMERAL_SERVER, env)
-    assert gone_within([server], timeout_s=15) == [], "the uvicorn server outlived the killed flow process"
+    return gone_within([server], timeout_s=15)
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_killed_flow_process)
+def test_the_flows_temporary_prefect_server_ends_when_the_flow_process_is_killed(background: Phase) -> None:
+    assert background.result() == [], "the uvicorn server outlived the killed flow process"
 
 
 # ---------------------------------------------------------------- flows under the Prefect test harness

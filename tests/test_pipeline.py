@@ -15,7 +15,7 @@ import torch
 import pytest
 import yaml
 
-from conftest import copy_repo
+from conftest import Phase, copy_repo, subprocess_env
 from diwa.data.hdf5 import EpisodeReader
 from diwa.evaluation import wilson_interval
 
@@ -28,9 +28,10 @@ def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedP
     return proc
 
 
-@pytest.mark.slow
-def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[str, str]) -> None:
-    work = tmp_path / "repo"
+def _tiny_pipeline(work: Path, phase: Phase) -> dict:
+    """The test's subprocesses, in the background while the other tests run: a fresh copy of the repo at the tiny
+    scale, `dvc repro` killed while the world model trains, the `dvc repro` that resumes it, a no-op third one."""
+    work = work / "repo"
     work.mkdir()
     copy_repo(work)
     params = yaml.safe_load((work / "params.yaml").read_text())
@@ -39,16 +40,15 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     params["seeds"] = [0, 1]  # every policy stage fans out over both seeds; the report pools them
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (work / "dvc.lock").unlink(missing_ok=True)
-    env = dict(run_env, DIWA_PIPELINE_RUN_ID="tiny-e2e", GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
-               GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
-    _sh(["git", "init", "-q"], work, env)
-    _sh(["git", "add", "-A"], work, env)
-    _sh(["git", "commit", "-qm", "tiny"], work, env)
+    env = dict(subprocess_env(work.parent, phase.environ), DIWA_PIPELINE_RUN_ID="tiny-e2e", GIT_AUTHOR_NAME="t",
+               GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    phase.run(["git", "init", "-q"], work, env)
+    phase.run(["git", "add", "-A"], work, env)
+    phase.run(["git", "commit", "-qm", "tiny"], work, env)
 
     # Kill the whole `dvc repro` (SIGKILL) while the world model trains: no partial artifact is left,
     # and the next `dvc repro` resumes from the last checkpoint.
-    killed = subprocess.Popen(["dvc", "repro"], cwd=work, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
+    killed = phase.popen(["dvc", "repro"], cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = work / "data/checkpoints/world_model.pt"
     deadline = time.monotonic() + 300
     while not checkpoint.exists() and killed.poll() is None and time.monotonic() < deadline:
@@ -61,8 +61,21 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     torch.load(checkpoint, weights_only=True)  # the checkpoint itself is whole: written aside, then renamed
     # SIGKILL may land inside a save and leave its <name>.tmp-<pid>; the next run sweeps such files away.
 
-    resumed = _sh(["dvc", "repro"], work, env)
+    # the whole rest of the DAG in one command, beside the rest of the suite: 600 s was too short on a busy machine
+    resumed = phase.run(["dvc", "repro"], work, env, timeout=1800)
     assert "resuming from data/checkpoints/world_model.pt at step" in resumed.stdout + resumed.stderr
+    # the no-op run: before the assertions on the outputs, which it does not touch (it runs no stage)
+    second = phase.run(["dvc", "repro"], work, env)
+    return {"work": work, "env": env, "params": params, "second": second}
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_tiny_pipeline, lane="pipeline")  # the longest: a lane of its own
+def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
+    done = background.result()
+    work, env, params = done["work"], done["env"], done["params"]
+    print(f"\ntiny pipeline's dvc repro runs (in the background): {background.seconds:.0f} s")
+    checkpoint = work / "data/checkpoints/world_model.pt"
     assert not checkpoint.exists()  # removed once the model is written
     assert not list((work / "data").rglob("*.tmp-*")), "a partial file was left behind"
     play = json.loads((work / "data/metrics/play.json").read_text())
@@ -134,7 +147,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
         assert all(block["skills"][s][split]["episodes"] == 3 for s in block["skills"] for split in ("train", "heldout"))
     assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
 
-    second = _sh(["dvc", "repro"], work, env)
+    second = done["second"]
     assert "Data and pipelines are up to date" in second.stdout
     assert "Running stage" not in second.stdout
 

@@ -7,13 +7,14 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import mlflow
 import pytest
 
+from conftest import Phase
 from diwa.config import TrackingConfig
 from diwa.tracking import (HOST_TAG, KILLED_TAG, PID_TAG, PROCESS_START_TAG, STALE_AFTER_S, close_stale_runs,
                            ensure_experiment, flatten, init_store, process_tags, stage_run, tracking_uri)
@@ -58,8 +59,9 @@ def _client(repo: Path) -> mlflow.MlflowClient:
     return mlflow.MlflowClient(tracking_uri=f"sqlite:///{repo.resolve()}/mlflow.db")
 
 
-def _stage_process(root: Path, name: str, hold_s: float = 0.0) -> subprocess.Popen[str]:
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+def _stage_process(root: Path, name: str, hold_s: float = 0.0,
+                   environ: Mapping[str, str] | None = None) -> subprocess.Popen[str]:
+    env = {k: v for k, v in (os.environ if environ is None else environ).items() if k != "MLFLOW_TRACKING_URI"}
     return subprocess.Popen([sys.executable, "-c", STAGE_PROCESS, str(root), name, str(hold_s)],
                             env={**env, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
@@ -207,8 +209,10 @@ def test_flatten() -> None:
     assert flatten({"a": {"b": 1}}, sep="/") == {"a/b": 1}
 
 
-def test_processes_starting_at_once_on_a_fresh_sqlite_store_all_log_their_run(tmp_path: Path) -> None:
-    procs = [_stage_process(tmp_path, f"s{i}") for i in range(4)]
+def _race(tmp_path: Path, phase: Phase) -> list[tuple[int, str]]:
+    """Four stage processes started at once on a store none has created yet, in the background while the other
+    tests run: each one's exit status and output."""
+    procs = [_stage_process(tmp_path, f"s{i}", environ=phase.environ) for i in range(4)]
     try:
         for i in range(4):
             _wait_for(tmp_path / f"ready-s{i}", procs)
@@ -219,9 +223,14 @@ def test_processes_starting_at_once_on_a_fresh_sqlite_store_all_log_their_run(tm
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    failed = [out.strip().splitlines()[-3:] for p, out in zip(procs, outputs) if p.returncode != 0]
+    return [(p.returncode, out) for p, out in zip(procs, outputs)]
+
+
+@pytest.mark.background.with_args(_race)
+def test_processes_starting_at_once_on_a_fresh_sqlite_store_all_log_their_run(background: Phase) -> None:
+    failed = [out.strip().splitlines()[-3:] for rc, out in background.result() if rc != 0]
     assert not failed, failed
-    runs = _race_runs(tmp_path)
+    runs = _race_runs(background.work)
     assert sorted(r.info.run_name for r in runs) == [f"race@s{i}" for i in range(4)]
     assert {r.info.status for r in runs} == {"FINISHED"}
 

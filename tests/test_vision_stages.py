@@ -10,7 +10,7 @@ import mlflow
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import REPO, Phase, subprocess_env
 from diwa.data.hdf5 import EpisodeReader
 
 VISION = {
@@ -23,19 +23,27 @@ VISION = {
 }
 
 
-@pytest.mark.slow
-def test_vision_world_model_trains_and_encodes(tmp_path: Path, run_env: dict[str, str]) -> None:
+def _vision_stages(tmp_path: Path, phase: Phase) -> dict[str, str]:
+    """The four stages, one process each, in the background while the other tests run."""
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     for section, values in VISION.items():
         params[section].update(values)
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
-    env = dict(run_env, DVC_ROOT=str(tmp_path))
+    env = dict(subprocess_env(tmp_path, phase.environ), DVC_ROOT=str(tmp_path))
     for stage in (["collect_play"], ["collect_demos", "--skill", "turn_on_led"], ["train_world_model"],
                   ["encode_demos", "--skill", "turn_on_led"]):
-        proc = subprocess.run([sys.executable, "-m", f"stages.{stage[0]}", *stage[1:], "--params", str(path)],
-                              cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, f"{stage}: {proc.stderr[-2000:]}"
+        proc = phase.popen([sys.executable, "-m", f"stages.{stage[0]}", *stage[1:], "--params", str(path)],
+                           cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, f"{stage}: {err[-2000:]}"
+    return env
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_vision_stages)
+def test_vision_world_model_trains_and_encodes(background: Phase) -> None:
+    env, tmp_path = background.result(), background.work
     with EpisodeReader(tmp_path / "data/play.hdf5", required_obs=["rgb_static", "rgb_gripper"]) as reader:
         assert reader.episode(0).obs["rgb_static"].shape == (40, 32, 32, 3)
     metrics = json.loads((tmp_path / "data/metrics/world_model.json").read_text())
