@@ -7,9 +7,10 @@ device: cpu            # cpu | cuda | cuda:N | mps | auto
 
 env:
   name: playtable      # a registered name, or "package.module:register" to load another env
-  obs_keys: [proprio, scene, blocks]  # recorded: any of proprio, scene, blocks, rgb_static, rgb_gripper
+  obs_keys: [proprio, scene, blocks]  # recorded: any the env declares (playtable: proprio, scene, blocks, rgb_static, rgb_gripper)
   image_size: 64       # side of the rgb_* images in pixels
-  frame_skip: 20       # physics steps (2 ms each) per env step: 25 Hz control
+  options:             # the env factory's own settings (checked by its spec; playtable: frame_skip)
+    frame_skip: 20     # physics steps (2 ms each) per env step: 25 Hz control
   render_backend: auto # auto | osmesa | egl | glfw (only for rgb_* keys and rendered rollouts)
 
 play:
@@ -23,7 +24,7 @@ play:
     jitter_std: 0.3    # std of that noise
 
 demos:
-  skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
+  skills: &skills [open_drawer, close_drawer, move_slider_left, move_slider_right,
            turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]
   episodes: 50         # demonstrations per skill
   max_steps: 72        # step limit of a demonstration
@@ -176,8 +177,7 @@ finetune:              # PPO over the denoising chain, in imagination (no simula
   critic_warmup_iters: 2  # iterations training only the critic
 
 online:                # the online DPPO baseline: finetune's PPO in the real simulator, the oracle as reward
-  skills: [open_drawer, close_drawer, move_slider_left, move_slider_right,
-           turn_on_lightbulb, turn_off_lightbulb, turn_on_led, turn_off_led]  # [] to skip (~1 min per skill)
+  skills: *skills      # demos.skills (a YAML alias, so DVC's matrix follows it); [] to skip (~1 min per skill)
   iterations: 40       # x envs x finetune.steps_per_iter chunks of 4 actions: ~29k env steps
   envs: 10             # real envs stepped in parallel (the perfect-model ceiling: envs 200, iterations 20)
 

@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("collect_demos", repo_root=root, cfg=params.tracking, params=section, skill=args.skill,
                    params_hash=phash) as run:
         stats, lengths = DemoStats(), []
-        attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
+        attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), **params.env.options}
         with EpisodeWriter(root / paths.demos(args.skill), kind="demos", env_name=spec.name,
                            skill=args.skill, params_hash=phash, attrs=attrs) as writer, progress() as bar:
             task = bar.add_task(f"demos {args.skill}", total=cfg.episodes)

@@ -25,7 +25,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     with stage_run("collect_play", repo_root=root, cfg=params.tracking, params=section, params_hash=phash) as run:
         tracked_keys = {key for key, _ in spec.tracked_objects.values()}
         tracked_obs: list[dict[str, np.ndarray]] = []  # vector keys only, for the motion statistics
-        attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), "frame_skip": params.env.frame_skip}
+        attrs = {"seed": params.seed, "obs_keys": list(params.env.obs_keys), **params.env.options}
         with EpisodeWriter(root / paths.PLAY, kind="play", env_name=spec.name, params_hash=phash,
                            attrs=attrs) as writer, progress() as bar:
             task = bar.add_task("play episodes", total=params.play.episodes)

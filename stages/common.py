@@ -55,8 +55,7 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
         from diwa.envs.rendering import select_backend
 
         select_backend(env_cfg.render_backend)
-    return spec.make_env(obs_keys=env_cfg.obs_keys, image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip,
-                         **kwargs)
+    return spec.make_env(obs_keys=env_cfg.obs_keys, image_size=env_cfg.image_size, **env_cfg.options, **kwargs)
 
 
 def read_metrics(root: Path, rel: str, stage: str) -> dict[str, Any] | None:

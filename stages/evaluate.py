@@ -22,6 +22,7 @@ import torch
 from diwa import paths
 from diwa.compare import register_policy
 from diwa.config import load_stage_params, params_hash, resolve_device
+from diwa.errors import ConfigError
 from diwa.evaluation import EvalResult, evaluate_from_starts, imagination_calibration
 from diwa.evaluation.rollout import rollout_strip
 from diwa.guards import CheckpointError, rerun_hint
@@ -49,6 +50,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         select_backend(params.env.render_backend)
     spec = skill_spec(params.env.name, skill)
+    if cfg.render_episodes > 0 and not spec.cameras:
+        raise ConfigError(f"evaluate.render_episodes: env {spec.name!r} declares no cameras to render (set it to 0)")
+    camera = spec.cameras[0] if spec.cameras else ()  # the env's first declared camera renders the strips
     device = resolve_device(params.device)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
@@ -70,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             task = bar.add_task(f"evaluate {skill} {name}", total=cfg.episodes)
             start = time.perf_counter()
             result = evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=params.seed,
-                                          render_episodes=cfg.render_episodes,
+                                          render_episodes=cfg.render_episodes, camera=camera,
                                           on_batch=lambda n, t=task: bar.advance(t, n))
             summary = {**result.summary(), "seconds": time.perf_counter() - start,
                        "per_episode_success": [bool(s) for s in result.successes]}

@@ -86,6 +86,7 @@ def register() -> EnvSpec:
         skills=SKILLS,
         make_expert=lambda skill, env, rng, noise: GoRight(rng, noise),
         make_play_agent=lambda rng, noise: Wander(rng, noise),
-        obs_keys=("proprio", "scene"),
+        obs_shapes={"proprio": (2,), "scene": (2,)},
+        oracle_keys=("scene",),
         tracked_objects={"point_x": ("scene", slice(0, 1))},
     )

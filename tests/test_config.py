@@ -51,9 +51,55 @@ def test_wrong_type_names_path_and_expected(tmp_path: Path) -> None:
 
 def test_bad_literal_lists_allowed_values(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as e:
+        load_params(_write(tmp_path, {"policy": {"backbone": "cnn"}}))
+    assert "policy.backbone: must be one of 'mlp', 'unet1d', 'transformer', 'gaussian', got 'cnn'" in str(e.value)
+
+
+def test_obs_keys_are_checked_against_the_env_spec(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as e:  # the env's declared observations, not a fixed list in config.py
         load_params(_write(tmp_path, {"env": {"obs_keys": ["depth"]}}))
-    assert ("env.obs_keys.0: must be one of 'proprio', 'scene', 'blocks', 'rgb_static', 'rgb_gripper', got 'depth'"
-            in str(e.value))
+    assert ("env.obs_keys: 'depth' not among the observations of env 'playtable' "
+            "(valid: proprio, scene, blocks, rgb_static, rgb_gripper)") in str(e.value)
+    with pytest.raises(ConfigError, match=r"dynamics\.keys: 'rgb_static' not among the vector observations of env "
+                                          r"'playtable' \(valid: proprio, scene, blocks\)"):
+        load_params(REPO_PARAMS, ["dynamics.keys=[proprio, rgb_static]"])
+    with pytest.raises(ConfigError, match=r"gate\.scene_key: 'state' not among the vector observations"):
+        load_params(REPO_PARAMS, ["gate.scene_key=state"])
+    external = load_params(REPO_PARAMS, ["env.name=external_env:register", "env.obs_keys=[proprio, scene]",
+                                         "env.options={}", "play.agent_options={}", "dynamics.keys=[scene]",
+                                         "world_model.obs_keys=[scene]"])
+    assert external.env.obs_keys == ["proprio", "scene"] and external.env.options == {}  # no options model: as given
+    with pytest.raises(ConfigError, match=r"env\.obs_keys: 'blocks' not among the observations of env 'point_reach' "
+                                          r"\(valid: proprio, scene\)"):
+        load_params(REPO_PARAMS, ["env.name=external_env:register", "play.agent_options={}"])
+
+
+def test_env_options_are_the_env_factorys_and_hash_as_before(tmp_path: Path) -> None:
+    params = load_params(REPO_PARAMS)
+    assert params.env.options == {"frame_skip": 20}
+    # hashes inside recorded data (play.hdf5's params_hash) see options flat, as the section was before env.options
+    flat = {"name": "playtable", "obs_keys": ["proprio", "scene", "blocks"], "image_size": 64, "frame_skip": 20,
+            "render_backend": "auto"}
+    assert params.env.hash_view() == flat
+    assert params_hash(params, ["env"]) == "c5aa2b53b687"  # the hash dvc.lock's latents/play.hdf5 was written with
+    assert load_params(REPO_PARAMS, ["env.options={}"]).env.options == {"frame_skip": 20}  # defaults filled in
+    assert load_params(REPO_PARAMS, ["env.options.frame_skip=5"]).env.options == {"frame_skip": 5}
+    with pytest.raises(ConfigError, match=r"env\.options\.frame_skip: must be >= 1, got 0"):
+        load_params(REPO_PARAMS, ["env.options.frame_skip=0"])
+    with pytest.raises(ConfigError, match=r"env\.options\.substeps: unknown key \(allowed: frame_skip\)"):
+        load_params(REPO_PARAMS, ["env.options.substeps=3"])
+    with pytest.raises(ConfigError, match=r"env: frame_skip moved to env\.options\.frame_skip"):
+        load_params(_write(tmp_path, {"env": {"frame_skip": 20}}))
+
+
+def test_online_skills_follow_demos_skills_unless_set(tmp_path: Path) -> None:
+    narrowed = load_params(REPO_PARAMS, ["demos.skills=[open_drawer]", "online.skills=null"])
+    assert narrowed.online.skills == ["open_drawer"]
+    unset = _write(tmp_path, {"demos": {"skills": ["turn_on_led"]}, "online": {"skills": None}})
+    assert load_params(unset).online.skills == ["turn_on_led"]
+    assert load_params(REPO_PARAMS, ["online.skills=[]"]).online.skills == []
+    text = REPO_PARAMS.read_text()  # DVC's finetune_online matrix reads the alias of demos.skills
+    assert "skills: &skills [" in text and "skills: *skills" in text
 
 
 def test_one_line_per_problem(tmp_path: Path) -> None:
@@ -243,6 +289,10 @@ def test_seeds_must_be_a_non_empty_list_of_distinct_seeds(tmp_path: Path, seeds:
     assert load_params(REPO_PARAMS).seeds == [0]
 
 
+DERIVED = {"env.options": {"frame_skip": 20},  # {} completed by PlayTableOptions' defaults
+           "online.skills": DemosConfig().skills}  # null: demos.skills
+
+
 def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
     """params.yaml is the default run: every section model carries the same defaults, and no key is left out."""
     from pydantic_core import PydanticUndefined
@@ -260,6 +310,8 @@ def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
         if info.default is PydanticUndefined and info.default_factory is None:
             continue  # required: params.yaml alone says it
         default = info.default_factory() if info.default_factory is not None else info.default
+        if key in DERIVED:  # a default completed on load: what it loads as is params.yaml's value
+            default = DERIVED[key]
         if default != where[name]:
             differ.append(f"{key}: pydantic {default!r}, params.yaml {where[name]!r}")
     assert not differ, "\n".join(differ)
@@ -338,11 +390,12 @@ def test_another_envs_agent_options_follow_its_own_model(monkeypatch: pytest.Mon
 
     external = registry.get_env_spec("external_env:register")
     assert external.play_options is None
-    params = load_params(REPO_PARAMS, ["env.name=external_env:register", "play.agent_options={}",
+    params = load_params(REPO_PARAMS, ["env.name=external_env:register", "env.obs_keys=[proprio, scene]",
+                                       "play.agent_options={}",
                                        "play.agent_options.mood=restless"])
     assert params.play.agent_options == {"mood": "restless"}  # unchecked, handed to the agent as given
     monkeypatch.setitem(registry._REGISTRY, "wander", dataclasses.replace(external, play_options=WanderOptions))
-    params = load_params(REPO_PARAMS, ["env.name=wander", "play.agent_options={speed: 2}"])
+    params = load_params(REPO_PARAMS, ["env.name=wander", "env.obs_keys=[scene]", "play.agent_options={speed: 2}"])
     assert params.play.agent_options == {"speed": 2.0}
     with pytest.raises(ConfigError, match=r"play\.agent_options\.fumble_prob: unknown key \(allowed: speed\)"):
-        load_params(REPO_PARAMS, ["env.name=wander", "play.agent_options={fumble_prob: 0.3}"])
+        load_params(REPO_PARAMS, ["env.name=wander", "env.obs_keys=[scene]", "play.agent_options={fumble_prob: 0.3}"])

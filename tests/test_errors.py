@@ -99,7 +99,7 @@ def test_experts_json_last_line(run_env: dict[str, str]) -> None:
     params = load_stage_params(REPO / "params.yaml", ["env", "demos"], [])
     spec = get_env_spec(params.env.name)
     env = spec.make_env(obs_keys=[k for k in params.env.obs_keys if not k.startswith("rgb_")],
-                        image_size=params.env.image_size, frame_skip=params.env.frame_skip)
+                        image_size=params.env.image_size, **params.env.options)
     expected = expert_success_rates(spec, env, skills, episodes=2, max_steps=params.demos.max_steps, seed=7,
                                     noise=params.demos.expert_noise)
     assert list(rates) == skills and rates == expected

@@ -14,6 +14,7 @@ import torch
 from conftest import REPO
 from diwa.cli import main
 from diwa.config import PolicyConfig, WorldModelConfig
+from diwa.envs import get_env_spec
 from diwa.envs.playtable import PlayTableEnv
 from diwa.evaluation import EvalResult
 from diwa.evaluation.rollout import render_views
@@ -75,9 +76,10 @@ def test_render_views_left_half_is_the_first_camera() -> None:
     np.testing.assert_array_equal(frame[:, 32:], gripper)
     np.testing.assert_array_equal(render_views(env, ["gripper_cam", "static_cam"])[:, :32], gripper)
     np.testing.assert_array_equal(render_views(env, "static_cam"), static)  # one camera: as before
-    check_cameras(env, ["gripper_cam"])
+    cameras = get_env_spec("playtable").cameras
+    check_cameras(cameras, ["gripper_cam"])
     with pytest.raises(RolloutError, match=r"--cameras: unknown camera 'top_cam' \(this env has: .*static_cam"):
-        check_cameras(env, ["static_cam", "top_cam"], key="--cameras")
+        check_cameras(cameras, ["static_cam", "top_cam"], key="--cameras")
     env.close()
 
 

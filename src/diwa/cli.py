@@ -51,7 +51,7 @@ def cmd_experts(args: argparse.Namespace) -> None:
     noise = args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.1)
     max_steps = demos_cfg.max_steps if demos_cfg else 72
     env = spec.make_env(obs_keys=[k for k in env_cfg.obs_keys if not k.startswith("rgb_")] or ["proprio"],
-                        image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip)
+                        image_size=env_cfg.image_size, **env_cfg.options)
     console = Console(stderr=True)
     with console.status("running experts") as status:
         done = {"n": 0}
@@ -112,7 +112,6 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     if args.fps <= 0:
         raise ConfigError(f"--fps: must be positive, got {args.fps}")
     video = check_video_path(args.video) if args.video else None
-    cameras = args.cameras or list(watch.DEFAULT_CAMERAS)
     if args.model:
         watch.parse_model_ref(args.model)  # a malformed reference fails before anything loads
     if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
@@ -123,6 +122,7 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     root = Path(args.params).resolve().parent
     render = video is not None or args.mlflow
     spec = watch.skill_env_spec(params.env, args.skill, render, key="--skill")
+    cameras = args.cameras or list(spec.cameras)  # default: every camera the env declares, left to right
     device = resolve_device(params.device)
     if args.model:
         uri = tracking_uri(root, params.tracking.tracking_uri)
@@ -139,11 +139,12 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     envs = watch.make_envs(spec, params.env, args.skill, list(featurizer.model.obs_shapes),
                            min(params.evaluate.num_envs, args.episodes))
     if render:
-        watch.check_cameras(envs[0], cameras, key="--cameras")
+        watch.check_cameras(spec.cameras, cameras, key="--cameras")
     print(f"{source} on {args.skill}: {args.episodes} episode(s) from start seed {start} "
           f"(--start-seed {start} repeats them), at most {params.evaluate.max_steps} steps each", flush=True)
     result = watch.watch_policy(envs, policy, featurizer, skill=args.skill, start_seed=start, episodes=args.episodes,
-                                max_steps=params.evaluate.max_steps, cameras=cameras, record=record)
+                                max_steps=params.evaluate.max_steps, cameras=cameras, record=record,
+                                known_cameras=spec.cameras)
     for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
         print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
     summary = result.summary()
@@ -196,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=int, metavar="N", help=f"episodes in the video, the first N (default: all, at most "
                    f"{RECORD_AT_MOST}: a frame at scale 4 is 0.4 MB in memory)")
     p.add_argument("--cameras", nargs="+", metavar="CAMERA", help="cameras side by side in the video, left to right "
-                   "(default: PlayTable's static_cam gripper_cam)")
+                   "(default: every camera the env declares; PlayTable: static_cam gripper_cam)")
     p.add_argument("--scale", type=int, default=4, metavar="N", help="upscale each rendered pixel to NxN in the "
                    "video (default 4)")
     p.add_argument("--fps", type=float, default=25.0, help="video frames per second (default 25, real time)")

@@ -29,7 +29,7 @@ def _unique(values: list[Any]) -> list[Any]:
     return values
 
 
-ObsKey = Literal["proprio", "scene", "blocks", "rgb_static", "rgb_gripper"]
+ObsKey = Annotated[str, Field(min_length=1)]  # an observation key of the env: checked against its spec on load
 SKILLS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb",
           "turn_off_lightbulb", "turn_on_led", "turn_off_led"]  # PlayTable's eight, the default of every skill list
 Unique = AfterValidator(_unique)
@@ -65,11 +65,19 @@ class EnvConfig(_Section):
 
     name: str = Field("playtable", description="Registered env name, or 'package.module:function' to import one.")
     obs_keys: Annotated[list[ObsKey], Unique] = Field(
-        ["proprio", "scene", "blocks"], min_length=1, description="Observation keys recorded in the datasets.")
+        ["proprio", "scene", "blocks"], min_length=1, description="Observation keys recorded in the datasets "
+                                                                  "(checked against the env's declared ones).")
     image_size: int = Field(64, ge=16, le=256, description="Side of the square RGB images in pixels.")
-    frame_skip: int = Field(20, ge=1, description="Physics steps (2 ms each) per env step.")
+    options: dict[str, Any] = Field(
+        {}, description="Keyword settings of the env's factory, checked and completed with their defaults by the "
+                        "env spec's env_options model (playtable's: diwa.envs.registry.PlayTableOptions, frame_skip).")
     render_backend: Literal["auto", "osmesa", "egl", "glfw"] = Field(
         "auto", description="MuJoCo offscreen rendering backend (used only for rgb_* keys).")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        return _reject_moved(data, {"frame_skip": "env.options.frame_skip (an option of playtable)"})
 
     @field_validator("name")
     @classmethod
@@ -78,6 +86,18 @@ class EnvConfig(_Section):
             raise ValueError(f"expected a registered env name or 'package.module:function', got {v!r}")
         return v
 
+    @field_validator("options")
+    @classmethod
+    def _check_options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        clash = sorted(set(v) & set(cls.model_fields))
+        if clash:
+            raise ValueError(f"{', '.join(clash)}: a key of env itself, not an option of the env's factory")
+        return v
+
+    def hash_view(self) -> dict[str, Any]:
+        """The section as params hashes see it: options flat beside the other keys (as before env.options)."""
+        dump = self.model_dump(mode="json")
+        return {**{k: v for k, v in dump.items() if k != "options"}, **dump["options"]}
 
 
 class PlayConfig(_Section):
@@ -314,7 +334,8 @@ class ImaginationConfig(_Section):
 class OnlineConfig(_Section):
     """The online DPPO baseline: the finetune section's PPO in the real simulator, with the skill's oracle reward."""
 
-    skills: list[str] = Field(SKILLS, description="Skills that get the online baseline (empty: none).")
+    skills: list[str] | None = Field(None, description="Skills that get the online baseline (empty: none; null: "
+                                     "demos.skills). params.yaml aliases demos.skills, which DVC's matrix reads.")
     iterations: int = Field(40, ge=1, description="PPO iterations (the finetune section's other settings apply).")
     envs: int = Field(10, ge=1, description="Real envs stepped in parallel: envs x finetune.steps_per_iter chunks "
                       "per iteration.")
@@ -445,6 +466,8 @@ class Params(_Section):
             raise ValueError(f"finetune.ft_denoising_steps ({self.finetune.ft_denoising_steps}) must be <= "
                              f"policy.denoising_steps ({self.policy.denoising_steps})")
         self.gate.check_apart_from(self.evaluate)
+        if self.online.skills is None:
+            self.online.skills = list(self.demos.skills)
         outside = [s for s in self.online.skills if s not in self.demos.skills]
         if outside:
             raise ValueError(f"online.skills {outside} are not in demos.skills: the online baseline starts from "
@@ -640,32 +663,62 @@ def _load(path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseM
 
 
 def _validate(data: dict[str, Any], path: Path, model: type[BaseModel], overrides: Sequence[str]) -> BaseModel:
-    """Apply overrides to `data` against `model`, validate it, then check play.agent_options against env."""
+    """Apply overrides to `data` against `model`, validate it, then check it against the env's spec."""
     for ov in overrides:
         _apply_override(data, model, ov)
     try:
         params = model.model_validate(data)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, str(path), model)) from None
-    _check_agent_options(params, path)
+    _check_against_env(params, path)
     return params
 
 
-def _check_agent_options(params: BaseModel, path: Path) -> None:
-    """With env and play loaded, validate play.agent_options by the env's play_options model (if it has one)."""
+def _check_against_env(params: BaseModel, path: Path) -> None:
+    """With env loaded: check every observation key against the env's spec, complete env.options by its model,
+    and (with play loaded too) validate play.agent_options by the env's play_options model (if it has one)."""
     env, play = getattr(params, "env", None), getattr(params, "play", None)
-    if not isinstance(env, EnvConfig) or not isinstance(play, PlayConfig):
+    if not isinstance(env, EnvConfig):
         return
-    from diwa.envs.registry import play_options_model
+    from diwa.envs.contract import check_obs_keys
+    from diwa.envs.registry import get_env_spec
 
-    options = play_options_model(env.name)
-    if options is None:
+    spec = get_env_spec(env.name)
+    for where, keys, vector_only in _obs_key_fields(params):
+        check_obs_keys(spec, keys, f"{path}: {where}", vector_only=vector_only)
+    if spec.env_options is not None:
+        try:
+            checked = spec.env_options.model_validate(env.options)
+        except ValidationError as e:
+            raise ConfigError(format_validation_error(e, str(path), spec.env_options, prefix=("env", "options"))) \
+                from None
+        env.options = checked.model_dump(mode="json")  # every option, defaults filled: hashes see the same dict
+    if not isinstance(play, PlayConfig) or spec.play_options is None:
         return
+    options = spec.play_options
     try:
         checked = options.model_validate(play.agent_options)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, str(path), options, prefix=("play", "agent_options"))) from None
     play.agent_options = checked.model_dump(mode="json", exclude_unset=True)  # the keys given, as the model types them
+
+
+def _obs_key_fields(params: BaseModel) -> list[tuple[str, list[str], bool]]:
+    """(dotted key, the observation keys it names, vector keys only?) for every loaded section that names some."""
+    found: list[tuple[str, list[str], bool]] = [("env.obs_keys", params.env.obs_keys, False)]
+    wm, dyn, clf = (getattr(params, s, None) for s in ("world_model", "dynamics", "classifier"))
+    imagination, gate = getattr(params, "imagination", None), getattr(params, "gate", None)
+    if isinstance(wm, WorldModelConfig):
+        found.append(("world_model.obs_keys", wm.obs_keys, False))
+    if isinstance(dyn, DynamicsConfig):
+        found.append(("dynamics.keys", dyn.keys, True))
+    if isinstance(clf, ClassifierConfig) and clf.decoded_keys:
+        found.append(("classifier.decoded_keys", clf.decoded_keys, True))
+    if isinstance(imagination, ImaginationConfig):
+        found.append(("imagination.support_key", [imagination.support_key], True))
+    if isinstance(gate, GateConfig):
+        found += [("gate.position_key", [gate.position_key], True), ("gate.scene_key", [gate.scene_key], True)]
+    return found
 
 
 def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequence[str] = ()) -> BaseModel:
@@ -732,7 +785,9 @@ def params_hash(params: BaseModel, sections: Sequence[str]) -> str:
         allowed = ", ".join(sorted(fields))
         raise ConfigError(f"unknown section(s) {', '.join(unknown)} (allowed: {allowed})")
     dump = params.model_dump(mode="json")
-    return _hash({"seed": params.seed, **{s: dump[s] for s in sections}})
+    views = {s: getattr(params, s).hash_view() if isinstance(getattr(params, s), EnvConfig) else dump[s]
+             for s in sections}
+    return _hash({"seed": params.seed, **views})
 
 
 def resolve_device(spec: str) -> torch.device:

@@ -7,3 +7,4 @@ JOINTS = ("drawer", "slider", "button", "switch")
 SCENE_INDEX = {"drawer": 0, "slider": 1, "button": 2, "switch": 3, "led": 4, "bulb": 5}
 SCENE_DIM = len(SCENE_INDEX)
 BLOCKS_DIM = 7 * len(BLOCKS)
+PROPRIO_DIM = 8  # ee xyz (3), palm roll/pitch/yaw (3), finger opening (1), commanded gripper (1)

@@ -7,15 +7,16 @@ from importlib import resources
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 
-from diwa.envs.layout import BLOCKS, BLOCKS_DIM, JOINTS, SCENE_DIM, SCENE_INDEX  # noqa: F401  SCENE_INDEX re-exported
+from diwa.envs.layout import BLOCKS, BLOCKS_DIM, JOINTS, PROPRIO_DIM, SCENE_DIM, SCENE_INDEX  # noqa: F401  re-exported
+from diwa.envs.mujoco_pin import require_mujoco
 from diwa.envs.skills import SKILLS
+
+mujoco = require_mujoco()  # the pinned version, or a ConfigError saying how to install it
 
 ASSET = "playtable.xml"
 OBS_KEYS = ("proprio", "scene", "blocks", "rgb_static", "rgb_gripper")
-PROPRIO_DIM = 8  # ee xyz (3), palm roll/pitch/yaw (3), finger opening (1), commanded gripper (1)
 
 MAX_TRANSLATION = 0.02  # metres per env step at |action| = 1
 MAX_ROTATION = 0.1      # radians per env step at |action| = 1

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from diwa.envs.contract import check_spec
 from diwa.errors import ConfigError
 
 
@@ -28,11 +29,12 @@ class SkillSpec(Protocol):
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """What an environment supplies to diwa.
+    """What an environment supplies to diwa (the contract: diwa.envs.contract.DiwaEnv and docs/envs.md).
 
-    `make_env(obs_keys, image_size, frame_skip, **kw)` returns a gymnasium env whose `reset` accepts
-    `options={"skill": name}` (meet the precondition) and whose `info["success"]` is the oracle when a
-    skill is set; the env also offers `get_state()` / `set_state(state)` for exact replay.
+    `make_env(obs_keys, image_size, skill=None, **options)` returns a gymnasium env (`options`: params
+    env.options, checked by `env_options` when params load) whose `reset` accepts `options={"skill": name}`
+    (meet the precondition) and `options={"state": s}`, whose `info["success"]` is the skill's oracle on
+    `oracle_keys`, and which offers `get_state()` / `set_state(state)` for exact replay.
     `make_expert(skill, env, rng, noise)` and `make_play_agent(rng, noise, **options)` return `Agent`s
     (`options`: params play.agent_options, the agent's own keyword settings). `play_options`, a pydantic
     model that forbids extra keys, checks those settings when params load; without one they pass unchecked.
@@ -43,9 +45,19 @@ class EnvSpec:
     skills: Mapping[str, SkillSpec]
     make_expert: Callable[[str, gym.Env, np.random.Generator, float], Agent]
     make_play_agent: Callable[..., Agent]
-    obs_keys: tuple[str, ...]
+    obs_shapes: Mapping[str, tuple[int, ...]]  # vector observation key -> shape, e.g. {"proprio": (8,)}
+    images: Mapping[str, str] = field(default_factory=dict)  # image observation key -> the camera rendering it
+    cameras: tuple[str, ...] = ()  # what render_camera accepts; the first renders evaluation strips
+    oracle_keys: tuple[str, ...] | None = None  # vector keys the oracles read, concatenated (None: every one)
     tracked_objects: Mapping[str, tuple[str, slice]] = field(default_factory=dict)  # name -> (obs key, slice)
     play_options: type[BaseModel] | None = None  # the model of params play.agent_options (None: a plain dict)
+    env_options: type[BaseModel] | None = None  # the model of params env.options (None: a plain dict)
+    packages: tuple[str, ...] = ()  # distributions whose versions are part of the env (recorded by env_info)
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        """Every observation key the env offers: the vector keys, then the image keys."""
+        return (*self.obs_shapes, *self.images)
 
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
@@ -81,34 +93,66 @@ class PlayAgentOptions(BaseModel):
         return v
 
 
+class PlayTableOptions(BaseModel):
+    """PlayTable's env.options: the keyword settings of diwa.envs.playtable.PlayTableEnv, with its defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frame_skip: int = Field(20, ge=1, description="Physics steps (2 ms each) per env step: 20 is 25 Hz control.")
+
+
 _REGISTRY: dict[str, EnvSpec] = {}
 
 
 def register(spec: EnvSpec) -> EnvSpec:
-    """Add (or replace) an environment under `spec.name`."""
+    """Add (or replace) an environment under `spec.name`, after checking its declarations (a ConfigError)."""
+    check_spec(spec)
     _REGISTRY[spec.name] = spec
     return spec
 
 
+def _make_playtable(obs_keys: Any = ("proprio", "scene", "blocks"), image_size: int = 64, **kwargs: Any) -> gym.Env:
+    """PlayTableEnv, imported here so that the spec exists without MuJoCo (the pin is checked on import)."""
+    from diwa.envs.playtable import PlayTableEnv
+
+    return PlayTableEnv(obs_keys=obs_keys, image_size=image_size, **kwargs)
+
+
+def _playtable_expert(skill: str, env: gym.Env, rng: np.random.Generator, noise: float) -> Agent:
+    from diwa.envs import experts
+
+    return experts.make_expert(skill, env.unwrapped, rng, noise)
+
+
+def _playtable_play_agent(rng: np.random.Generator, noise: float, **options: Any) -> Agent:
+    from diwa.envs import play
+
+    return play.PlayAgent(rng, noise, **options)
+
+
 def _playtable() -> EnvSpec:
-    from diwa.envs import experts, layout, play, playtable, skills
+    from diwa.envs import layout, skills
 
     tracked = {name: ("scene", slice(i, i + 1)) for name, i in layout.SCENE_INDEX.items()}
     tracked.update({name: ("blocks", slice(7 * i, 7 * i + 3)) for i, name in enumerate(layout.BLOCKS)})
     return EnvSpec(
         name="playtable",
-        make_env=playtable.PlayTableEnv,
+        make_env=_make_playtable,
         skills=skills.SKILLS,
-        make_expert=lambda skill, env, rng, noise: experts.make_expert(skill, env.unwrapped, rng, noise),
-        make_play_agent=lambda rng, noise, **options: play.PlayAgent(rng, noise, **options),
-        obs_keys=playtable.OBS_KEYS,
+        make_expert=_playtable_expert,
+        make_play_agent=_playtable_play_agent,
+        obs_shapes={"proprio": (layout.PROPRIO_DIM,), "scene": (layout.SCENE_DIM,), "blocks": (layout.BLOCKS_DIM,)},
+        images={"rgb_static": "static_cam", "rgb_gripper": "gripper_cam"},
+        cameras=("static_cam", "gripper_cam"),
+        oracle_keys=("scene",),
         tracked_objects=tracked,
         play_options=PlayAgentOptions,
+        env_options=PlayTableOptions,
+        packages=("mujoco",),
     )
 
 
 _BUILTIN: dict[str, Callable[[], EnvSpec]] = {"playtable": _playtable}
-_BUILTIN_PLAY_OPTIONS: dict[str, type[BaseModel]] = {"playtable": PlayAgentOptions}  # known without building the env
 
 
 def get_env_spec(name: str) -> EnvSpec:
@@ -129,15 +173,22 @@ def get_env_spec(name: str) -> EnvSpec:
     spec = factory()
     if not isinstance(spec, EnvSpec):
         raise ConfigError(f"env.name: {name!r} returned {type(spec).__name__}, expected diwa.envs.EnvSpec")
+    check_spec(spec)
     _REGISTRY[name] = spec
     return spec
 
 
 def play_options_model(name: str) -> type[BaseModel] | None:
-    """The model of play.agent_options for env `name` (None: a plain dict); a built-in env is not built (no MuJoCo)."""
-    if name not in _REGISTRY and name in _BUILTIN_PLAY_OPTIONS:
-        return _BUILTIN_PLAY_OPTIONS[name]
+    """The model of play.agent_options for env `name` (None: a plain dict); building a spec imports no MuJoCo."""
     return get_env_spec(name).play_options
+
+
+def env_module_file(name: str) -> str | None:
+    """The source file of an imported env's factory module ('package.module:function'), None for a built-in."""
+    if ":" not in name:
+        return None
+    module = importlib.import_module(name.split(":", 1)[0])
+    return getattr(module, "__file__", None)
 
 
 def check_skills(spec: EnvSpec, skills: list[str], key: str = "demos.skills") -> None:

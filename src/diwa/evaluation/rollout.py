@@ -121,12 +121,15 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
                     start_seeds: Sequence[int], max_steps: int, execute: int, obs_horizon: int = 1,
-                    render_episodes: int = 0, camera: Cameras = "static_cam",
+                    render_episodes: int = 0, camera: Cameras = (),
                     on_batch: Callable[[int], None] | None = None) -> EvalResult:
     """Roll `act` out from every seeded start (skill precondition met), len(envs) episodes at a time; the first
-    `render_episodes` are rendered from `camera` (several cameras: side by side in each frame)."""
+    `render_episodes` are rendered from `camera` (several cameras: side by side in each frame), one the env spec
+    declares (EnvSpec.cameras)."""
     if not envs:
         raise ValueError("evaluate_policy needs at least one env")
+    if render_episodes > 0 and not camera:
+        raise ValueError("evaluate_policy: render_episodes > 0 needs a camera (one of the env spec's cameras)")
     result = EvalResult()
     for lo in range(0, len(start_seeds), len(envs)):
         seeds = list(start_seeds[lo: lo + len(envs)])

@@ -19,7 +19,6 @@ from diwa.evaluation.rollout import EvalResult, evaluate_from_starts
 from diwa.evaluation.video import caption, framed, upscale
 from diwa.world_model.featurizer import Featurizer
 
-DEFAULT_CAMERAS = ("static_cam", "gripper_cam")  # PlayTable's overview and wrist cameras
 SUCCESS_RGB = (40, 200, 70)
 FAILURE_RGB = (220, 50, 40)
 
@@ -79,27 +78,18 @@ def skill_env_spec(env_cfg: EnvConfig, skill: str, render: bool, key: str = "ski
 
 def make_envs(spec: Any, env_cfg: EnvConfig, skill: str, obs_keys: Sequence[str], n: int) -> list[Any]:
     """`n` envs of `spec` for `skill` as params.env configures them, observing `obs_keys` (the world model's)."""
-    return [spec.make_env(obs_keys=list(obs_keys), image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip,
-                          skill=skill) for _ in range(n)]
+    return [spec.make_env(obs_keys=list(obs_keys), image_size=env_cfg.image_size, skill=skill, **env_cfg.options)
+            for _ in range(n)]
 
 
-def camera_names(env: Any) -> tuple[str, ...] | None:
-    """The named cameras of a MuJoCo env (its `model`), or None for an env that exposes no MjModel."""
-    model = getattr(env.unwrapped, "model", None)
-    if not hasattr(model, "ncam"):
-        return None
-    return tuple(model.camera(i).name for i in range(model.ncam))
-
-
-def check_cameras(env: Any, cameras: Sequence[str], key: str = "cameras") -> None:
-    """Raise a RolloutError naming the cameras `env` does not have (`key`: where the user gave them)."""
+def check_cameras(known: Sequence[str], cameras: Sequence[str], key: str = "cameras") -> None:
+    """Raise a RolloutError naming the `cameras` not among the env's declared `known` ones (`key`: where given)."""
     if not cameras:
         raise RolloutError(f"{key}: name at least one camera")
-    known = camera_names(env)
-    unknown = [c for c in cameras if known is not None and c not in known]
+    unknown = [c for c in cameras if c not in known]
     if unknown:
         raise RolloutError(f"{key}: unknown camera {', '.join(map(repr, unknown))} "
-                           f"(this env has: {', '.join(known or ())})")
+                           f"(this env has: {', '.join(known) or 'none'})")
 
 
 def check_policy_fits(policy: Any, featurizer: Featurizer, action_dim: int) -> None:
@@ -112,15 +102,16 @@ def check_policy_fits(policy: Any, featurizer: Featurizer, action_dim: int) -> N
 
 
 def watch_policy(envs: Sequence[Any], policy: Any, featurizer: Featurizer, *, skill: str, start_seed: int,
-                 episodes: int, max_steps: int, cameras: Sequence[str] = DEFAULT_CAMERAS,
-                 record: int = 0) -> EvalResult:
-    """`episodes` real episodes from starts start_seed + i, the first `record` rendered from `cameras` side by side."""
+                 episodes: int, max_steps: int, cameras: Sequence[str] = (), record: int = 0,
+                 known_cameras: Sequence[str] | None = None) -> EvalResult:
+    """`episodes` real episodes from starts start_seed + i, the first `record` rendered from `cameras` side by side
+    (checked against `known_cameras`, the env spec's, when given)."""
     if episodes < 1 or start_seed < 0 or max_steps < 1 or record < 0:
         raise RolloutError(f"episodes and max_steps must be >= 1, start_seed and record >= 0; got {episodes}, "
                            f"{max_steps}, {start_seed}, {record}")
     check_policy_fits(policy, featurizer, envs[0].action_space.shape[0])
     if record:
-        check_cameras(envs[0], cameras)
+        check_cameras(cameras if known_cameras is None else known_cameras, cameras)
     cfg = EvaluateConfig(episodes=episodes, start_seed=start_seed, max_steps=max_steps, num_envs=len(envs))
     return evaluate_from_starts(envs, policy, featurizer, skill=skill, cfg=cfg, seed=start_seed,
                                 render_episodes=record, camera=list(cameras))
