@@ -116,6 +116,7 @@ stages:
       - stages/encode_play.py
     params:
       - device
+      - env.name  # which observations the env's oracles read, kept beside the features
     outs:
       - data/latents/play.hdf5
     metrics:

@@ -128,13 +128,15 @@ def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, 
     """The `imagination` params' imagination of `skill` for `policy`, from this repo's classifier, demos and dynamics
     files (`dynamics_path`: another dynamics file, e.g. a candidate a bench screen scores)."""
     from diwa import paths
+    from diwa.envs import oracle_keys
     from diwa.imagination import build_imagination
 
     return build_imagination(cfg, model, success=spec.skills[skill].success,
                              classifier_path=str(root / paths.classifier(skill)),
                              dynamics_path=dynamics_path or str(root / paths.DYNAMICS), execute=policy.cfg.execute,
                              obs_horizon=policy.cfg.obs_horizon, device=policy.device,
-                             success_positions=demo_success_positions(cfg, root, skill))
+                             success_positions=demo_success_positions(cfg, root, skill),
+                             oracle_keys=oracle_keys(spec))
 
 
 def demo_success_positions(cfg: Any, root: Path, skill: str) -> Any:
@@ -157,10 +159,11 @@ def feature_reward(cfg: Any, imagination: Any, spec: Any, skill: str, root: Path
     if imagination.reward_fn is not None:
         return imagination.reward_fn
     from diwa import paths
+    from diwa.envs import oracle_keys
     from diwa.imagination import build_reward
 
     return build_reward(cfg.reward, imagination.model, spec.skills[skill].success,
-                        str(root / paths.classifier(skill)), device)
+                        str(root / paths.classifier(skill)), device, oracle_keys(spec))
 
 
 def save_figure(fig: Any, path: Path) -> None:

@@ -32,6 +32,7 @@ from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader, file_digest
 from diwa.data.labels import oracle_labels
+from diwa.envs import oracle_keys, oracle_view
 from diwa.reward import (LabelledFeatures, build_classifier, build_dataset, classification_metrics,
                          classifier_checkpoint, predict_probabilities, train_classifier)
 from diwa.reward.classifier import decoded_view
@@ -111,19 +112,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)
-    with EpisodeReader(root / paths.demos(skill), kind="demos", skill=skill, required_obs=["scene"]) as reader:
-        demo_scenes = [reader.episode(i).obs["scene"] for i in range(reader.num_episodes)]
+    keys = oracle_keys(spec)  # what the oracle reads ("scene" of PlayTable): its "scenes" are these concatenated
+    with EpisodeReader(root / paths.demos(skill), kind="demos", skill=skill, required_obs=list(keys)) as reader:
+        demo_scenes = [oracle_view(reader.episode(i).obs, keys) for i in range(reader.num_episodes)]
     with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill, required_obs=["features"]) as reader:
         demos = list(reader)
     if [len(s) for s in demo_scenes] != [d.length for d in demos]:
         raise ValueError(f"{paths.latents(skill)} does not match {paths.demos(skill)} episode for episode: "
                          "re-run encode_demos")
-    with EpisodeReader(root / paths.PLAY_LATENTS, kind="latents", required_obs=["features", "scene"]) as reader:
+    with EpisodeReader(root / paths.PLAY_LATENTS, kind="latents", required_obs=["features", *keys]) as reader:
         play = list(reader)
     oracle = spec.skills[skill]
-    play_labels = [oracle_labels(oracle, p.obs["scene"], np.stack([s[0] for s in demo_scenes])) for p in play]
+    play_scenes = [oracle_view(p.obs, keys) for p in play]
+    play_labels = [oracle_labels(oracle, scenes, np.stack([s[0] for s in demo_scenes])) for scenes in play_scenes]
     demo_feats, play_feats = [d.obs["features"] for d in demos], [p.obs["features"] for p in play]
-    play_scenes = [p.obs["scene"] for p in play]
     featurizer = Featurizer(load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")[0],
                             device)
 

@@ -2,6 +2,7 @@
 
   diwa experts --episodes N [--json]   success table of each skill's scripted expert
   diwa inspect FILE                    validate an HDF5 dataset and summarise it
+  diwa check-env [NAME]                check an environment against its EnvSpec and the env contract
   diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
   diwa rollout --policy PATH --skill S
                [--video OUT.gif]       watch a policy in the simulator: success per episode, a two-camera video
@@ -70,6 +71,73 @@ def cmd_experts(args: argparse.Namespace) -> None:
     Console().print(table)
     if args.json:
         print(json.dumps(rates))
+
+
+def cmd_check_env(args: argparse.Namespace) -> None:
+    """Build an env and check it against its EnvSpec and the contract: one PASS/FAIL line per check, exit 1 on a FAIL."""
+    import yaml
+
+    from diwa.config import EnvConfig, load_stage_params
+    from diwa.envs import get_env_spec
+    from diwa.envs.check import CheckSettings, check_env
+    from diwa.errors import ConfigError
+
+    for flag, value, low in (("--episodes", args.episodes, 1), ("--max-steps", args.max_steps, 1),
+                             ("--replay-steps", args.replay_steps, 1), ("--seed", args.seed, 0),
+                             ("--noise", args.noise, 0)):
+        if value is not None and value < low:
+            raise ConfigError(f"{flag}: must be >= {low}, got {value}")
+    if not 0.0 <= args.threshold <= 1.0:
+        raise ConfigError(f"--threshold: must be in [0, 1], got {args.threshold}")
+    env_cfg, demos_cfg = EnvConfig(), None
+    if Path(args.params).exists() and (args.name is None or args.name == _params_env_name(args.params)):
+        params = load_stage_params(args.params, ["env", "demos"], args.overrides)  # its env.options, checked
+        env_cfg, demos_cfg = params.env, params.demos
+    name = args.name or env_cfg.name
+    spec = get_env_spec(name)
+    options = dict(env_cfg.options) if name == env_cfg.name else {}
+    for item in args.options:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--option {item!r}: expected KEY=VALUE")
+        options[key] = yaml.safe_load(raw)
+    if spec.env_options is not None:
+        from pydantic import ValidationError
+
+        try:
+            options = spec.env_options.model_validate(options).model_dump(mode="json")
+        except ValidationError as e:
+            raise ConfigError(f"--option: {e.errors()[0]['loc'][0]}: {e.errors()[0]['msg']}") from None
+    if args.render:
+        from diwa.envs.rendering import select_backend
+
+        select_backend(env_cfg.render_backend)
+    settings = CheckSettings(
+        skills=args.skills, episodes=args.episodes,
+        max_steps=args.max_steps or (demos_cfg.max_steps if demos_cfg else 72),
+        expert_threshold=args.threshold, replay_steps=args.replay_steps, seed=args.seed,
+        noise=args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.0),
+        image_size=env_cfg.image_size, render=args.render, options=options)
+    print(f"check-env {name} (spec {spec.name!r}): skills {', '.join(args.skills or spec.skills)}", flush=True)
+    failed = 0
+    for result in check_env(spec, settings):
+        print(result.line(), flush=True)
+        failed += not result.ok
+    print(f"FAILED: {failed} check(s)" if failed else "OK: every check passed")
+    if failed:
+        sys.exit(1)
+
+
+def _params_env_name(path: str) -> str | None:
+    """params.yaml's env.name as written (None if unreadable), without validating anything."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    env = data.get("env") if isinstance(data, dict) else None
+    return env.get("name", "playtable") if isinstance(env, dict) else "playtable"
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
@@ -180,6 +248,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", default="params.yaml", help="params file for env settings (default params.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_experts)
+    p = sub.add_parser("check-env", help=cmd_check_env.__doc__, description=cmd_check_env.__doc__)
+    p.add_argument("name", nargs="?", help="a registered env or 'package.module:function' (default: params env.name, "
+                   "with its env.options)")
+    p.add_argument("--skills", nargs="+", help="skills to check (default: all of the env's skills)")
+    p.add_argument("--episodes", type=int, default=5, help="expert and random episodes per skill (default 5)")
+    p.add_argument("--max-steps", type=int, help="step limit of an episode (default: demos.max_steps, else 72)")
+    p.add_argument("--threshold", type=float, default=0.8, help="least success rate of each expert (default 0.8)")
+    p.add_argument("--replay-steps", type=int, default=20, help="steps replayed after set_state (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="first reset seed (default 0)")
+    p.add_argument("--noise", type=float, help="expert action noise (default: demos.expert_noise, else 0)")
+    p.add_argument("--option", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                   help="an env option for the factory, e.g. --option frame_skip=10 (repeatable)")
+    p.add_argument("--render", action="store_true", help="also observe the image keys and render every camera")
+    p.add_argument("--params", default="params.yaml", help="params file for env and demos (default params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_check_env)
     p = sub.add_parser("inspect", help=cmd_inspect.__doc__)
     p.add_argument("file", help="an HDF5 file written by collect_play, collect_demos, encode_play or encode_demos")
     p.add_argument("--kind", choices=["play", "demos", "latents"], help="fail unless the file is of this kind")

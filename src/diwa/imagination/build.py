@@ -6,7 +6,7 @@ theirs here, so what they imagine in is the same by construction.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -23,13 +23,14 @@ from diwa.world_model.rssm import WorldModel
 Oracle = Callable[[np.ndarray, np.ndarray], bool]  # a skill's success: (start scene (S,), scene now (S,)) -> bool
 
 
-def build_reward(kind: str, model: WorldModel, success: Oracle, classifier_path: str, device: Any) -> RewardFn:
+def build_reward(kind: str, model: WorldModel, success: Oracle, classifier_path: str, device: Any,
+                 oracle_keys: Sequence[str] = ("scene",)) -> RewardFn:
     """P(success) of features (B, D) from starts (B, D): the skill's latent classifier, or (kind decoded_oracle)
-    the skill's oracle on the decoded scene, a privileged ablation."""
+    the skill's oracle on the decoded `oracle_keys` (the env spec's), a privileged ablation."""
     if kind == "decoded_oracle":
         from diwa.reward.oracle import DecodedSceneOracle
 
-        return DecodedSceneOracle(model, success).probability
+        return DecodedSceneOracle(model, success, oracle_keys).probability
     from diwa.reward import classifier_reward, load_classifier
 
     classifier, _ = load_classifier(classifier_path, device, made_by="train_classifier")
@@ -89,10 +90,12 @@ class Imagination:
 
 def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Oracle, classifier_path: str,
                       dynamics_path: str, execute: int, obs_horizon: int, device: Any,
-                      success_positions: np.ndarray | None = None) -> Imagination:
+                      success_positions: np.ndarray | None = None,
+                      oracle_keys: Sequence[str] = ("scene",)) -> Imagination:
     """The imagination params' `imagination` section asks for, checked against the world model and the policy;
-    `success_positions` (M, 3): where the skill's real successes had the end effector (imagination.support_radius)."""
-    reward_fn = build_reward(cfg.reward, model, success, classifier_path, device)
+    `success_positions` (M, 3): where the skill's real successes had the end effector (imagination.support_radius);
+    `oracle_keys`: the observation keys the skill's oracle reads (the env spec's)."""
+    reward_fn = build_reward(cfg.reward, model, success, classifier_path, device, oracle_keys)
     if cfg.dynamics == "rssm":
         return Imagination(model, None, tuple(model.obs_shapes), reward_fn, None, cfg.success_threshold,
                            cfg.success_frames)
@@ -109,11 +112,13 @@ def build_imagination(cfg: ImaginationConfig, model: WorldModel, *, success: Ora
     slices = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)
     state_reward = None
     if cfg.reward == "decoded_oracle":  # the oracle on the imagined state's own scene (no decoder needed)
-        if "scene" not in keys:
-            raise ConfigError("imagination.reward decoded_oracle with state dynamics needs 'scene' in dynamics.keys")
+        missing = [k for k in oracle_keys if k not in keys]
+        if missing:
+            raise ConfigError(f"imagination.reward decoded_oracle with state dynamics needs the oracle's "
+                              f"{', '.join(map(repr, missing))} in dynamics.keys")
         from diwa.reward.oracle import StateSceneOracle
 
-        state_reward, reward_fn = StateSceneOracle(success, slices["scene"]).probability, None
+        state_reward, reward_fn = StateSceneOracle(success, [slices[k] for k in oracle_keys]).probability, None
     support = None
     if cfg.support_radius is not None:
         if cfg.support_key not in keys:

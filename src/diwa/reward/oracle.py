@@ -6,7 +6,7 @@ fine-tuning with it separates what the reward gets wrong from what the world mod
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -23,30 +23,35 @@ def _oracle_probability(oracle: Oracle, start: np.ndarray, now: np.ndarray, devi
 
 
 class StateSceneOracle:
-    """P(success) in {0, 1} of imagined states: the oracle on the state's scene dims against the start state's."""
+    """P(success) in {0, 1} of imagined states: the oracle on the state's oracle dims against the start state's."""
 
-    def __init__(self, oracle: Oracle, scene: slice) -> None:
-        self.oracle, self.scene = oracle, scene
+    def __init__(self, oracle: Oracle, scene: slice | Sequence[slice]) -> None:
+        parts = [scene] if isinstance(scene, slice) else list(scene)  # the oracle keys' slices, in order
+        self.oracle, self.index = oracle, np.concatenate([np.arange(s.start, s.stop) for s in parts])
 
     @torch.no_grad()
     def probability(self, states: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         """1.0 where the oracle calls states (B, S) a success from starts (B, S); (B,)."""
-        now = states[:, self.scene].double().cpu().numpy()
-        start = starts[:, self.scene].double().cpu().numpy()
+        index = torch.as_tensor(self.index, device=states.device)
+        now = states[:, index].double().cpu().numpy()
+        start = starts[:, index].double().cpu().numpy()
         return _oracle_probability(self.oracle, start, now, states.device)
 
 
 class DecodedSceneOracle:
-    """P(success) in {0, 1} of imagined features: the oracle on the decoded scene against the decoded start scene."""
+    """P(success) in {0, 1} of imagined features: the oracle on the decoded oracle keys against the decoded start's."""
 
-    def __init__(self, model: WorldModel, oracle: Oracle, key: str = "scene") -> None:
-        if key not in model.vector_keys:
-            raise ValueError(f"the world model decodes {model.vector_keys}, not {key!r}: no scene for the oracle")
-        self.model, self.oracle, self.key = model, oracle, key
+    def __init__(self, model: WorldModel, oracle: Oracle, key: str | Sequence[str] = "scene") -> None:
+        keys = [key] if isinstance(key, str) else list(key)
+        missing = [k for k in keys if k not in model.vector_keys]
+        if missing:
+            raise ValueError(f"the world model decodes {model.vector_keys}, not {', '.join(map(repr, missing))}: "
+                             "no scene for the oracle")
+        self.model, self.oracle, self.keys = model, oracle, keys
 
     @torch.no_grad()
     def probability(self, feats: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         """1.0 where the oracle calls the decoded scene of feats (B, D) a success from that of starts (B, D); (B,)."""
-        now = decoded_view(self.model, feats, [self.key]).double().cpu().numpy()  # (B, S)
-        start = decoded_view(self.model, starts, [self.key]).double().cpu().numpy()
+        now = decoded_view(self.model, feats, self.keys).double().cpu().numpy()  # (B, S)
+        start = decoded_view(self.model, starts, self.keys).double().cpu().numpy()
         return _oracle_probability(self.oracle, start, now, feats.device)
