@@ -2,9 +2,22 @@
 # Stage commands run `python` from the environment `make setup` creates; params: lists are
 # precise so that a change to one section re-runs only the stages that read it.
 stages:
+  env_info:  # what env.name is made of: an imported env module's source hashes, the env's package versions
+    cmd: python -m stages.env_info
+    always_changed: true  # it reads files outside the repo; the stages below re-run only when its output changes
+    deps:
+      - src/diwa/envs/provenance.py
+      - stages/env_info.py
+    params:
+      - env.name
+    outs:
+      - data/env.json:
+          cache: false
+
   collect_play:
     cmd: python -m stages.collect_play
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/envs
       - src/diwa/data
       - stages/collect_play.py
@@ -27,6 +40,7 @@ stages:
     do:
       cmd: python -m stages.collect_demos --skill ${item}
       deps:
+        - data/env.json  # the env module and its packages (env_info)
         - src/diwa/envs
         - src/diwa/data
         - stages/collect_demos.py
@@ -109,6 +123,7 @@ stages:
   encode_play:
     cmd: python -m stages.encode_play
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/play.hdf5
@@ -128,6 +143,7 @@ stages:
     do:
       cmd: python -m stages.train_classifier --skill ${item}
       deps:
+        - data/env.json  # the env module and its packages (env_info)
         - src/diwa/nn.py  # the MLP builder of every network
         - data/world_model.pt
         - data/demos/${item}.hdf5
@@ -174,6 +190,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.diagnose_imagination --skill ${item.skill} --seed ${item.seed}
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/dynamics.pt
@@ -221,6 +238,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.finetune --skill ${item.skill} --seed ${item.seed}
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/dynamics.pt
@@ -254,6 +272,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.evaluate --skill ${item.skill} --seed ${item.seed}
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
@@ -284,6 +303,7 @@ stages:
       seed: ${seeds}
     cmd: python -m stages.finetune_online --skill ${item.skill} --seed ${item.seed}
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
@@ -375,6 +395,7 @@ stages:
   evaluate_language:  # the planner in the real env from the evaluation starts, training and held-out phrasings
     cmd: python -m stages.evaluate_language
     deps:
+      - data/env.json  # the env module and its packages (env_info)
       - data/language/planner.pt
       - data/language/policy.pt
       - data/language/instructions.npz

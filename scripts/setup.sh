@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything diwa needs on a fresh Debian/Ubuntu machine: system libraries for headless
-# MuJoCo rendering, a virtualenv in .venv with the CPU build of torch, diwa and its dev extras.
+# MuJoCo rendering, a virtualenv in .venv with the CPU build of torch, diwa with its dev extras and the
+# playtable extra (the pinned MuJoCo of the default env).
 # Idempotent: a second run only checks. Usage: scripts/setup.sh  (PYTHON=python3.11 to choose)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,7 +29,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "setup: installing Python packages into $VENV (a few minutes on a fresh machine)"
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
-  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+  "$VENV/bin/python" -m pip install -q -e ".[dev,playtable]"  # playtable: the pinned MuJoCo of the default env
   touch "$stamp"
 fi
 echo "setup: ready ($("$VENV/bin/python" -c 'import torch, mujoco; print(f"torch {torch.__version__}, mujoco {mujoco.__version__}")'))"

@@ -4,6 +4,7 @@ Stages and bench/ join them to the repo root; the library never opens a file by 
 """
 from __future__ import annotations
 
+ENV_INFO = "data/env.json"  # what params env.name is made of: its module's source hashes, package versions (env_info)
 PLAY = "data/play.hdf5"  # task-agnostic play (collect_play)
 PLAY_LATENTS = "data/latents/play.hdf5"  # play encoded by the world model (encode_play)
 WORLD_MODEL = "data/world_model.pt"  # the frozen RSSM every downstream stage reads
