@@ -27,6 +27,7 @@ class DagStage:
     upstream: tuple[str, ...] = ()
     outs: tuple[str, ...] = ()
     metrics: tuple[str, ...] = field(default=(), compare=False)
+    always_changed: bool = field(default=False, compare=False)  # dvc.yaml's always_changed (env_info)
 
     @property
     def group(self) -> str:
@@ -105,7 +106,8 @@ def load_dag(root: str | Path) -> list[DagStage]:
             cmd = s.cmd if isinstance(s.cmd, str) else " && ".join(s.cmd)
             dag.append(DagStage(name=name, cmd=cmd, upstream=upstream,
                                 outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
-                                metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric)))
+                                metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric),
+                                always_changed=bool(getattr(s, "always_changed", False))))
         return _toposort(dag)
     finally:
         repo.close()

@@ -103,12 +103,23 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
 
     One in-process DVC check first (about a second) spares a `dvc repro` process (about two seconds
     each) for every stage that is up to date with nothing upstream of it to run; the others run
-    `dvc repro --single-item`, which checks again and may still skip them.
+    `dvc repro --single-item`, which checks again and may still skip them. A stage DVC always finds
+    changed (always_changed: env_info, which reads files outside the repo) with nothing upstream runs
+    before that check, so that only what its new output changes counts as changed downstream.
     """
     stage_task = run_stage.with_options(retries=retries, retry_delay_seconds=backoff(retries, retry_delay_s))
-    to_run = may_run(dag, changed_stages(root, [s.name for s in dag]))
     futures: dict[str, PrefectFuture[Any]] = {}
+    for stage in dag:
+        if stage.always_changed and not stage.upstream:
+            futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env)
+    for future in futures.values():
+        future.wait()
+    changed = changed_stages(root, [s.name for s in dag if s.name not in futures])
+    to_run = may_run(dag, None if changed is None else changed | {n for n, f in futures.items()
+                                                                   if not f.state.is_completed()})
     for stage in dag:  # dag is in dependency order
+        if stage.name in futures:
+            continue
         futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env, up_to_date=stage.name not in to_run,
                                                 wait_for=[futures[u] for u in stage.upstream if u in futures])
     outcomes, errors = {}, {}

@@ -79,3 +79,47 @@ def test_every_stage_that_builds_the_env_depends_on_env_json() -> None:
     for stage in readers:
         body = dag[stage].get("do", dag[stage])
         assert "data/env.json" in body["deps"], stage
+
+
+ENV_DAG = '''\
+stages:
+  env_info:
+    cmd: python -m stages.env_info
+    always_changed: true
+    params:
+      - env.name
+    outs:
+      - data/env.json:
+          cache: false
+  uses_env:
+    cmd: python -c "import shutil; shutil.copy('data/env.json', 'built.json')"
+    deps:
+      - data/env.json
+    outs:
+      - built.json
+'''
+
+
+@pytest.mark.slow
+def test_editing_the_external_env_module_reruns_what_builds_the_env(tmp_path: Path, run_env: dict[str, str]) -> None:
+    from dvc.repo import Repo
+
+    repo, module = tmp_path / "r", tmp_path / "pkg" / "moved_env.py"
+    repo.mkdir()
+    module.parent.mkdir()
+    module.write_text((REPO / "tests" / "external_env.py").read_text())
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    Repo.init(str(repo)).close()
+    (repo / "dvc.yaml").write_text(ENV_DAG)
+    (repo / "params.yaml").write_text("env: {name: 'moved_env:register', obs_keys: [proprio, scene]}\n")
+    env = dict(run_env, PYTHONPATH=f"{module.parent}{':'}{run_env['PYTHONPATH']}")
+
+    def repro() -> list[str]:
+        proc = subprocess.run(["dvc", "repro"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        return re.findall(r"Running stage '([^']+)'", proc.stdout)
+
+    assert repro() == ["env_info", "uses_env"]
+    assert repro() == ["env_info"]  # the fingerprint is taken again, the same: nothing that builds the env re-runs
+    module.write_text(module.read_text().replace("0.05 * np.clip", "0.04 * np.clip"))
+    assert repro() == ["env_info", "uses_env"]  # the module outside the repo changed: its users re-run

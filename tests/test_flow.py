@@ -107,6 +107,23 @@ stages:
       - out/after_bad.txt
 '''
 
+# fingerprint is always changed (like env_info) but writes the same file each time; after depends on it
+ALWAYS_DAG = '''\
+stages:
+  fingerprint:
+    cmd: python step.py fingerprint
+    always_changed: true
+    outs:
+      - out/fingerprint.txt:
+          cache: false
+  after:
+    cmd: python step.py after
+    deps:
+      - out/fingerprint.txt
+    outs:
+      - out/after.txt
+'''
+
 TINY_PLAY = {"episodes": 2, "steps_per_episode": 60}
 TINY_SET = ["demos.episodes=2", "demos.skills=[open_drawer,turn_on_led]", "online.skills=[turn_on_led]"]
 
@@ -351,6 +368,22 @@ def test_flaky_stage_is_retried_independent_stages_overlap_then_noop(tmp_path: P
     assert again.is_completed() and set(again.result().values()) == {"skipped"}
     assert "Stage 'after' didn't change, skipping" in flow_logs(again.state_details.flow_run_id)
     assert attempts(repo, "after") == 1
+
+
+@pytest.mark.slow
+def test_an_always_changed_stage_runs_first_and_spares_what_its_output_leaves_alone(
+        tmp_path: Path, prefect_harness: None, flow_env: None) -> None:
+    from pipelines.flow import build_flow
+
+    repo = make_repo(tmp_path / "r", ALWAYS_DAG)
+    flow = build_flow("threads", max_workers=2)
+    first = flow(repo=str(repo), retries=0, return_state=True)
+    assert first.is_completed() and first.result() == {"fingerprint": "ran", "after": "ran"}
+    again = flow(repo=str(repo), retries=0, return_state=True)
+    assert again.is_completed() and again.result() == {"fingerprint": "ran", "after": "skipped"}
+    # the DVC check after the fingerprint ran saw `after` up to date: no `dvc repro` process for it
+    assert "Stage 'after' didn't change, skipping (DVC's check at the start" in flow_logs(again.state_details.flow_run_id)
+    assert attempts(repo, "fingerprint") == 2 and attempts(repo, "after") == 1
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -135,8 +136,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(tmp_path: Path, run_env: dict[s
     assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
 
     second = _sh(["dvc", "repro"], work, env)
-    assert "Data and pipelines are up to date" in second.stdout
-    assert "Running stage" not in second.stdout
+    # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing
+    assert re.findall(r"Running stage '([^']+)'", second.stdout) == ["env_info"]
+    assert "Stage 'collect_play' didn't change, skipping" in second.stdout
 
     # the other imagination (imagination.dynamics) through the same stage, outside the DAG
     other = "rssm" if params["imagination"]["dynamics"] == "state" else "state"
