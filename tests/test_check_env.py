@@ -115,3 +115,12 @@ def test_cli_prints_one_line_per_check_and_exits_nonzero_on_a_failure(
     assert any(line.startswith("FAIL oracle agreement: reach_right expert episode 0") for line in out.splitlines())
     assert "FAILED: 1 check(s)" in out
     sys.modules.pop("lenient_env", None)
+
+
+def test_the_robosuite_example_passes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """examples/robosuite_env.py (robosuite 1.5 on MuJoCo 3.x: its own venv, docs/envs.md); skipped without it."""
+    pytest.importorskip("robosuite")
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "examples"))
+    results = _by_name(check_env(get_env_spec("robosuite_env:register"),
+                                 CheckSettings(episodes=2, max_steps=60, replay_steps=10)))
+    assert all(r.status != FAIL for r in results.values()), [r.line() for r in results.values()]

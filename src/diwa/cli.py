@@ -94,6 +94,10 @@ def cmd_check_env(args: argparse.Namespace) -> None:
         params = load_stage_params(args.params, ["env", "demos"], args.overrides)  # its env.options, checked
         env_cfg, demos_cfg = params.env, params.demos
     name = args.name or env_cfg.name
+    if args.render:  # before an env module imports MuJoCo (it reads MUJOCO_GL once)
+        from diwa.envs.rendering import select_backend
+
+        select_backend(env_cfg.render_backend)
     spec = get_env_spec(name)
     options = dict(env_cfg.options) if name == env_cfg.name else {}
     for item in args.options:
@@ -108,10 +112,6 @@ def cmd_check_env(args: argparse.Namespace) -> None:
             options = spec.env_options.model_validate(options).model_dump(mode="json")
         except ValidationError as e:
             raise ConfigError(f"--option: {e.errors()[0]['loc'][0]}: {e.errors()[0]['msg']}") from None
-    if args.render:
-        from diwa.envs.rendering import select_backend
-
-        select_backend(env_cfg.render_backend)
     settings = CheckSettings(
         skills=args.skills, episodes=args.episodes,
         max_steps=args.max_steps or (demos_cfg.max_steps if demos_cfg else 72),
