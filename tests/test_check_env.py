@@ -124,3 +124,10 @@ def test_the_robosuite_example_passes(monkeypatch: pytest.MonkeyPatch) -> None:
     results = _by_name(check_env(get_env_spec("robosuite_env:register"),
                                  CheckSettings(episodes=2, max_steps=60, replay_steps=10)))
     assert all(r.status != FAIL for r in results.values()), [r.line() for r in results.values()]
+
+
+def test_cli_checks_env_options_by_the_specs_model(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["check-env", "playtable", "--option", "frame_skip=0", "--skills", "turn_on_led"])
+    assert exit_info.value.code == 2
+    assert "error: --option: frame_skip: must be >= 1, got 0" in capsys.readouterr().err

@@ -77,7 +77,7 @@ def cmd_check_env(args: argparse.Namespace) -> None:
     """Build an env and check it against its EnvSpec and the contract: one PASS/FAIL line per check, exit 1 on a FAIL."""
     import yaml
 
-    from diwa.config import EnvConfig, load_stage_params
+    from diwa.config import EnvConfig, format_validation_error, load_stage_params
     from diwa.envs import get_env_spec
     from diwa.envs.check import CheckSettings, check_env
     from diwa.errors import ConfigError
@@ -111,7 +111,7 @@ def cmd_check_env(args: argparse.Namespace) -> None:
         try:
             options = spec.env_options.model_validate(options).model_dump(mode="json")
         except ValidationError as e:
-            raise ConfigError(f"--option: {e.errors()[0]['loc'][0]}: {e.errors()[0]['msg']}") from None
+            raise ConfigError(format_validation_error(e, "--option", spec.env_options)) from None
     settings = CheckSettings(
         skills=args.skills, episodes=args.episodes,
         max_steps=args.max_steps or (demos_cfg.max_steps if demos_cfg else 72),
