@@ -177,7 +177,7 @@ finetune:              # PPO over the denoising chain, in imagination (no simula
   critic_warmup_iters: 2  # iterations training only the critic
 
 online:                # the online DPPO baseline: finetune's PPO in the real simulator, the oracle as reward
-  skills: *skills      # demos.skills (a YAML alias, so DVC's matrix follows it); [] to skip (~1 min per skill)
+  skills: *skills      # demos.skills (a YAML alias, so DVC's matrix follows it; not null: DVC cannot expand that); [] to skip
   iterations: 40       # x envs x finetune.steps_per_iter chunks of 4 actions: ~29k env steps
   envs: 10             # real envs stepped in parallel (the perfect-model ceiling: envs 200, iterations 20)
 
