@@ -183,14 +183,6 @@ def play_options_model(name: str) -> type[BaseModel] | None:
     return get_env_spec(name).play_options
 
 
-def env_module_file(name: str) -> str | None:
-    """The source file of an imported env's factory module ('package.module:function'), None for a built-in."""
-    if ":" not in name:
-        return None
-    module = importlib.import_module(name.split(":", 1)[0])
-    return getattr(module, "__file__", None)
-
-
 def check_skills(spec: EnvSpec, skills: list[str], key: str = "demos.skills") -> None:
     """Raise a ConfigError naming the skills `spec` does not have (`key`: where the user gave them)."""
     unknown = [s for s in skills if s not in spec.skills]
