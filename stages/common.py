@@ -55,8 +55,7 @@ def make_env(spec: Any, env_cfg: Any, **kwargs: Any) -> Any:
         from diwa.envs.rendering import select_backend
 
         select_backend(env_cfg.render_backend)
-    return spec.make_env(obs_keys=env_cfg.obs_keys, image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip,
-                         **kwargs)
+    return spec.make_env(obs_keys=env_cfg.obs_keys, image_size=env_cfg.image_size, **env_cfg.options, **kwargs)
 
 
 def read_metrics(root: Path, rel: str, stage: str) -> dict[str, Any] | None:
@@ -129,13 +128,15 @@ def skill_imagination(cfg: Any, model: Any, spec: Any, skill: str, policy: Any, 
     """The `imagination` params' imagination of `skill` for `policy`, from this repo's classifier, demos and dynamics
     files (`dynamics_path`: another dynamics file, e.g. a candidate a bench screen scores)."""
     from diwa import paths
+    from diwa.envs import oracle_keys
     from diwa.imagination import build_imagination
 
     return build_imagination(cfg, model, success=spec.skills[skill].success,
                              classifier_path=str(root / paths.classifier(skill)),
                              dynamics_path=dynamics_path or str(root / paths.DYNAMICS), execute=policy.cfg.execute,
                              obs_horizon=policy.cfg.obs_horizon, device=policy.device,
-                             success_positions=demo_success_positions(cfg, root, skill))
+                             success_positions=demo_success_positions(cfg, root, skill),
+                             oracle_keys=oracle_keys(spec))
 
 
 def demo_success_positions(cfg: Any, root: Path, skill: str) -> Any:
@@ -158,10 +159,11 @@ def feature_reward(cfg: Any, imagination: Any, spec: Any, skill: str, root: Path
     if imagination.reward_fn is not None:
         return imagination.reward_fn
     from diwa import paths
+    from diwa.envs import oracle_keys
     from diwa.imagination import build_reward
 
     return build_reward(cfg.reward, imagination.model, spec.skills[skill].success,
-                        str(root / paths.classifier(skill)), device)
+                        str(root / paths.classifier(skill)), device, oracle_keys(spec))
 
 
 def save_figure(fig: Any, path: Path) -> None:

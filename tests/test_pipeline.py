@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -64,7 +65,7 @@ def _tiny_pipeline(work: Path, phase: Phase) -> dict:
     # the whole rest of the DAG in one command, beside the rest of the suite: 600 s was too short on a busy machine
     resumed = phase.run(["dvc", "repro"], work, env, timeout=1800)
     assert "resuming from data/checkpoints/world_model.pt at step" in resumed.stdout + resumed.stderr
-    # the no-op run: before the assertions on the outputs, which it does not touch (it runs no stage)
+    # the no-op run: before the assertions on the outputs, which it does not touch (it runs env_info only)
     second = phase.run(["dvc", "repro"], work, env)
     return {"work": work, "env": env, "params": params, "second": second}
 
@@ -149,8 +150,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
 
     second = done["second"]
-    assert "Data and pipelines are up to date" in second.stdout
-    assert "Running stage" not in second.stdout
+    # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing
+    assert re.findall(r"Running stage '([^']+)'", second.stdout) == ["env_info"]
+    assert "Stage 'collect_play' didn't change, skipping" in second.stdout
 
     # the other imagination (imagination.dynamics) through the same stage, outside the DAG
     other = "rssm" if params["imagination"]["dynamics"] == "state" else "state"

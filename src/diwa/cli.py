@@ -2,6 +2,7 @@
 
   diwa experts --episodes N [--json]   success table of each skill's scripted expert
   diwa inspect FILE                    validate an HDF5 dataset and summarise it
+  diwa check-env [NAME]                check an environment against its EnvSpec and the env contract
   diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
   diwa rollout --policy PATH --skill S
                [--video OUT.gif]       watch a policy in the simulator: success per episode, a two-camera video
@@ -51,7 +52,7 @@ def cmd_experts(args: argparse.Namespace) -> None:
     noise = args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.1)
     max_steps = demos_cfg.max_steps if demos_cfg else 72
     env = spec.make_env(obs_keys=[k for k in env_cfg.obs_keys if not k.startswith("rgb_")] or ["proprio"],
-                        image_size=env_cfg.image_size, frame_skip=env_cfg.frame_skip)
+                        image_size=env_cfg.image_size, **env_cfg.options)
     console = Console(stderr=True)
     with console.status("running experts") as status:
         done = {"n": 0}
@@ -70,6 +71,73 @@ def cmd_experts(args: argparse.Namespace) -> None:
     Console().print(table)
     if args.json:
         print(json.dumps(rates))
+
+
+def cmd_check_env(args: argparse.Namespace) -> None:
+    """Build an env and check it against its EnvSpec and the contract: one PASS/FAIL line per check, exit 1 on a FAIL."""
+    import yaml
+
+    from diwa.config import EnvConfig, format_validation_error, load_stage_params
+    from diwa.envs import get_env_spec
+    from diwa.envs.check import CheckSettings, check_env
+    from diwa.errors import ConfigError
+
+    for flag, value, low in (("--episodes", args.episodes, 1), ("--max-steps", args.max_steps, 1),
+                             ("--replay-steps", args.replay_steps, 1), ("--seed", args.seed, 0),
+                             ("--noise", args.noise, 0)):
+        if value is not None and value < low:
+            raise ConfigError(f"{flag}: must be >= {low}, got {value}")
+    if not 0.0 <= args.threshold <= 1.0:
+        raise ConfigError(f"--threshold: must be in [0, 1], got {args.threshold}")
+    env_cfg, demos_cfg = EnvConfig(), None
+    if Path(args.params).exists() and (args.name is None or args.name == _params_env_name(args.params)):
+        params = load_stage_params(args.params, ["env", "demos"], args.overrides)  # its env.options, checked
+        env_cfg, demos_cfg = params.env, params.demos
+    name = args.name or env_cfg.name
+    if args.render:  # before an env module imports MuJoCo (it reads MUJOCO_GL once)
+        from diwa.envs.rendering import select_backend
+
+        select_backend(env_cfg.render_backend)
+    spec = get_env_spec(name)
+    options = dict(env_cfg.options) if name == env_cfg.name else {}
+    for item in args.options:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--option {item!r}: expected KEY=VALUE")
+        options[key] = yaml.safe_load(raw)
+    if spec.env_options is not None:
+        from pydantic import ValidationError
+
+        try:
+            options = spec.env_options.model_validate(options).model_dump(mode="json")
+        except ValidationError as e:
+            raise ConfigError(format_validation_error(e, "--option", spec.env_options)) from None
+    settings = CheckSettings(
+        skills=args.skills, episodes=args.episodes,
+        max_steps=args.max_steps or (demos_cfg.max_steps if demos_cfg else 72),
+        expert_threshold=args.threshold, replay_steps=args.replay_steps, seed=args.seed,
+        noise=args.noise if args.noise is not None else (demos_cfg.expert_noise if demos_cfg else 0.0),
+        image_size=env_cfg.image_size, render=args.render, options=options)
+    print(f"check-env {name} (spec {spec.name!r}): skills {', '.join(args.skills or spec.skills)}", flush=True)
+    failed = 0
+    for result in check_env(spec, settings):
+        print(result.line(), flush=True)
+        failed += not result.ok
+    print(f"FAILED: {failed} check(s)" if failed else "OK: every check passed")
+    if failed:
+        sys.exit(1)
+
+
+def _params_env_name(path: str) -> str | None:
+    """params.yaml's env.name as written (None if unreadable), without validating anything."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    env = data.get("env") if isinstance(data, dict) else None
+    return env.get("name", "playtable") if isinstance(env, dict) else "playtable"
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
@@ -112,7 +180,6 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     if args.fps <= 0:
         raise ConfigError(f"--fps: must be positive, got {args.fps}")
     video = check_video_path(args.video) if args.video else None
-    cameras = args.cameras or list(watch.DEFAULT_CAMERAS)
     if args.model:
         watch.parse_model_ref(args.model)  # a malformed reference fails before anything loads
     if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
@@ -123,6 +190,7 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     root = Path(args.params).resolve().parent
     render = video is not None or args.mlflow
     spec = watch.skill_env_spec(params.env, args.skill, render, key="--skill")
+    cameras = args.cameras or list(spec.cameras)  # default: every camera the env declares, left to right
     device = resolve_device(params.device)
     if args.model:
         uri = tracking_uri(root, params.tracking.tracking_uri)
@@ -139,11 +207,12 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     envs = watch.make_envs(spec, params.env, args.skill, list(featurizer.model.obs_shapes),
                            min(params.evaluate.num_envs, args.episodes))
     if render:
-        watch.check_cameras(envs[0], cameras, key="--cameras")
+        watch.check_cameras(spec.cameras, cameras, key="--cameras")
     print(f"{source} on {args.skill}: {args.episodes} episode(s) from start seed {start} "
           f"(--start-seed {start} repeats them), at most {params.evaluate.max_steps} steps each", flush=True)
     result = watch.watch_policy(envs, policy, featurizer, skill=args.skill, start_seed=start, episodes=args.episodes,
-                                max_steps=params.evaluate.max_steps, cameras=cameras, record=record)
+                                max_steps=params.evaluate.max_steps, cameras=cameras, record=record,
+                                known_cameras=spec.cameras)
     for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
         print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
     summary = result.summary()
@@ -179,6 +248,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", default="params.yaml", help="params file for env settings (default params.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_experts)
+    p = sub.add_parser("check-env", help=cmd_check_env.__doc__, description=cmd_check_env.__doc__)
+    p.add_argument("name", nargs="?", help="a registered env or 'package.module:function' (default: params env.name, "
+                   "with its env.options)")
+    p.add_argument("--skills", nargs="+", help="skills to check (default: all of the env's skills)")
+    p.add_argument("--episodes", type=int, default=5, help="expert and random episodes per skill (default 5)")
+    p.add_argument("--max-steps", type=int, help="step limit of an episode (default: demos.max_steps, else 72)")
+    p.add_argument("--threshold", type=float, default=0.8, help="least success rate of each expert (default 0.8)")
+    p.add_argument("--replay-steps", type=int, default=20, help="steps replayed after set_state (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="first reset seed (default 0)")
+    p.add_argument("--noise", type=float, help="expert action noise (default: demos.expert_noise, else 0)")
+    p.add_argument("--option", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                   help="an env option for the factory, e.g. --option frame_skip=10 (repeatable)")
+    p.add_argument("--render", action="store_true", help="also observe the image keys and render every camera")
+    p.add_argument("--params", default="params.yaml", help="params file for env and demos (default params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_check_env)
     p = sub.add_parser("inspect", help=cmd_inspect.__doc__)
     p.add_argument("file", help="an HDF5 file written by collect_play, collect_demos, encode_play or encode_demos")
     p.add_argument("--kind", choices=["play", "demos", "latents"], help="fail unless the file is of this kind")
@@ -196,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=int, metavar="N", help=f"episodes in the video, the first N (default: all, at most "
                    f"{RECORD_AT_MOST}: a frame at scale 4 is 0.4 MB in memory)")
     p.add_argument("--cameras", nargs="+", metavar="CAMERA", help="cameras side by side in the video, left to right "
-                   "(default: PlayTable's static_cam gripper_cam)")
+                   "(default: every camera the env declares; PlayTable: static_cam gripper_cam)")
     p.add_argument("--scale", type=int, default=4, metavar="N", help="upscale each rendered pixel to NxN in the "
                    "video (default 4)")
     p.add_argument("--fps", type=float, default=25.0, help="video frames per second (default 25, real time)")
