@@ -22,7 +22,8 @@ from diwa.world_model.train import build_world_model
 REPO = Path(__file__).resolve().parents[1]
 MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imagination",
            "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
-           "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity"]
+           "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity",
+           "bench.probes.policy_matrix"]
 
 
 @pytest.mark.parametrize("module", MODULES)
