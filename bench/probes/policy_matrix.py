@@ -118,7 +118,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
     parser.add_argument("--skills", nargs="+", default=SKILLS)
-    parser.add_argument("--backbones", nargs="+", default=["mlp", "unet1d", "transformer", "gaussian"],
+    parser.add_argument("--backbones", nargs="*", default=["mlp", "unet1d", "transformer", "gaussian"],
                         choices=["mlp", "unet1d", "transformer", "gaussian"])
     parser.add_argument("--ddim", nargs="*", type=int, default=[2, 5, 10], help="DDIM step counts")
     parser.add_argument("--dp-backbone", default="unet1d", help="backbone at Diffusion Policy's horizons (none: skip)")
@@ -131,7 +131,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--retrain-mlp", action="store_true", help="do not reuse data/policy/<skill>/seed<N>/base.pt")
     parser.add_argument("--latency-repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--retime", type=int, default=0, metavar="ROUNDS",
+                        help="at the end, time every measured cell's act again, all cells in turn for ROUNDS rounds "
+                             "(the median over rounds: one machine load for all rows)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="train and evaluate nothing: rebuild the outputs from the cells stored under --store "
+                             "(the others are listed as not measured)")
     return parser.parse_args(argv)
+
+
+class NotMeasured(Exception):
+    """A cell --report-only finds no stored record of."""
 
 
 class Matrix:
@@ -154,6 +164,11 @@ class Matrix:
         self.store = self.root / args.store
         self.cells: list[dict[str, Any]] = []
         self.failures: list[dict[str, Any]] = []
+        self.missing: list[dict[str, Any]] = []
+        self.command = "python -m bench.probes.policy_matrix " + " ".join(sys.argv[1:])
+        self.commands: list[str | None] = []  # the command that measured each cell (None: not recorded)
+        self.stamps: list[float] = []  # when each cell's record was written (unix time)
+        self.timed: list[tuple[dict[str, Any], str, np.ndarray]] = []  # per cell: checkpoint, sampler, demo features
         self.demos: dict[str, dict[str, Any]] = {}
         self.start = time.perf_counter()
 
@@ -197,6 +212,8 @@ class Matrix:
         record = read_record(folder / "train.json", settings)
         if record is not None and (folder / "base.pt").exists():
             return torch.load(folder / "base.pt", map_location="cpu", weights_only=True), record["train"], cond
+        if self.args.report_only:
+            raise NotMeasured
         start = time.perf_counter()
         policy, summary = pretrain(cfg, cond, actions, seed=self.seed, device=self.device)
         train_s = time.perf_counter() - start
@@ -220,7 +237,11 @@ class Matrix:
                     "seed": self.seed, "latency_repeats": self.args.latency_repeats}
         record = read_record(folder / f"eval_{sampler}.json", settings)
         if record is not None:
+            self.stamps.append((folder / f"eval_{sampler}.json").stat().st_mtime)
+            self.commands.append(record.get("command"))
             return record["cell"]
+        if self.args.report_only:
+            raise NotMeasured
         config_dict = {**ckpt["config"], "ddim_steps": sampler_steps(sampler)}
         policy = load_policy({**ckpt, "config": config_dict}, self.device)
         batch = min(self.eval_cfg.num_envs, self.eval_cfg.episodes)
@@ -234,7 +255,9 @@ class Matrix:
                               labels, accuracy)
         cell = {**result.summary(), "eval_s": eval_s, "latency_ms": latency, "modes": modes,
                 "per_episode_success": [bool(s) for s in result.successes]}
-        write_json(folder / f"eval_{sampler}.json", {"settings": settings, "cell": cell})
+        write_json(folder / f"eval_{sampler}.json", {"settings": settings, "cell": cell, "command": self.command})
+        self.stamps.append(time.time())
+        self.commands.append(self.command)
         return cell
 
     def run(self) -> None:
@@ -256,6 +279,9 @@ class Matrix:
             for skill in skills:
                 try:
                     ckpt, train, cond = self.trained(config, skill)
+                except NotMeasured:
+                    self.missing += [{"config": config.name, "skill": skill, "sampler": s} for s in config.samplers]
+                    continue
                 except Exception as err:  # noqa: BLE001 - a failing configuration is a result, the matrix goes on
                     self.failures.append({"config": config.name, "skill": skill, **failure("pretrain", err)})
                     print(f"FAILED pretrain {config.name} {skill}: {self.failures[-1]}", flush=True)
@@ -264,6 +290,9 @@ class Matrix:
                 for sampler in config.samplers:
                     try:
                         cell = self.evaluate(config, skill, sampler, ckpt, cond, envs[skill], *modes[skill])
+                    except NotMeasured:
+                        self.missing.append({"config": config.name, "skill": skill, "sampler": sampler})
+                        continue
                     except Exception as err:  # noqa: BLE001
                         self.failures.append({"config": config.name, "skill": skill, "sampler": sampler,
                                               **failure("evaluate", err)})
@@ -273,6 +302,7 @@ class Matrix:
                     self.cells.append({"config": config.name, "backbone": config.backbone,
                                        "horizons": list(config.horizons), "sampler": sampler, "skill": skill,
                                        "train": train, **cell})
+                    self.timed.append((ckpt, sampler, cond))
                     shares = "/".join("—" if v is None else f"{v:.2f}"
                                       for v in (*cell["modes"]["rollout_share"].values(), cell["modes"]["between"]))
                     train_s = "reused" if train["train_s"] is None else f"{train['train_s']:.0f}s"
@@ -282,15 +312,32 @@ class Matrix:
                           f"eval {cell['eval_s']:.0f}s  (t {time.perf_counter() - self.start:.0f}s)", flush=True)
                     self.write()
 
+    def retime(self, rounds: int) -> None:
+        """Time every measured cell's `act` again, the cells in turn, `rounds` times; the median over rounds goes to
+        each cell's latency_ms_retimed (the per-cell latency_ms was taken whenever its cell ran)."""
+        policies = [load_policy({**ckpt, "config": {**ckpt["config"], "ddim_steps": sampler_steps(sampler)}},
+                                self.device) for ckpt, sampler, _ in self.timed]
+        batches = sorted({1, min(self.eval_cfg.num_envs, self.eval_cfg.episodes)})
+        times: list[dict[int, list[float]]] = [{b: [] for b in batches} for _ in policies]
+        torch.manual_seed(self.seed)
+        for r in range(rounds):
+            for i, (policy, (_, _, cond)) in enumerate(zip(policies, self.timed)):
+                for b in batches:
+                    times[i][b].append(median_ms(lambda: policy.act(cond[:b]), self.args.latency_repeats))
+            print(f"retimed round {r + 1}/{rounds} ({time.perf_counter() - self.start:.0f}s)", flush=True)
+        for cell, t in zip(self.cells, times):
+            cell["latency_ms_retimed"] = {str(b): statistics.median(v) for b, v in t.items()}
+
     def write(self) -> None:
         """matrix.json, summary.md and the two plots, from the cells measured so far."""
         out = Path(self.args.out)
-        data = {"command": "python -m bench.probes.policy_matrix " + " ".join(sys.argv[1:]),
-                "wall_s": time.perf_counter() - self.start, "torch_threads": torch.get_num_threads(),
+        data = {"command": self.command, "wall_s": time.perf_counter() - self.start,
+                "measured_by": sorted({c for c in self.commands if c is not None}),
+                "cells_span_s": max(self.stamps) - min(self.stamps) if self.stamps else None, "torch_threads": torch.get_num_threads(),
                 "seed": self.seed, "epochs": self.policy_cfg.epochs, "episodes": self.eval_cfg.episodes,
                 "start_seeds": [self.eval_cfg.start_seed, self.eval_cfg.start_seed + self.eval_cfg.episodes - 1],
                 "denoising_steps": self.policy_cfg.denoising_steps, "skills": self.args.skills, "demos": self.demos,
-                "cells": self.cells, "failures": self.failures}
+                "cells": self.cells, "failures": self.failures, "not_measured": self.missing}
         write_json(out / "matrix.json", data)
         write_text(out / "summary.md", summary_markdown(data))
         plot_success_vs_ddim(data, out / "success_vs_ddim.png")
@@ -318,13 +365,19 @@ def summary_markdown(data: dict[str, Any]) -> str:
     """The matrix as a markdown table: one row per configuration, success [95% CI] and mode shares per skill."""
     skills, k = data["skills"], data["denoising_steps"]
     batch = max((int(b) for c in data["cells"] for b in c["latency_ms"]), default=1)
+    retimed = bool(data["cells"]) and all("latency_ms_retimed" in c for c in data["cells"])
     lines = [f"# Policy matrix: backbones, samplers, horizons ({data['episodes']} real episodes per cell, "
              f"starts {data['start_seeds'][0]}–{data['start_seeds'][1]}, {data['epochs']} epochs, seed {data['seed']})",
-             "", f"Command: `{data['command']}` ({data['wall_s'] / 60:.0f} min, {data['torch_threads']} torch thread).",
+             "", f"Command: `{data['command']}` ({data['wall_s'] / 60:.0f} min, {data['torch_threads']} torch thread)"
+             + ("; cells measured by " + ", ".join(f"`{c}`" for c in data.get("measured_by", [])) + f" over "
+                f"{data['cells_span_s'] / 60:.0f} min (first to last cell written)"
+                if data.get("cells_span_s") is not None and data.get("measured_by") else "") + ".",
              "", "Modes: share of the successful episodes per strategy, then the share the recogniser called between; "
              + "; ".join(f"{s}: {' / '.join(data['demos'][s]['modes'])}" for s in skills if s in data["demos"]) + ".",
              f"Latency: median ms of one `act` call (one chunk per batch element) at batch 1 and batch {batch} (the "
-             "rollouts' batch), mean over skills. Train: wall seconds, mean over skills (DDIM rows sample the DDPM "
+             "rollouts' batch), mean over skills"
+             + (", timed again for every row in turn at the end (--retime), the median over rounds" if retimed else
+                ", timed when each cell ran") + ". Train: wall seconds, mean over skills (DDIM rows sample the DDPM "
              "row's model).", ""]
     head = (["configuration"] + [f"{s} success [CI]" for s in skills] + ["mean"] + [f"{s} modes" for s in skills]
             + ["latency b1 / bN (ms)", "train (s)"])
@@ -340,7 +393,8 @@ def summary_markdown(data: dict[str, Any]) -> str:
                 if s in cells else "—" for s in skills]
         modes = ["/".join(_share(v) for v in (*cells[s]["modes"]["rollout_share"].values(),
                                                 cells[s]["modes"]["between"])) if s in cells else "—" for s in skills]
-        lat = {b: np.mean([c["latency_ms"][b] for c in cells.values()]) for b in first["latency_ms"]}
+        key = "latency_ms_retimed" if all("latency_ms_retimed" in c for c in cells.values()) else "latency_ms"
+        lat = {b: np.mean([c[key][b] for c in cells.values()]) for b in first[key]}
         trains = [c["train"]["train_s"] for c in cells.values() if c["train"]["train_s"] is not None]
         train = f"{np.mean(trains):.0f}" if trains else "reused"
         if trains and len(trains) < len(cells):
@@ -348,6 +402,9 @@ def summary_markdown(data: dict[str, Any]) -> str:
         mean = f"{np.mean(rates):.2f}" + ("" if len(rates) == len(skills) else f" ({len(rates)} skills)")
         lines.append("| " + " | ".join([row_name(first, sampler, k), *succ, mean, *modes,
                                          " / ".join(f"{v:.1f}" for v in lat.values()), train]) + " |")
+    if data.get("not_measured"):
+        lines += ["", "Not measured (out of time):", ""] + [f"- {m['config']} {m['sampler']} {m['skill']}"
+                                                           for m in data["not_measured"]]
     if data["failures"]:
         lines += ["", "Failed:", ""] + [f"- {f['config']} {f.get('sampler', '')} {f['skill']} ({f['stage']}): "
                                         f"{f['error']} at {'; '.join(f['where'])}" for f in data["failures"]]
@@ -444,6 +501,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     matrix = Matrix(args)
     matrix.run()
+    if args.retime > 0 and matrix.cells:
+        matrix.retime(args.retime)
     matrix.write()
     print(f"wrote {args.out} ({len(matrix.cells)} cells, {len(matrix.failures)} failures, "
           f"{(time.perf_counter() - matrix.start) / 60:.1f} min)", flush=True)
