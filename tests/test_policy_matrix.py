@@ -41,7 +41,8 @@ def test_pretrain_helpers_chunk_the_demos_and_train_as_the_stage_did(tmp_path: P
 
 
 def _cell(config: str, backbone: str, sampler: str, skill: str, rate: float) -> dict:
-    modes = {"rollout_share": {"a": 0.5, "b": 0.25}, "between": 0.25, "rollouts": 4}
+    modes = {"modes": ["a", "b"], "rollout_share": {"b": 0.25, "a": 0.5}, "between": 0.25,  # keys sorted as stored
+             "rollouts": 4}
     return {"config": config, "backbone": backbone, "horizons": [1, 4, 4], "sampler": sampler, "skill": skill,
             "success_rate": rate, "ci_low": rate / 2, "ci_high": min(1.0, rate * 1.5),
             "latency_ms": {"1": 1.0, "10": 2.0}, "modes": modes, "train": {"train_s": None if backbone == "mlp"

@@ -304,7 +304,7 @@ class Matrix:
                                        "train": train, **cell})
                     self.timed.append((ckpt, sampler, cond))
                     shares = "/".join("—" if v is None else f"{v:.2f}"
-                                      for v in (*cell["modes"]["rollout_share"].values(), cell["modes"]["between"]))
+                                      for v in ordered_shares(cell["modes"]))
                     train_s = "reused" if train["train_s"] is None else f"{train['train_s']:.0f}s"
                     print(f"{config.name:12s} {sampler:6s} {skill:18s} success {cell['success_rate']:.2f} "
                           f"[{cell['ci_low']:.2f}, {cell['ci_high']:.2f}]  modes {shares}  latency "
@@ -357,6 +357,11 @@ def row_name(cell: dict[str, Any], sampler: str, k: int) -> str:
     return f"{cell['backbone']} ({', '.join(map(str, cell['horizons']))}) · {sampler_label(sampler, k)}"
 
 
+def ordered_shares(modes: dict[str, Any]) -> list[float | None]:
+    """A mode_coverage block's rollout shares in its `modes` order (stored JSON sorts the keys), then BETWEEN's."""
+    return [*(modes["rollout_share"][m] for m in modes["modes"]), modes["between"]]
+
+
 def _share(value: float | None) -> str:
     return "—" if value is None else f"{value:.2f}"
 
@@ -383,7 +388,8 @@ def summary_markdown(data: dict[str, Any]) -> str:
             + ["latency b1 / bN (ms)", "train (s)"])
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     demo = ["demos (labelled shares)"] + [""] * len(skills) + [""] + [
-        "/".join(_share(v) for v in data["demos"][s]["demo_share"].values()) + " / —" if s in data["demos"] else ""
+        "/".join(_share(data["demos"][s]["demo_share"][m]) for m in data["demos"][s]["modes"]) + " / —"
+        if s in data["demos"] else ""
         for s in skills] + ["", ""]
     lines.append("| " + " | ".join(demo) + " |")
     for _, sampler, cells in rows(data):
@@ -391,8 +397,7 @@ def summary_markdown(data: dict[str, Any]) -> str:
         rates = [cells[s]["success_rate"] for s in skills if s in cells]
         succ = [f"{cells[s]['success_rate']:.2f} [{cells[s]['ci_low']:.2f}, {cells[s]['ci_high']:.2f}]"
                 if s in cells else "—" for s in skills]
-        modes = ["/".join(_share(v) for v in (*cells[s]["modes"]["rollout_share"].values(),
-                                                cells[s]["modes"]["between"])) if s in cells else "—" for s in skills]
+        modes = ["/".join(_share(v) for v in ordered_shares(cells[s]["modes"])) if s in cells else "—" for s in skills]
         key = "latency_ms_retimed" if all("latency_ms_retimed" in c for c in cells.values()) else "latency_ms"
         lat = {b: np.mean([c[key][b] for c in cells.values()]) for b in first[key]}
         trains = [c["train"]["train_s"] for c in cells.values() if c["train"]["train_s"] is not None]
@@ -447,6 +452,7 @@ def plot_success_vs_ddim(data: dict[str, Any], path: Path) -> None:
                 ax.errorbar(xs, ys, yerr=[lo, hi], fmt="none", color=color, alpha=0.4, capsize=2)
         ax.set_xscale("log")
         ax.set_xticks([2, 5, 10, k], [2, 5, 10, f"{k}\n(DDPM)"])
+        ax.minorticks_off()
         ax.set_xlabel("denoising steps")
         ax.set_title(skill or "mean over skills")
         ax.set_ylim(0, 1.02)
