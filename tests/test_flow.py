@@ -460,8 +460,8 @@ def test_tiny_pipeline_flow_end_to_end_then_a_noop_run_with_prefect_start(
     state = build_flow("threads", max_workers=3)(repo=str(work), stages=stages, params_set=TINY_SET, retries=0,
                                                  return_state=True)
     assert state.is_completed(), state.message
-    assert state.result() == {"collect_play": "ran", "collect_demos@open_drawer": "ran",
-                              "collect_demos@turn_on_led": "ran"}
+    assert state.result() == {"env_info": "ran", "collect_play": "ran", "collect_demos@open_drawer": "ran",
+                              "collect_demos@turn_on_led": "ran"}  # env_info: always run, first (the env's fingerprint)
     import yaml
 
     demos = yaml.safe_load((work / "params.yaml").read_text())["demos"]  # --params-set stays in params.yaml
@@ -478,7 +478,7 @@ def test_tiny_pipeline_flow_end_to_end_then_a_noop_run_with_prefect_start(
                                                          "collect_play"]
     pid = parent.data.tags["diwa.pipeline_run_id"]
     assert {r.data.tags["diwa.pipeline_run_id"] for r in children} == {pid}
-    assert parent.data.metrics["pipeline/stages_ran"] == 3 and parent.data.params["demos.episodes"] == "2"
+    assert parent.data.metrics["pipeline/stages_ran"] == 4 and parent.data.params["demos.episodes"] == "2"  # with env_info
     assert "collect_demos:open_drawer/expert_success_rate" in parent.data.metrics
 
     # A no-op run from the command line, with a fresh Prefect home: the ephemeral API starts from scratch.

@@ -9,15 +9,29 @@ long form of this contract.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
 
 from diwa.errors import ConfigError
 
-if TYPE_CHECKING:
-    from diwa.envs.registry import EnvSpec
+
+
+class Declarations(Protocol):
+    """What the checks here read of an `EnvSpec` (diwa.envs.registry), typed structurally so that this module
+    does not import the registry that imports it."""
+
+    name: str
+    obs_shapes: Mapping[str, tuple[int, ...]]
+    images: Mapping[str, str]
+    cameras: Sequence[str]
+    oracle_keys: Sequence[str] | None
+    skills: Mapping[str, Any]
+    tracked_objects: Mapping[str, tuple[str, slice]]
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]: ...
 
 
 @runtime_checkable
@@ -56,7 +70,7 @@ class CameraEnv(Protocol):
     def render_camera(self, camera: str) -> np.ndarray: ...  # (H, W, 3) uint8
 
 
-def oracle_keys(spec: EnvSpec) -> tuple[str, ...]:
+def oracle_keys(spec: Declarations) -> tuple[str, ...]:
     """The observation keys the spec's oracles read, in order (every vector key when the spec names none)."""
     return tuple(spec.oracle_keys) if spec.oracle_keys is not None else tuple(spec.obs_shapes)
 
@@ -71,7 +85,7 @@ def oracle_view(obs: Mapping[str, np.ndarray], keys: Sequence[str]) -> np.ndarra
     return np.concatenate([np.asarray(obs[k]) for k in keys], axis=-1)
 
 
-def check_obs_keys(spec: EnvSpec, keys: Sequence[str], where: str, vector_only: bool = False) -> None:
+def check_obs_keys(spec: Declarations, keys: Sequence[str], where: str, vector_only: bool = False) -> None:
     """Raise a ConfigError naming the keys of `where` that env `spec` does not observe (and the valid ones)."""
     valid = tuple(spec.obs_shapes) if vector_only else spec.obs_keys
     unknown = [k for k in keys if k not in valid]
@@ -81,7 +95,7 @@ def check_obs_keys(spec: EnvSpec, keys: Sequence[str], where: str, vector_only: 
                           f"(valid: {', '.join(valid)})")
 
 
-def check_spec(spec: EnvSpec) -> None:
+def check_spec(spec: Declarations) -> None:
     """Raise a ConfigError naming the first inconsistency of a spec's declarations (checked at registration)."""
     where = f"env {spec.name!r}"
     if not spec.name:
