@@ -21,7 +21,8 @@ from diwa.policy import build_policy
 ACTION_DIM = 7
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+def median_ms(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time (ms) of `repeats` calls of fn after one warm-up call."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
@@ -46,14 +47,14 @@ def _bench(cfg: PolicyConfig, cond_dim: int, ddim: int, repeats: int, device: to
         opt.step()
 
     policy.train()
-    train_ms = _median_ms(train_step, repeats)
+    train_ms = median_ms(train_step, repeats)
     policy.eval()
     rows = []
     for batch in (1, 50):
         c = cond[:batch]
         with torch.inference_mode():
-            ddpm_ms = _median_ms(lambda c=c: policy.sample(c), repeats)
-            ddim_ms = _median_ms(lambda c=c: policy.sample(c, ddim_steps=ddim), repeats)
+            ddpm_ms = median_ms(lambda c=c: policy.sample(c), repeats)
+            ddim_ms = median_ms(lambda c=c: policy.sample(c, ddim_steps=ddim), repeats)
         rows.append((batch, ddpm_ms, ddim_ms))
     return sum(p.numel() for p in policy.parameters()) / 1e6, train_ms, rows
 

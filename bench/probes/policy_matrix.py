@@ -41,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from bench.policy import median_ms
 from diwa import paths
 from diwa.config import load_stage_params, resolve_device
 from diwa.evaluation import evaluate_from_starts
@@ -84,17 +85,6 @@ def configurations(backbones: list[str], ddim: list[int], dp_backbone: str,
     if dp_backbone != "none":
         out.append(Config(f"{dp_backbone}_dp", dp_backbone, dp, ("mse",) if dp_backbone == "gaussian" else ("ddpm",)))
     return out
-
-
-def median_ms(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall time (ms) of `repeats` calls of fn after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
 
 
 def failure(stage: str, err: BaseException) -> dict[str, Any]:

@@ -74,10 +74,23 @@ def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: S
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
     each episode executed, its filtered features (start frame first) and its observations (start frame first,
     each key (L+1, d), the world model's keys)."""
-    n = len(seeds)
-    envs = envs[:n]
-    keys = list(featurizer.model.obs_shapes)
+    envs = envs[:len(seeds)]
     obs = [env.reset(seed=int(s), options={"skill": skill})[0] for env, s in zip(envs, seeds)]
+    return replan_episodes(envs, obs, act, featurizer, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
+                           render=render, camera=camera)
+
+
+def replan_episodes(envs: Sequence[Any], obs: list[dict[str, np.ndarray]], act: ActFn, featurizer: Featurizer, *,
+                    max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool] | None = None,
+                    camera: Cameras = ()) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
+                                                   list[np.ndarray], list[dict[str, np.ndarray]]]:
+    """The replanning loop from each env's reset observation `obs` (one per env): a fresh filter from that frame,
+    a chunk from the last obs_horizon features, `execute` actions of it, until success or max_steps. Returns
+    _run_batch's tuple (successes, lengths, rendered frames, executed actions, filtered features, observations)."""
+    n = len(envs)
+    render = [False] * n if render is None else render
+    keys = list(featurizer.model.obs_shapes)
+    obs = list(obs)
     seen: list[list[dict[str, np.ndarray]]] = [[{k: np.array(o[k]) for k in keys}] for o in obs]  # per episode
     action_dim = envs[0].action_space.shape[0]
     state = featurizer.initial(n)

@@ -19,7 +19,7 @@ import numpy as np
 
 from diwa.envs.layout import SCENE_DIM, SCENE_INDEX
 from diwa.envs.skills import DRAWER_DELTA, SLIDER_DELTA
-from diwa.evaluation.rollout import ActFn, _stack_obs
+from diwa.evaluation.rollout import ActFn, replan_episodes
 from diwa.evaluation.stats import wilson_interval
 from diwa.world_model.featurizer import Featurizer
 
@@ -152,34 +152,6 @@ def sample_chains(env: Any, first_seed: int, count: int, skills: Sequence[str], 
     return chains
 
 
-def _run_subtask(envs: Sequence[Any], obs: list[dict[str, np.ndarray]], act: ActFn, featurizer: Featurizer, *,
-                 max_steps: int, execute: int, obs_horizon: int) -> np.ndarray:
-    """One subtask in every env from its reset observation, _run_batch's replanning loop; success per env (n,)."""
-    n, keys = len(envs), list(featurizer.model.obs_shapes)
-    action_dim = envs[0].action_space.shape[0]
-    state = featurizer.initial(n)
-    state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
-                                   np.ones(n, dtype=bool))  # (n, D), a new episode from this frame
-    history = [feats] * obs_horizon
-    done = np.zeros(n, dtype=bool)
-    steps = 0
-    while steps < max_steps and not done.all():
-        chunk = act(np.stack(history[-obs_horizon:], 1))  # (n, Ta, A)
-        for j in range(min(execute, chunk.shape[1])):
-            if steps >= max_steps or done.all():
-                break
-            actions = np.asarray(chunk[:, j], dtype=np.float32)  # (n, A)
-            for i, env in enumerate(envs):
-                if done[i]:
-                    continue  # finished envs are not stepped again
-                obs[i], _, _, _, info = env.step(actions[i])
-                done[i] = bool(info.get("success", False))
-            steps += 1
-            state, feats = featurizer.step(state, _stack_obs(obs, keys), actions, np.zeros(n, dtype=bool))
-            history.append(feats)
-    return done
-
-
 def rollout_chains(envs: Sequence[Any], bind: BindFn, featurizer: Featurizer, chains: Sequence[Chain], *,
                    max_steps: int, execute: int, obs_horizon: int = 1) -> list[int]:
     """Each chain's successful length (0..its length), len(envs) chains at a time, a chain ending at its first
@@ -198,8 +170,8 @@ def rollout_chains(envs: Sequence[Any], bind: BindFn, featurizer: Featurizer, ch
             live_envs = [envs[c - lo] for c in alive]
             obs = [env.reset(options={"state": states[c], "skill": chains[c].skills[k]})[0]
                    for env, c in zip(live_envs, alive)]
-            success = _run_subtask(live_envs, obs, bind(alive, k), featurizer, max_steps=max_steps, execute=execute,
-                                   obs_horizon=obs_horizon)
+            success, *_ = replan_episodes(live_envs, obs, bind(alive, k), featurizer, max_steps=max_steps,
+                                          execute=execute, obs_horizon=obs_horizon)  # a new episode per subtask
             for env, c, won in zip(live_envs, alive, success):
                 if won:
                     lengths[c] += 1
