@@ -67,19 +67,23 @@ def backoff(retries: int, first_delay_s: float) -> list[float]:
 
 
 @task(name="dvc-stage", task_run_name="{name}", cache_policy=NO_CACHE, persist_result=False)
-def run_stage(name: str, root: str, extra_env: dict[str, str], up_to_date: bool = False) -> str:
-    """Reproduce one DVC stage (DVC skips it when up to date); its output goes to the task run's log."""
+def run_stage(name: str, root: str, extra_env: dict[str, str], up_to_date: bool = False) -> dict[str, Any]:
+    """Reproduce one DVC stage (DVC skips it when up to date); return StageResult.as_dict() (outcome only if skipped)."""
     logger = get_run_logger()
     if up_to_date:  # DVC's check at the start of the flow run said so, and nothing upstream runs
         logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", name)
-        return Outcome.SKIPPED.value
-    return run_stage_process(name, Path(root), extra_env, logger.info).value
+        return {"outcome": Outcome.SKIPPED.value}
+    result = run_stage_process(name, Path(root), extra_env, logger.info)
+    if result.outcome == Outcome.RAN:
+        logger.info("stage %s: %.1f s wall, %.1f s CPU, %.0f MB peak", name, result.wall_s, result.cpu_s,
+                    result.max_rss_mb)
+    return result.as_dict()
 
 
 def _outcome(future: PrefectFuture[Any]) -> tuple[str, str]:
     state = future.state
     if state.is_completed():
-        return future.result(), ""
+        return future.result()["outcome"], ""
     if state.is_failed() or state.is_crashed():
         err = future.result(raise_on_failure=False)
         return Outcome.FAILED.value, str(err) if isinstance(err, BaseException) else (state.message or state.name)
@@ -98,8 +102,10 @@ def may_run(dag: Sequence[DagStage], changed: set[str] | None) -> set[str]:
 
 
 def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retries: int,
-            retry_delay_s: float) -> tuple[dict[str, str], dict[str, str]]:
-    """Submit every stage after its upstream stages; return (stage -> outcome, stage -> error message).
+            retry_delay_s: float) -> tuple[dict[str, str], dict[str, str], dict[str, dict[str, float]]]:
+    """Submit every stage after its upstream stages; return stage -> outcome, -> error message, -> costs.
+
+    The costs (StageResult's wall_s, cpu_s, max_rss_mb) are there for the stages whose command ran.
 
     One in-process DVC check first (about a second) spares a `dvc repro` process (about two seconds
     each) for every stage that is up to date with nothing upstream of it to run; the others run
@@ -122,13 +128,15 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
             continue
         futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env, up_to_date=stage.name not in to_run,
                                                 wait_for=[futures[u] for u in stage.upstream if u in futures])
-    outcomes, errors = {}, {}
+    outcomes, errors, costs = {}, {}, {}
     for name, future in futures.items():
         future.wait()
         outcomes[name], message = _outcome(future)
         if outcomes[name] == Outcome.FAILED.value:
             errors[name] = message
-    return outcomes, errors
+        elif outcomes[name] == Outcome.RAN.value:
+            costs[name] = {k: v for k, v in future.result().items() if k != "outcome"}
+    return outcomes, errors, costs
 
 
 def _has_new_data(root: Path, cfg: TrackingConfig) -> bool:
@@ -151,15 +159,16 @@ def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selec
                                                            "diwa.params_set": " ".join(params_set)})
     outcomes: dict[str, str] = {}
     errors: dict[str, str] = {}
+    costs: dict[str, dict[str, float]] = {}
     status = "FAILED"
     try:
-        outcomes, errors = run_dag(selected, root, parent.env, retries, retry_delay_s)
+        outcomes, errors, costs = run_dag(selected, root, parent.env, retries, retry_delay_s)
         status = "FAILED" if errors else "FINISHED"
     except KeyboardInterrupt:  # Ctrl-C
         status = "KILLED"
         raise
     finally:
-        finish_parent_run(parent, root, dag, outcomes, data_fingerprint(root).digest, status)
+        finish_parent_run(parent, root, dag, outcomes, data_fingerprint(root).digest, status, costs)
     return outcomes, errors
 
 

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 FINGERPRINT_TAG = "diwa.data_fingerprint"
 OUTCOMES_TAG = "diwa.stage_outcomes"
 PIPELINE_METRIC_PREFIX = "pipeline"   # pipeline/wall_time_s, pipeline/stages_ran, ...
+STAGE_METRIC_PREFIX = "stage"         # stage/<name>/wall_s, cpu_s, max_rss_mb: each stage that ran
 
 
 def tracking_config(root: Path) -> TrackingConfig:
@@ -87,9 +88,16 @@ def start_parent_run(root: Path, cfg: TrackingConfig, pipeline_run_id: str, tags
     return ParentRun(client, run.info.run_id, experiment_id, pipeline_run_id, time.perf_counter())
 
 
+def stage_cost_metrics(costs: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+    """`stage/<name>/<cost>` metrics, '@' of a foreach stage as '.' (MLflow's metric names forbid it)."""
+    return {f"{STAGE_METRIC_PREFIX}/{name.replace('@', '.')}/{key}": value
+            for name, cost in costs.items() for key, value in cost.items()}
+
+
 def finish_parent_run(parent: ParentRun, root: Path, dag: Sequence[DagStage], outcomes: Mapping[str, str],
-                      fingerprint: str | None, status: str) -> None:
-    """Log params.yaml, the metrics snapshot, the stage outcomes and the data fingerprint; close the run."""
+                      fingerprint: str | None, status: str,
+                      costs: Mapping[str, Mapping[str, float]] | None = None) -> None:
+    """Log params.yaml, the metrics snapshot, stage outcomes and costs, the data fingerprint; close the run."""
     try:
         handle = StageRun(parent.client, parent.run_id)
         params_file = root / "params.yaml"
@@ -100,7 +108,7 @@ def finish_parent_run(parent: ParentRun, root: Path, dag: Sequence[DagStage], ou
         for outcome in outcomes.values():
             counts[f"stages_{outcome.replace(' ', '_')}"] += 1
         pipeline = {"wall_time_s": time.perf_counter() - parent.started, **counts}
-        handle.log_metrics({**metrics_snapshot(root, dag),
+        handle.log_metrics({**metrics_snapshot(root, dag), **stage_cost_metrics(costs or {}),
                             **{f"{PIPELINE_METRIC_PREFIX}/{k}": v for k, v in pipeline.items()}})
         parent.client.set_tag(parent.run_id, OUTCOMES_TAG, json.dumps(dict(outcomes), sort_keys=True)[:5000])
         if fingerprint:

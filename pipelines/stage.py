@@ -5,10 +5,13 @@ import os
 import re
 import subprocess
 import sys
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 # DVC's own words for what it did with a stage (dvc/stage/__init__.py, run.py, cache.py).
 _RAN = re.compile(r"^Running stage '(?P<name>[^']+)'")
@@ -25,6 +28,20 @@ class Outcome(StrEnum):
     RESTORED = "restored"  # found in DVC's run cache: outputs checked out, command not run
     FAILED = "failed"
     NOT_RUN = "not run"    # an upstream stage failed
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What DVC did with a stage, and what its `dvc repro` process (with the stage's command) cost."""
+
+    outcome: Outcome
+    wall_s: float        # the whole `dvc repro --single-item` process: DVC's checks, the command, caching
+    cpu_s: float         # user + system CPU time of that process and everything it waited for
+    max_rss_mb: float    # the largest resident set among them
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-able copy (the outcome as its string)."""
+        return {**asdict(self), "outcome": self.outcome.value}
 
 
 class StageFailed(RuntimeError):
@@ -57,9 +74,20 @@ def outcome_of(lines: list[str], name: str) -> Outcome:
     return Outcome.RAN
 
 
+def _wait(proc: subprocess.Popen[str]) -> tuple[int, float, float]:
+    """Reap `proc`: (exit code, CPU seconds of it and its waited-for descendants, their peak RSS in MB)."""
+    if not hasattr(os, "wait4"):  # not POSIX: no resource usage
+        return proc.wait(), float("nan"), float("nan")
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    rss_mb = usage.ru_maxrss / (1024 * 1024 if sys.platform == "darwin" else 1024)  # bytes on macOS, KiB on Linux
+    return proc.returncode, usage.ru_utime + usage.ru_stime, rss_mb
+
+
 def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
-                      log: Callable[[str], None]) -> Outcome:
+                      log: Callable[[str], None]) -> StageResult:
     """Run `dvc repro --single-item name` in `root`, passing each output line to `log`; raise StageFailed."""
+    started = time.perf_counter()
     proc = subprocess.Popen(dvc_command(name), cwd=root, env=stage_env(extra_env), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, bufsize=1,
                             errors="replace")
@@ -79,8 +107,8 @@ def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
         proc.terminate()
         proc.wait(timeout=30)
         raise
-    rc = proc.wait()
+    rc, cpu_s, rss_mb = _wait(proc)
     if rc != 0:
         said = [line for line in tail if not line.startswith(("Running stage", "> "))]  # drop DVC's echo
         raise StageFailed(f"stage {name!r} failed (dvc exit code {rc}):\n" + "\n".join(said))
-    return outcome_of(status_lines, name)
+    return StageResult(outcome_of(status_lines, name), time.perf_counter() - started, cpu_s, rss_mb)

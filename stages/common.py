@@ -37,10 +37,43 @@ def parse_args(description: str, argv: Sequence[str] | None = None,
     return parser.parse_args(argv)
 
 
-def run_main(main: Callable[[Sequence[str] | None], None], argv: Sequence[str] | None = None) -> None:
-    """Run a stage; a DiwaError becomes one 'error: ...' line on stderr and exit code 2."""
+PROFILE_ENV = "DIWA_PROFILE"  # a folder: each stage run writes <stage>[@<skill>].prof (cProfile) and .json there
+
+
+def _profile_name(main: Callable[..., None], argv: Sequence[str]) -> str:
+    stage = main.__module__.rsplit(".", 1)[-1]
+    args = list(argv)
+    if "--skill" in args[:-1]:
+        stage += "@" + args[args.index("--skill") + 1]
+    return stage
+
+
+def _run_profiled(main: Callable[[Sequence[str] | None], None], argv: Sequence[str] | None, folder: Path) -> None:
+    """Run `main` under cProfile; write its stats and the process's start-up time (imports) beside them."""
+    import cProfile
+
+    import psutil
+
+    startup_s = time.time() - psutil.Process().create_time()  # interpreter start and imports, before main
+    name = _profile_name(main, sys.argv[1:] if argv is None else argv)
+    folder.mkdir(parents=True, exist_ok=True)
+    profiler = cProfile.Profile()
+    started = time.perf_counter()
     try:
-        main(argv)
+        profiler.runcall(main, argv)
+    finally:
+        profiler.dump_stats(folder / f"{name}.prof")
+        write_json(folder / f"{name}.json", {"stage": name, "startup_s": startup_s,
+                                             "main_s": time.perf_counter() - started})
+
+
+def run_main(main: Callable[[Sequence[str] | None], None], argv: Sequence[str] | None = None) -> None:
+    """Run a stage (under cProfile if $DIWA_PROFILE names a folder); a DiwaError becomes one 'error:' line, exit 2."""
+    try:
+        if os.environ.get(PROFILE_ENV):
+            _run_profiled(main, argv, Path(os.environ[PROFILE_ENV]))
+        else:
+            main(argv)
     except DiwaError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imagination",
            "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
            "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity",
-           "bench.probes.policy_matrix"]
+           "bench.probes.policy_matrix", "bench.dag_profile"]
 
 
 @pytest.mark.parametrize("module", MODULES)
@@ -75,3 +75,40 @@ def test_imagination_fidelity_probes_a_tiny_skill(tmp_path: Path, capsys: pytest
     assert out["branching"]["points"] >= 1 and out["branching"]["episodes"] == 1
     printed = capsys.readouterr().out
     assert "== open_drawer" in printed and "action noise 0.3" in printed and "branched" in printed
+
+
+def test_dag_profile_sorts_profiled_time_into_torch_mujoco_and_python(tmp_path: Path) -> None:
+    import cProfile
+    import json
+
+    import mujoco
+
+    from bench.dag_profile import category, read_profiles, render, summarise
+
+    assert category("~", "<built-in method torch._C._nn.linear>") == "torch"
+    assert category("~", "<built-in function mj_step>") == "mujoco"
+    assert category("/x/site-packages/h5py/_hl/dataset.py", "__getitem__") == "io"
+    assert category("/x/site-packages/mlflow/tracking/client.py", "log_batch") == "tracking"
+    assert category("/work/src/diwa/rl/ppo.py", "update") == "python"
+
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
+                                           "</worldbody></mujoco>")
+    data = mujoco.MjData(model)
+
+    def work() -> None:
+        a = torch.randn(256, 256)
+        for _ in range(200):
+            a = torch.tanh(a @ a) * 0.5
+        for _ in range(2000):
+            mujoco.mj_step(model, data)
+        sum(i * i for i in range(200_000))
+
+    profiler = cProfile.Profile()
+    profiler.runcall(work)
+    profiler.dump_stats(tmp_path / "finetune@a.prof")
+    (tmp_path / "finetune@a.json").write_text(json.dumps({"stage": "finetune@a", "startup_s": 0.5, "main_s": 2.0}))
+    shares = read_profiles(tmp_path)["finetune@a"]
+    assert shares["torch"] > 0.01 and shares["mujoco"] > 0.001 and shares["python"] > 0.01
+    row = summarise({"finetune@a": {"wall_s": 3.0, "cpu_s": 2.5, "command_s": 2.0}}, {"finetune@a": shares})[0]
+    assert row["outside_s"] == 1.0 and row["startup"] == 0.5 / 2.5
+    assert "| finetune | 1 | 3 |" in render([row], markdown=True)

@@ -281,6 +281,21 @@ def test_only_changed_stages_and_their_downstream_need_dvc_repro() -> None:
     assert outcome_of(["Running stage 'a':"], "a") is Outcome.RAN
 
 
+def test_a_stage_process_reports_its_wall_cpu_and_memory_and_the_metric_names_are_mlflows(tmp_path: Path) -> None:
+    from pipelines.runs import stage_cost_metrics
+    from pipelines.stage import Outcome, run_stage_process
+
+    repo = make_repo(tmp_path / "r", ALWAYS_DAG)
+    lines: list[str] = []
+    result = run_stage_process("fingerprint", repo, {}, lines.append)
+    assert result.outcome is Outcome.RAN and any("Running stage 'fingerprint'" in line for line in lines)
+    assert result.wall_s > 0.3 and 0.2 < result.cpu_s < 4 * result.wall_s  # DVC's process and the command's
+    assert 20 < result.max_rss_mb < 4000
+    assert result.as_dict()["outcome"] == "ran"
+    metrics = stage_cost_metrics({"finetune@close_drawer": {"wall_s": 1.0}, "collect_play": {"cpu_s": 2.0}})
+    assert metrics == {"stage/finetune.close_drawer/wall_s": 1.0, "stage/collect_play/cpu_s": 2.0}
+
+
 def test_real_dag_has_every_collect_item_and_a_data_fingerprint() -> None:
     dag = {s.name: s for s in load_dag(REPO)}
     assert "collect_play" in dag and "collect_demos@open_drawer" in dag

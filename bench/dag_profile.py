@@ -1,0 +1,176 @@
+"""Where the default DAG's time goes: per stage wall, CPU, DVC's share, and (profiled) torch/MuJoCo/I/O shares.
+
+Two sources, both written by an ordinary flow run (`make repro`):
+
+- the flow's MLflow parent run: `stage/<name>/wall_s`, `cpu_s`, `max_rss_mb` of each stage's
+  `dvc repro --single-item` process (pipelines/stage.py), and each stage's own run `wall_time_s`
+  (the stage's command from its MLflow run's start to its end);
+- with `DIWA_PROFILE=<folder>` set for the run, each stage's cProfile stats (stages/common.py),
+  which this script sorts into torch, MuJoCo, I/O, tracking and plain Python.
+
+    python -m bench.dag_profile                       # the latest pipeline run in ./mlflow.db
+    python -m bench.dag_profile --profiles data/profile --markdown
+
+cProfile adds its own overhead (most in Python-heavy loops), so the shares come from a profiled run
+and the wall times from an unprofiled one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pstats
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+CATEGORIES = ("torch", "mujoco", "io", "tracking", "python")
+# Which package a profiled function's file (or a builtin's name) belongs to, first match wins.
+_MARKERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("torch", ("/torch/", "torch._c", "'torch.", "of 'torch", "<built-in method torch", "_tensor", "tensor'")),
+    ("mujoco", ("/mujoco/", "mujoco", "mj_")),
+    ("io", ("/h5py/", "h5py", "/pickle", "/json/", "/zipfile", "/gzip", "/shutil", "/io.py", "/os.py",
+            "method 'read'", "method 'write'", "built-in method io.open", "posix.", "_io.")),
+    ("tracking", ("/mlflow/", "/sqlalchemy/", "/alembic/", "/sqlite3/", "/matplotlib/", "/imageio", "/PIL/")),
+)
+
+
+def category(file: str, name: str) -> str:
+    """The category of one profiled function, from its file path or, for a builtin, its printed name."""
+    text = f"{file} {name}".lower() if file == "~" else file.lower()
+    for cat, markers in _MARKERS:
+        if any(m.lower() in text for m in markers):
+            return cat
+    return "python"
+
+
+def profile_shares(prof: Path) -> dict[str, float]:
+    """Seconds of own time (cProfile's tottime) per category in one stage's stats."""
+    stats = pstats.Stats(str(prof))
+    out: dict[str, float] = defaultdict(float)
+    for (file, _line, name), (_cc, _nc, tottime, _ct, _callers) in stats.stats.items():  # type: ignore[attr-defined]
+        out[category(file, name)] += tottime
+    return {c: out.get(c, 0.0) for c in CATEGORIES}
+
+
+def read_profiles(folder: Path) -> dict[str, dict[str, float]]:
+    """stage -> {startup_s, main_s, torch, mujoco, io, tracking, python} for each profiled stage in `folder`."""
+    rows: dict[str, dict[str, float]] = {}
+    for meta in sorted(folder.glob("*.json")):
+        info = json.loads(meta.read_text())
+        prof = meta.with_suffix(".prof")
+        if prof.exists():
+            rows[info["stage"]] = {"startup_s": info["startup_s"], "main_s": info["main_s"], **profile_shares(prof)}
+    return rows
+
+
+def latest_pipeline(root: Path) -> tuple[Any, list[Any]]:
+    """The latest finished pipeline parent run in the repo's MLflow store and its stage runs."""
+    from diwa.compare import PIPELINE_ID_TAG, PIPELINE_KIND, RUN_KIND_TAG
+    from pipelines.runs import _client, tracking_config
+
+    client, experiment_id = _client(root, tracking_config(root))
+    parents = client.search_runs([experiment_id], f"tags.`{RUN_KIND_TAG}` = '{PIPELINE_KIND}' and "
+                                 "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"],
+                                 max_results=1)
+    if not parents:
+        raise SystemExit("error: no finished pipeline run in MLflow: run `make repro` first")
+    parent = parents[0]
+    pid = parent.data.tags[PIPELINE_ID_TAG]
+    children = client.search_runs([experiment_id], f"tags.`{PIPELINE_ID_TAG}` = '{pid}' and "
+                                  f"tags.`{RUN_KIND_TAG}` != '{PIPELINE_KIND}'", max_results=1000)
+    return parent, children
+
+
+def stage_table(parent: Any, children: Sequence[Any]) -> dict[str, dict[str, float]]:
+    """stage -> {wall_s, cpu_s, max_rss_mb, command_s} from a pipeline run and its stage runs."""
+    rows: dict[str, dict[str, float]] = defaultdict(dict)
+    for key, value in parent.data.metrics.items():
+        if key.startswith("stage/"):
+            _, name, cost = key.split("/", 2)
+            stage, _, item = name.partition(".")
+            rows[f"{stage}@{item}" if item else stage][cost] = value
+    for run in children:
+        stage, skill = run.data.tags.get("diwa.stage"), run.data.tags.get("diwa.skill")
+        name = f"{stage}@{skill}" if skill else stage
+        if name in rows and "wall_time_s" in run.data.metrics:
+            rows[name]["command_s"] = run.data.metrics["wall_time_s"]
+    return dict(rows)
+
+
+def _group(name: str) -> str:
+    return name.split("@", 1)[0]
+
+
+def summarise(rows: Mapping[str, Mapping[str, float]], profiles: Mapping[str, Mapping[str, float]]
+              ) -> list[dict[str, Any]]:
+    """One row per stage kind (per-skill stages pooled): count, wall/CPU sums and ranges, shares."""
+    groups: dict[str, list[str]] = defaultdict(list)
+    for name in list(rows) + [p for p in profiles if p not in rows]:
+        groups[_group(name)].append(name)
+    out = []
+    for group, names in groups.items():
+        timed = [rows[n] for n in names if n in rows]
+        walls = [r["wall_s"] for r in timed if "wall_s" in r]
+        row: dict[str, Any] = {"stage": group, "n": len(names),
+                               "wall_s": sum(walls), "wall_min": min(walls, default=float("nan")),
+                               "wall_max": max(walls, default=float("nan")),
+                               "cpu_s": sum(r.get("cpu_s", 0.0) for r in timed),
+                               "outside_s": sum(r["wall_s"] - r["command_s"] for r in timed
+                                                if "command_s" in r and "wall_s" in r)}
+        profs = [profiles[n] for n in names if n in profiles]
+        if profs:
+            total = sum(p["main_s"] + p["startup_s"] for p in profs)
+            row["startup"] = sum(p["startup_s"] for p in profs) / total
+            for cat in CATEGORIES:
+                row[cat] = sum(p[cat] for p in profs) / total
+        out.append(row)
+    return sorted(out, key=lambda r: -r["wall_s"])
+
+
+def render(summary: Sequence[Mapping[str, Any]], markdown: bool) -> str:
+    """The summary as a Markdown table (or aligned text)."""
+    cols = ["stage", "n", "wall_s", "range", "cpu_s", "outside_s", "startup", *CATEGORIES]
+    lines = []
+    for r in summary:
+        cells = [r["stage"], str(r["n"]), f"{r['wall_s']:.0f}",
+                 f"{r['wall_min']:.0f}-{r['wall_max']:.0f}" if r["n"] > 1 else "",
+                 f"{r['cpu_s']:.0f}", f"{r['outside_s']:.0f}"]
+        cells += [f"{100 * r[c]:.0f}%" if c in r else "" for c in ["startup", *CATEGORIES]]
+        lines.append(cells)
+    total = sum(r["wall_s"] for r in summary)
+    lines.append(["all stages (sum)", str(sum(r["n"] for r in summary)), f"{total:.0f}", "",
+                  f"{sum(r['cpu_s'] for r in summary):.0f}", f"{sum(r['outside_s'] for r in summary):.0f}"]
+                 + [""] * (1 + len(CATEGORIES)))
+    if markdown:
+        head = "| " + " | ".join(cols) + " |\n| " + " | ".join("---" for _ in cols) + " |"
+        return head + "\n" + "\n".join("| " + " | ".join(c) + " |" for c in lines)
+    widths = [max(len(c), *(len(row[i]) for row in lines)) for i, c in enumerate(cols)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join([fmt.format(*cols)] + [fmt.format(*row) for row in lines])
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Print the per-stage profile of the latest pipeline run (and of the cProfile files, if given)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--root", type=Path, default=Path.cwd(), help="repository root (default: here)")
+    parser.add_argument("--profiles", type=Path, help="the DIWA_PROFILE folder of a profiled run")
+    parser.add_argument("--no-mlflow", action="store_true", help="only the cProfile files")
+    parser.add_argument("--markdown", action="store_true", help="a Markdown table (docs/timings.md)")
+    args = parser.parse_args(argv)
+    rows: dict[str, dict[str, float]] = {}
+    if not args.no_mlflow:
+        parent, children = latest_pipeline(args.root.resolve())
+        rows = stage_table(parent, children)
+        wall = parent.data.metrics.get("pipeline/wall_time_s", float("nan"))
+        print(f"pipeline run {parent.info.run_id} ({parent.data.tags.get('diwa.git_commit', '?')}): "
+              f"{wall / 60:.1f} min wall, {len(rows)} stages ran")
+    profiles = read_profiles(args.profiles) if args.profiles else {}
+    print(render(summarise(rows, profiles), args.markdown))
+    print("wall_s/cpu_s: the stages' `dvc repro` processes (sums over per-skill stages); outside_s: their wall "
+          "minus the stage command's own MLflow run (DVC's checks and caching, process start, imports); "
+          "startup..python: shares of the profiled processes' time (cProfile own time; startup = imports)")
+
+
+if __name__ == "__main__":
+    main()
