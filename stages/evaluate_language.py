@@ -19,8 +19,9 @@ from diwa.envs import get_env_spec
 from diwa.errors import DataError
 from diwa.evaluation.rollout import evaluate_policy
 from diwa.evaluation.stats import success_summary
+from diwa.guards import read_checkpoint
 from diwa.language.chains import BindFn, Chain, chain_summary, rollout_chains, sample_chains
-from diwa.language.flat import instruction_act
+from diwa.language.flat import InstructionProjection, instruction_act
 from diwa.language.train import load_planner
 from diwa.policy import load_policy
 from diwa.tracking import stage_run
@@ -44,10 +45,13 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
                                                          guidance=cfg.guidance, ddim_steps=cfg.ddim_steps),
                           cfg.execute, 1, skills)}
     if (root / paths.LANGUAGE_POLICY).exists():
-        policy = load_policy(str(root / paths.LANGUAGE_POLICY), device, made_by="train_language_policy")
-        skills_p = list(torch.load(root / paths.LANGUAGE_POLICY, weights_only=True)["skills"])
-        models["policy"] = (lambda tab, pick: instruction_act(policy, tab.pooled[pick]), policy.cfg.execute,
-                            policy.cfg.obs_horizon, skills_p)
+        checkpoint = read_checkpoint(root / paths.LANGUAGE_POLICY, made_by="train_language_policy")
+        if "instruction_projection" not in checkpoint:
+            raise DataError(f"{paths.LANGUAGE_POLICY} has no instruction projection: re-run train_language_policy")
+        policy = load_policy(checkpoint, device, made_by="train_language_policy")
+        project = InstructionProjection.from_state(checkpoint["instruction_projection"])
+        models["policy"] = (lambda tab, pick: instruction_act(policy, project(tab.pooled[pick])), policy.cfg.execute,
+                            policy.cfg.obs_horizon, list(checkpoint["skills"]))
     return models
 
 

@@ -1,9 +1,10 @@
 """Stage train_language_policy: the plan-free language baseline → data/language/policy.pt.
 
 The per-skill policy's network (the `policy` section: backbone, chunk, horizons) trained once on
-every skill's encoded demos, its condition the features and the pooled embedding of a training
-phrasing of the demo's skill (each sample draws one phrasing, fixed for the run). LAD compares its
-planner with such a policy; so does evaluate_language.
+every skill's encoded demos, its condition the features and the projected pooled embedding of a
+training phrasing of the demo's skill (each sample draws one phrasing, fixed for the run; the
+projection is fit on the training phrasings and saved in the checkpoint). LAD compares its planner
+with such a policy; so does evaluate_language.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import numpy as np
 from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
-from diwa.language.flat import with_instruction
+from diwa.language.flat import fit_instruction_projection, with_instruction
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
 from stages.common import parse_args, progress, repo_root, run_main, save_torch, write_json
@@ -32,6 +33,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     device = resolve_device(params.device)
     table = load_instructions(root, skills, "train")
     rng = np.random.default_rng(params.seed)
+    train_rows = [r for rows in table.rows for r in rows]
+    labels = np.concatenate([np.full(len(rows), i) for i, rows in enumerate(table.rows)])
+    projection = fit_instruction_projection(table.pooled[train_rows], labels)
+    embedded = projection(table.pooled)  # (M, S-1)
     conds, acts = [], []
     for i, skill in enumerate(skills):
         with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill,
@@ -40,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
                                     cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)
         rows = rng.choice(table.rows[i], size=len(cond))
-        conds.append(with_instruction(cond, table.pooled[rows]))  # (N, To, D + E)
+        conds.append(with_instruction(cond, embedded[rows]))  # (N, To, D + S-1)
         acts.append(actions)
     cond, actions = np.concatenate(conds), np.concatenate(acts)
     policy = build_policy(cfg, cond.shape[2], actions.shape[2], seed=params.seed)
@@ -57,6 +62,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             summary = train_policy(policy, cond, actions, cfg, seed=params.seed, device=device, on_epoch=on_epoch)
         checkpoint = policy_checkpoint(policy, cfg, cond.shape[2], actions.shape[2])
         checkpoint["skills"] = list(skills)
+        checkpoint["instruction_projection"] = projection.state()
         save_torch(checkpoint, root / paths.LANGUAGE_POLICY)
         metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
                    "samples": int(len(cond)), "skills": len(skills), "backbone": cfg.backbone}

@@ -147,6 +147,39 @@ def test_the_plan_free_baseline_sees_features_and_the_instruction():
     assert out.shape == (1, 2, 2) and seen[0].shape == (1, 2, 5) and seen[0][0, 0, 3:].tolist() == [1.0, -1.0]
 
 
+def test_the_instruction_projection_keeps_what_tells_skills_apart_and_drops_the_wording():
+    from diwa.language.flat import InstructionProjection, fit_instruction_projection
+
+    rng = np.random.default_rng(0)
+    skills, per, dim = 4, 10, 64
+    centres = np.zeros((skills, dim))
+    centres[np.arange(skills), np.arange(skills)] = 1.0  # skill signal: 4 small directions
+    wording = np.r_[np.zeros(skills), np.full(dim - skills, 0.4)]  # per-dim spread: larger in all, elsewhere
+
+    def phrasings(n: int) -> tuple[np.ndarray, np.ndarray]:
+        label = np.repeat(np.arange(skills), n)
+        return centres[label] + wording * rng.normal(size=(len(label), dim)), label
+
+    train, label = phrasings(per)
+    proj = fit_instruction_projection(train, label)
+    assert proj.matrix.shape == (dim, skills - 1)
+    z = proj(train)
+    means = np.stack([z[label == s].mean(0) for s in range(skills)])
+    held, held_label = phrasings(5)  # new wordings
+    nearest = ((proj(held)[:, None] - means[None]) ** 2).sum(-1).argmin(1)
+    assert (nearest == held_label).mean() >= 0.9
+
+    def spread(x: np.ndarray, x_held: np.ndarray) -> float:  # new wordings' distance to their skill's mean / means'
+        m = np.stack([x[label == s].mean(0) for s in range(skills)])
+        return float(np.linalg.norm(x_held - m[held_label], axis=1).mean() / np.linalg.norm(m - m.mean(0), axis=1).mean())
+
+    assert spread(z, proj(held)) < 0.5 * spread(train, held)
+    again = InstructionProjection.from_state(proj.state())
+    assert np.allclose(again(held), proj(held), atol=1e-4)
+    with pytest.raises(ValueError, match="at least 2 skills"):
+        fit_instruction_projection(train[:3], np.zeros(3))
+
+
 def test_the_report_puts_each_language_model_beside_the_skills_own_policy():
     from stages.report import language_lines
 
