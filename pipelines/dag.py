@@ -12,6 +12,7 @@ from diwa.errors import DiwaError
 
 # Stages whose outputs are the pipeline's raw data: the new-data trigger fingerprints them.
 DATA_STAGE_PREFIXES = ("collect_",)
+DEFAULT_COST_S = 30.0  # a stage's expected seconds when dvc.yaml's `meta: {cost_s: ...}` does not say
 
 
 class DagError(DiwaError):
@@ -28,6 +29,7 @@ class DagStage:
     outs: tuple[str, ...] = ()
     metrics: tuple[str, ...] = field(default=(), compare=False)
     always_changed: bool = field(default=False, compare=False)  # dvc.yaml's always_changed (env_info)
+    cost_s: float = field(default=DEFAULT_COST_S, compare=False)  # dvc.yaml's meta.cost_s: the flow runs long chains first
 
     @property
     def group(self) -> str:
@@ -107,10 +109,25 @@ def load_dag(root: str | Path) -> list[DagStage]:
             dag.append(DagStage(name=name, cmd=cmd, upstream=upstream,
                                 outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
                                 metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric),
-                                always_changed=bool(getattr(s, "always_changed", False))))
+                                always_changed=bool(getattr(s, "always_changed", False)),
+                                cost_s=float((s.meta or {}).get("cost_s", DEFAULT_COST_S))))
         return _toposort(dag)
     finally:
         repo.close()
+
+
+def critical_path_s(dag: Sequence[DagStage]) -> dict[str, float]:
+    """Each stage's cost_s plus the longest chain of cost_s downstream of it: the seconds the DAG needs
+    at least once it starts (the list-scheduling priority: the flow starts the longest chain first)."""
+    downstream: dict[str, list[str]] = {s.name: [] for s in dag}
+    for stage in dag:
+        for up in stage.upstream:
+            if up in downstream:
+                downstream[up].append(stage.name)
+    out: dict[str, float] = {}
+    for stage in _toposort(list(dag))[::-1]:  # every downstream stage before its upstream ones
+        out[stage.name] = stage.cost_s + max((out[d] for d in downstream[stage.name]), default=0.0)
+    return out
 
 
 def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:

@@ -15,6 +15,7 @@ import fcntl
 import logging
 import os
 import sys
+import time
 import uuid
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -29,7 +30,8 @@ from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 from diwa.atomic_files import sweep_stale_temporaries
 from diwa.config import TrackingConfig
 from diwa.errors import DiwaError
-from pipelines.dag import DagStage, changed_stages, data_fingerprint, find_root, load_dag, select_stages
+from pipelines.dag import (DagStage, changed_stages, critical_path_s, data_fingerprint, find_root, load_dag,
+                           select_stages)
 from pipelines.lifeline import start_ephemeral_api
 from pipelines.params import apply_params_set
 from pipelines.runs import finish_parent_run, last_fingerprint, start_parent_run, tracking_config
@@ -38,6 +40,9 @@ from pipelines.stage import Outcome, run_stage_process
 FLOW_NAME = "diwa-pipeline"
 LOCK_FILE = ".dvc/tmp/diwa-flow.lock"
 TASK_RUNNERS = ("threads", "dask")
+
+
+POLL_S = 0.2  # how often the flow looks for finished stages
 
 
 class PipelineFailed(RuntimeError):
@@ -102,16 +107,22 @@ def may_run(dag: Sequence[DagStage], changed: set[str] | None) -> set[str]:
 
 
 def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retries: int,
-            retry_delay_s: float) -> tuple[dict[str, str], dict[str, str], dict[str, dict[str, float]]]:
-    """Submit every stage after its upstream stages; return stage -> outcome, -> error message, -> costs.
+            retry_delay_s: float, slots: int | None = None,
+            ) -> tuple[dict[str, str], dict[str, str], dict[str, dict[str, float]]]:
+    """Run every stage after its upstream stages; return stage -> outcome, -> error message, -> costs.
 
-    The costs (StageResult's wall_s, cpu_s, max_rss_mb) are there for the stages whose command ran.
+    A stage is submitted only once its upstream stages are done, at most `slots` at a time (None: no
+    limit, e.g. a Dask cluster queues them), the one with the longest chain of expected seconds after
+    it first (`critical_path_s`: dvc.yaml's meta.cost_s). So no worker sits waiting on an upstream
+    stage while a ready one could run, and long chains (world model -> fine-tuning, the planner) start
+    early instead of in dvc.yaml's order. A stage whose upstream failed is `not run`.
 
     One in-process DVC check first (about a second) spares a `dvc repro` process (about two seconds
     each) for every stage that is up to date with nothing upstream of it to run; the others run
     `dvc repro --single-item`, which checks again and may still skip them. A stage DVC always finds
     changed (always_changed: env_info, which reads files outside the repo) with nothing upstream runs
     before that check, so that only what its new output changes counts as changed downstream.
+    The costs (StageResult's wall_s, cpu_s, max_rss_mb) are there for the stages whose command ran.
     """
     stage_task = run_stage.with_options(retries=retries, retry_delay_seconds=backoff(retries, retry_delay_s))
     futures: dict[str, PrefectFuture[Any]] = {}
@@ -123,20 +134,59 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
     changed = changed_stages(root, [s.name for s in dag if s.name not in futures])
     to_run = may_run(dag, None if changed is None else changed | {n for n, f in futures.items()
                                                                    if not f.state.is_completed()})
-    for stage in dag:  # dag is in dependency order
-        if stage.name in futures:
-            continue
-        futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env, up_to_date=stage.name not in to_run,
-                                                wait_for=[futures[u] for u in stage.upstream if u in futures])
+    rank = critical_path_s(dag)
+    in_dag = {s.name for s in dag}
+    waiting = sorted((s for s in dag if s.name not in futures), key=lambda s: -rank[s.name])
+    running: set[str] = set()
+    blocked: dict[str, str] = {}  # stage -> why it was not run
+    ok = {n for n, f in futures.items() if f.state.is_completed()}
+    while waiting or running:
+        for name in [n for n in running if _done(futures[n])]:
+            running.discard(name)
+            futures[name].wait()
+            if futures[name].state.is_completed():
+                ok.add(name)
+        for stage in list(waiting):
+            ups = [u for u in stage.upstream if u in in_dag]
+            failed = [u for u in ups if u in blocked or (u in futures and u not in running and u not in ok)]
+            if failed:
+                blocked[stage.name] = f"upstream stage {failed[0]} did not complete"
+                waiting.remove(stage)
+            elif all(u in ok for u in ups) and (slots is None or len(running) < slots):
+                futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env,
+                                                        up_to_date=stage.name not in to_run)
+                running.add(stage.name)
+                waiting.remove(stage)
+        if running:
+            time.sleep(POLL_S)
     outcomes, errors, costs = {}, {}, {}
-    for name, future in futures.items():
-        future.wait()
-        outcomes[name], message = _outcome(future)
+    for stage in dag:
+        name = stage.name
+        if name in blocked:
+            outcomes[name] = Outcome.NOT_RUN.value
+            continue
+        outcomes[name], message = _outcome(futures[name])
         if outcomes[name] == Outcome.FAILED.value:
             errors[name] = message
         elif outcomes[name] == Outcome.RAN.value:
-            costs[name] = {k: v for k, v in future.result().items() if k != "outcome"}
+            costs[name] = {k: v for k, v in futures[name].result().items() if k != "outcome"}
     return outcomes, errors, costs
+
+
+def _done(future: PrefectFuture[Any]) -> bool:
+    """Whether a submitted stage has finished, without asking the Prefect API (the runner's own future)."""
+    wrapped = getattr(future, "wrapped_future", None)
+    return wrapped.done() if wrapped is not None else future.state.is_final()
+
+
+def _slots() -> int | None:
+    """How many stages the flow's task runner runs at once: a thread pool's size, else None (its own queue)."""
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    runner = ctx.task_runner if ctx is not None else None
+    workers = getattr(runner, "_max_workers", None) if isinstance(runner, ThreadPoolTaskRunner) else None
+    return workers if isinstance(workers, int) and workers < 1024 else None
 
 
 def _has_new_data(root: Path, cfg: TrackingConfig) -> bool:
@@ -162,7 +212,7 @@ def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selec
     costs: dict[str, dict[str, float]] = {}
     status = "FAILED"
     try:
-        outcomes, errors, costs = run_dag(selected, root, parent.env, retries, retry_delay_s)
+        outcomes, errors, costs = run_dag(selected, root, parent.env, retries, retry_delay_s, _slots())
         status = "FAILED" if errors else "FINISHED"
     except KeyboardInterrupt:  # Ctrl-C
         status = "KILLED"

@@ -107,6 +107,27 @@ stages:
       - out/after_bad.txt
 '''
 
+# quick is first in dvc.yaml, but slow heads the longer chain (its meta.cost_s), so one worker starts slow first
+PRIORITY_DAG = '''\
+stages:
+  quick:
+    cmd: python step.py quick
+    outs:
+      - out/quick.txt
+  slow:
+    cmd: python step.py slow --sleep 0.5
+    meta:
+      cost_s: 600
+    outs:
+      - out/slow.txt
+  after_slow:
+    cmd: python step.py after_slow
+    deps:
+      - out/slow.txt
+    outs:
+      - out/after_slow.txt
+'''
+
 # fingerprint is always changed (like env_info) but writes the same file each time; after depends on it
 ALWAYS_DAG = '''\
 stages:
@@ -407,6 +428,27 @@ def test_an_always_changed_stage_runs_first_and_spares_what_its_output_leaves_al
     # the DVC check after the fingerprint ran saw `after` up to date: no `dvc repro` process for it
     assert "Stage 'after' didn't change, skipping (DVC's check at the start" in flow_logs(again.state_details.flow_run_id)
     assert attempts(repo, "fingerprint") == 2 and attempts(repo, "after") == 1
+
+
+def test_the_critical_path_counts_a_stage_and_its_longest_downstream_chain(tmp_path: Path) -> None:
+    from pipelines.dag import DEFAULT_COST_S, critical_path_s
+
+    dag = load_dag(make_repo(tmp_path / "r", PRIORITY_DAG))
+    assert {s.name: s.cost_s for s in dag} == {"quick": DEFAULT_COST_S, "slow": 600.0, "after_slow": DEFAULT_COST_S}
+    assert critical_path_s(dag) == {"quick": DEFAULT_COST_S, "slow": 600.0 + DEFAULT_COST_S,
+                                    "after_slow": DEFAULT_COST_S}
+
+
+@pytest.mark.slow
+def test_one_worker_starts_the_longest_chain_first_and_waits_for_nothing(tmp_path: Path, prefect_harness: None,
+                                                                         flow_env: None) -> None:
+    from pipelines.flow import build_flow
+
+    repo = make_repo(tmp_path / "r", PRIORITY_DAG)
+    state = build_flow("threads", max_workers=1)(repo=str(repo), retries=0, return_state=True)
+    assert state.is_completed(), state.message
+    assert times(repo, "slow")[1] <= times(repo, "quick")[0]  # dvc.yaml's order would have run quick first
+    assert times(repo, "slow")[1] <= times(repo, "after_slow")[0]
 
 
 @pytest.mark.slow
