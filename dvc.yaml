@@ -16,6 +16,7 @@ stages:
 
   collect_play:
     cmd: python -m stages.collect_play
+    meta: {cost_s: 80}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
       - src/diwa/envs
@@ -61,6 +62,7 @@ stages:
 
   train_world_model:
     cmd: python -m stages.train_world_model
+    meta: {cost_s: 630}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
@@ -82,6 +84,7 @@ stages:
 
   train_dynamics:
     cmd: python -m stages.train_dynamics
+    meta: {cost_s: 280}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
@@ -142,6 +145,7 @@ stages:
     foreach: ${demos.skills}
     do:
       cmd: python -m stages.train_classifier --skill ${item}
+      meta: {cost_s: 45}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
       deps:
         - data/env.json  # the env module and its packages (env_info)
         - src/diwa/nn.py  # the MLP builder of every network
@@ -168,6 +172,7 @@ stages:
       skill: ${demos.skills}
       seed: ${seeds}
     cmd: python -m stages.pretrain_policy --skill ${item.skill} --seed ${item.seed}
+    meta: {cost_s: 45}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/latents/${item.skill}.hdf5
       - src/diwa/policy
@@ -189,6 +194,7 @@ stages:
       skill: ${demos.skills}
       seed: ${seeds}
     cmd: python -m stages.diagnose_imagination --skill ${item.skill} --seed ${item.seed}
+    meta: {cost_s: 50}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
@@ -237,6 +243,7 @@ stages:
       skill: ${demos.skills}
       seed: ${seeds}
     cmd: python -m stages.finetune --skill ${item.skill} --seed ${item.seed}
+    meta: {cost_s: 290}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
@@ -303,6 +310,7 @@ stages:
       skill: ${online.skills}
       seed: ${seeds}
     cmd: python -m stages.finetune_online --skill ${item.skill} --seed ${item.seed}
+    meta: {cost_s: 100}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
       - src/diwa/nn.py  # the MLP builder of every network
@@ -348,6 +356,7 @@ stages:
 
   train_planner:  # LAD: one language-conditioned latent planner for every skill, on all skills' encoded demos
     cmd: python -m stages.train_planner
+    meta: {cost_s: 960}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/language/instructions.npz
       - data/latents
@@ -390,6 +399,7 @@ stages:
 
   train_language_policy:  # the plan-free language baseline: the policy section's network + the instruction embedding
     cmd: python -m stages.train_language_policy
+    meta: {cost_s: 260}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/language/instructions.npz
       - data/latents
@@ -413,6 +423,7 @@ stages:
 
   evaluate_language:  # the planner in the real env from the evaluation starts, training and held-out phrasings
     cmd: python -m stages.evaluate_language
+    meta: {cost_s: 300}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
       - data/language/planner.pt

@@ -10,6 +10,12 @@ Two sources, both written by an ordinary flow run (`make repro`):
 
     python -m bench.dag_profile                       # the latest pipeline run in ./mlflow.db
     python -m bench.dag_profile --profiles data/profile --markdown
+    python -m bench.dag_profile --simulate 2          # + that run's stage times replayed on 2 workers
+
+`--simulate N` replays the measured stage wall times on N workers under two schedules: the flow's
+old one (stages submitted in dvc.yaml's order, each worker takes the next and waits there for its
+upstream stages) and list scheduling by critical path (pipelines.flow.run_dag today). The old
+schedule's makespan beside the run's measured wall time says how far to trust the model.
 
 cProfile adds its own overhead (most in Python-heavy loops), so the shares come from a profiled run
 and the wall times from an unprofiled one.
@@ -17,6 +23,7 @@ and the wall times from an unprofiled one.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pstats
 from collections import defaultdict
@@ -98,6 +105,13 @@ def stage_table(parent: Any, children: Sequence[Any]) -> dict[str, dict[str, flo
     return dict(rows)
 
 
+def critical_path_s_of(dag: Sequence[Any], seconds: Mapping[str, float]) -> dict[str, float]:
+    """pipelines.dag.critical_path_s with measured seconds as each stage's cost."""
+    from pipelines.dag import critical_path_s
+
+    return critical_path_s([dataclasses.replace(s, cost_s=seconds.get(s.name, 0.0)) for s in dag])
+
+
 def _group(name: str) -> str:
     return name.split("@", 1)[0]
 
@@ -150,6 +164,34 @@ def render(summary: Sequence[Mapping[str, Any]], markdown: bool) -> str:
     return "\n".join([fmt.format(*cols)] + [fmt.format(*row) for row in lines])
 
 
+def simulate(dag: Sequence[Any], seconds: Mapping[str, float], workers: int, fifo: bool) -> float:
+    """Makespan (s) of `dag` (pipelines.dag.DagStage, dependency order) with these stage durations on `workers`:
+    `fifo` takes stages in DAG order, a worker waiting for the upstream of the one it took; else list scheduling
+    by critical_path_s over the same durations (ready stages only, longest chain first)."""
+    import heapq
+
+    names = {s.name for s in dag}
+    ups = {s.name: [u for u in s.upstream if u in names] for s in dag}
+    end: dict[str, float] = {}
+    free = [0.0] * workers  # when each worker is next free
+    if fifo:
+        for stage in dag:
+            w = min(range(workers), key=free.__getitem__)
+            start = max([free[w]] + [end[u] for u in ups[stage.name]])
+            end[stage.name] = free[w] = start + seconds.get(stage.name, 0.0)
+        return max(end.values(), default=0.0)
+    rank = critical_path_s_of(dag, seconds)
+    waiting, running, now = set(names), [], 0.0  # running: heap of (end, name)
+    while waiting or running:
+        ready = sorted((n for n in waiting if all(u in end and end[u] <= now for u in ups[n])), key=lambda n: -rank[n])
+        for name in ready[:workers - len(running)]:
+            waiting.discard(name)
+            heapq.heappush(running, (now + seconds.get(name, 0.0), name))
+        now, name = heapq.heappop(running)
+        end[name] = now
+    return max(end.values(), default=0.0)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Print the per-stage profile of the latest pipeline run (and of the cProfile files, if given)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -157,6 +199,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--profiles", type=Path, help="the DIWA_PROFILE folder of a profiled run")
     parser.add_argument("--no-mlflow", action="store_true", help="only the cProfile files")
     parser.add_argument("--markdown", action="store_true", help="a Markdown table (docs/timings.md)")
+    parser.add_argument("--simulate", type=int, metavar="N", help="replay the stage times on N workers, both schedules")
     args = parser.parse_args(argv)
     rows: dict[str, dict[str, float]] = {}
     if not args.no_mlflow:
@@ -167,6 +210,14 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"{wall / 60:.1f} min wall, {len(rows)} stages ran")
     profiles = read_profiles(args.profiles) if args.profiles else {}
     print(render(summarise(rows, profiles), args.markdown))
+    if args.simulate:
+        from pipelines.dag import load_dag
+
+        dag, seconds = load_dag(args.root.resolve()), {n: r["wall_s"] for n, r in rows.items() if "wall_s" in r}
+        old, new = (simulate(dag, seconds, args.simulate, fifo) for fifo in (True, False))
+        print(f"replayed on {args.simulate} workers: dvc.yaml order {old / 60:.1f} min, critical path first "
+              f"{new / 60:.1f} min (sum of stage times {sum(seconds.values()) / 60:.1f} min, the longest chain "
+              f"{max(critical_path_s_of(dag, seconds).values(), default=0.0) / 60:.1f} min)")
     print("wall_s/cpu_s: the stages' `dvc repro` processes (sums over per-skill stages); outside_s: their wall "
           "minus the stage command's own MLflow run (DVC's checks and caching, process start, imports); "
           "startup..python: shares of the profiled processes' time (cProfile own time; startup = imports)")

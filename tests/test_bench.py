@@ -112,3 +112,15 @@ def test_dag_profile_sorts_profiled_time_into_torch_mujoco_and_python(tmp_path: 
     row = summarise({"finetune@a": {"wall_s": 3.0, "cpu_s": 2.5, "command_s": 2.0}}, {"finetune@a": shares})[0]
     assert row["outside_s"] == 1.0 and row["startup"] == 0.5 / 2.5
     assert "| finetune | 1 | 3 |" in render([row], markdown=True)
+
+
+def test_dag_profile_replays_stage_times_under_both_schedules() -> None:
+    from bench.dag_profile import simulate
+    from pipelines.dag import DagStage
+
+    dag = [DagStage("a", "x"), DagStage("quick", "x"), DagStage("b", "x", upstream=("a",)), DagStage("long", "x"),
+           DagStage("c", "x", upstream=("long",))]
+    seconds = {"a": 10, "quick": 1, "b": 10, "long": 30, "c": 30}
+    # dvc.yaml order: a | quick, then b waits on a (10-20), long 10-40, c 40-70; critical path first: long, c end at 60
+    assert simulate(dag, seconds, 2, fifo=True) == 70 and simulate(dag, seconds, 2, fifo=False) == 60
+    assert simulate(dag, seconds, 1, fifo=True) == simulate(dag, seconds, 1, fifo=False) == 81
