@@ -85,7 +85,7 @@ def latest_pipeline(root: Path) -> tuple[Any, list[Any]]:
     parent = parents[0]
     pid = parent.data.tags[PIPELINE_ID_TAG]
     children = client.search_runs([experiment_id], f"tags.`{PIPELINE_ID_TAG}` = '{pid}' and "
-                                  f"tags.`{RUN_KIND_TAG}` != '{PIPELINE_KIND}'", max_results=1000)
+                                  f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'", max_results=1000)
     return parent, children
 
 
@@ -98,10 +98,12 @@ def stage_table(parent: Any, children: Sequence[Any]) -> dict[str, dict[str, flo
             stage, _, item = name.partition(".")
             rows[f"{stage}@{item}" if item else stage][cost] = value
     for run in children:
-        stage, skill = run.data.tags.get("diwa.stage"), run.data.tags.get("diwa.skill")
-        name = f"{stage}@{skill}" if skill else stage
-        if name in rows and "wall_time_s" in run.data.metrics:
-            rows[name]["command_s"] = run.data.metrics["wall_time_s"]
+        tags = run.data.tags
+        stage, skill, seed = tags.get("diwa.stage"), tags.get("diwa.skill"), tags.get("diwa.seed")
+        for name in (f"{stage}@{skill}-{seed}", f"{stage}@{skill}", stage):  # foreach/matrix names, then plain
+            if name in rows and "wall_time_s" in run.data.metrics:
+                rows[name]["command_s"] = run.data.metrics["wall_time_s"]
+                break
     return dict(rows)
 
 
