@@ -31,9 +31,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-CATEGORIES = ("torch", "mujoco", "io", "tracking", "python")
+CATEGORIES = ("imports", "torch", "mujoco", "io", "tracking", "python")
 # Which package a profiled function's file (or a builtin's name) belongs to, first match wins.
 _MARKERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("imports", ("<frozen importlib", "marshal.loads", "builtins.exec", "builtins.compile", "__build_class__",
+                 "_imp.", "/importlib/")),
     ("torch", ("/torch/", "torch._c", "'torch.", "of 'torch", "<built-in method torch", "_tensor", "tensor'")),
     ("mujoco", ("/mujoco/", "mujoco", "mj_")),
     ("io", ("/h5py/", "h5py", "/pickle", "/json/", "/zipfile", "/gzip", "/shutil", "/io.py", "/os.py",
@@ -63,11 +65,13 @@ def profile_shares(prof: Path) -> dict[str, float]:
 def read_profiles(folder: Path) -> dict[str, dict[str, float]]:
     """stage -> {startup_s, main_s, torch, mujoco, io, tracking, python} for each profiled stage in `folder`."""
     rows: dict[str, dict[str, float]] = {}
-    for meta in sorted(folder.glob("*.json")):
+    for meta in sorted(folder.rglob("*.json")):  # also one sub-folder per stage run by hand
         info = json.loads(meta.read_text())
         prof = meta.with_suffix(".prof")
+        # c5d69d5's hook names a stage run as `python -m stages.X` "__main__": then its folder names it
+        name = info["stage"].replace("__main__", meta.parent.name)
         if prof.exists():
-            rows[info["stage"]] = {"startup_s": info["startup_s"], "main_s": info["main_s"], **profile_shares(prof)}
+            rows[name] = {"startup_s": info["startup_s"], "main_s": info["main_s"], **profile_shares(prof)}
     return rows
 
 

@@ -90,6 +90,7 @@ def test_dag_profile_sorts_profiled_time_into_torch_mujoco_and_python(tmp_path: 
     assert category("/x/site-packages/h5py/_hl/dataset.py", "__getitem__") == "io"
     assert category("/x/site-packages/mlflow/tracking/client.py", "log_batch") == "tracking"
     assert category("/work/src/diwa/rl/ppo.py", "update") == "python"
+    assert category("~", "<built-in method marshal.loads>") == "imports"
 
     model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
                                            "</worldbody></mujoco>")
@@ -103,15 +104,20 @@ def test_dag_profile_sorts_profiled_time_into_torch_mujoco_and_python(tmp_path: 
             mujoco.mj_step(model, data)
         sum(i * i for i in range(200_000))
 
+    import time
+
     profiler = cProfile.Profile()
+    started = time.perf_counter()
     profiler.runcall(work)
+    main_s = time.perf_counter() - started
     profiler.dump_stats(tmp_path / "finetune@a.prof")
-    (tmp_path / "finetune@a.json").write_text(json.dumps({"stage": "finetune@a", "startup_s": 0.5, "main_s": 2.0}))
+    (tmp_path / "finetune@a.json").write_text(json.dumps({"stage": "finetune@a", "startup_s": 0.5, "main_s": main_s}))
     shares = read_profiles(tmp_path)["finetune@a"]
     assert shares["torch"] > 0.01 and shares["mujoco"] > 0.001 and shares["python"] > 0.01
     row = summarise({"finetune@a": {"wall_s": 3.0, "cpu_s": 2.5, "command_s": 2.0}}, {"finetune@a": shares})[0]
-    assert row["outside_s"] == 1.0 and row["startup"] == 0.5 / 2.5
+    assert row["outside_s"] == 1.0 and row["startup"] == 0.5 / (0.5 + main_s)
     assert "| finetune | 1 | 3 |" in render([row], markdown=True)
+    assert abs(sum(row[c] for c in ("startup", "imports", "torch", "mujoco", "io", "tracking", "python")) - 1) < 0.3
 
 
 def test_dag_profile_replays_stage_times_under_both_schedules() -> None:
