@@ -333,10 +333,12 @@ stages:
   embed_instructions:  # every skill's phrasings through the frozen sentence encoder (no other stage loads it)
     cmd: python -m stages.embed_instructions
     deps:
+      - data/env.json  # the env module (its spec's instructions) and its packages (env_info)
       - src/diwa/language/instructions.py
       - src/diwa/language/encoder.py
       - stages/embed_instructions.py
     params:
+      - env.name
       - demos.skills
       - language.skills
       - language.encoder

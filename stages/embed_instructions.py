@@ -1,5 +1,7 @@
 """Stage embed_instructions: every skill's phrasings through the frozen sentence encoder → data/language/instructions.npz.
 
+The phrasings are the env's (`EnvSpec.instructions`: PlayTable's are diwa.language.instructions).
+
 The arrays: tokens (N, L, E) zero-padded token embeddings, mask (N, L), pooled (N, E) normalised
 mean-pooled embeddings, skill (N,) and split (N,) names ("train" or "heldout"), text (N,). No other
 stage loads the encoder. The metrics say how close the encoder puts different skills' phrasings
@@ -15,6 +17,8 @@ import numpy as np
 from diwa import paths
 from diwa.atomic_files import replaced_atomically
 from diwa.config import load_stage_params
+from diwa.envs import get_env_spec
+from diwa.errors import ConfigError
 from diwa.language.encoder import embed, load_encoder
 from diwa.language.instructions import all_instructions
 from diwa.tracking import stage_run
@@ -36,10 +40,16 @@ def _cosines(pooled: np.ndarray, skills: np.ndarray) -> dict[str, float]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
-    params = load_stage_params(args.params, ["demos", "language", "tracking"], args.overrides)
+    params = load_stage_params(args.params, ["env", "demos", "language", "tracking"], args.overrides)
     skills = params.language.skills or params.demos.skills
     root = repo_root()
-    rows = [(skill, split, text) for split in ("train", "heldout") for skill, text in all_instructions(skills, split)]
+    spec = get_env_spec(params.env.name)
+    missing = [s for s in skills if s not in spec.instructions]
+    if missing:
+        raise ConfigError(f"language.skills: env {spec.name!r} gives no instructions for {', '.join(missing)} "
+                          "(EnvSpec.instructions: skill -> {'train': phrasings, 'heldout': phrasings})")
+    rows = [(skill, split, text) for split in ("train", "heldout")
+            for skill, text in all_instructions(skills, split, spec.instructions)]
     section = {"language": {"encoder": params.language.encoder, "skills": skills}}
     with stage_run("embed_instructions", repo_root=root, cfg=params.tracking, params=section) as run:
         start = time.perf_counter()

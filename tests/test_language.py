@@ -27,6 +27,25 @@ def test_instruction_sets_are_large_and_apart():
         instructions("open_drawer", "test")  # type: ignore[arg-type]
 
 
+def test_an_env_gives_its_own_instructions():
+    from dataclasses import replace
+
+    from diwa.envs import get_env_spec
+    from diwa.envs.contract import check_spec
+    from diwa.errors import ConfigError
+
+    spec = get_env_spec("playtable")
+    assert set(spec.instructions) == set(SKILLS) and instructions("open_drawer", table=spec.instructions) == TRAIN["open_drawer"]
+    table = {"open_drawer": {"train": ("pull it",), "heldout": ("yank it",)}}
+    assert all_instructions(["open_drawer"], "heldout", table) == [("open_drawer", "yank it")]
+    with pytest.raises(KeyError, match="no instructions for skill 'close_drawer'"):
+        all_instructions(["close_drawer"], table=table)
+    with pytest.raises(ConfigError, match="instructions for 'fly', not one of its skills"):
+        check_spec(replace(spec, instructions={"fly": {"train": ("fly",), "heldout": ("soar",)}}))
+    with pytest.raises(ConfigError, match=r"instructions\['open_drawer'\]\['heldout'\] must be non-empty"):
+        check_spec(replace(spec, instructions={"open_drawer": {"train": ("pull it",)}}))
+
+
 def test_plan_windows_pad_at_the_end():
     feats = np.arange(4, dtype=np.float32)[:, None]  # T+1 = 4 frames, D = 1
     actions = np.arange(3, dtype=np.float32)[:, None] * 10  # T = 3

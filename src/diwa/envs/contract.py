@@ -129,6 +129,13 @@ def check_spec(spec: Declarations) -> None:
         if len(range(spec.obs_shapes[key][0])[part]) == 0:
             raise ConfigError(f"{where}: tracked_objects[{obj!r}] slice {part} is empty in {key!r} "
                               f"of {spec.obs_shapes[key][0]} dims")
+    for skill, splits in getattr(spec, "instructions", {}).items():
+        if skill not in spec.skills:
+            raise ConfigError(f"{where}: instructions for {skill!r}, not one of its skills ({', '.join(spec.skills)})")
+        for split in ("train", "heldout"):
+            phrasings = splits.get(split) if isinstance(splits, Mapping) else None
+            if not phrasings or not all(isinstance(t, str) and t for t in phrasings):
+                raise ConfigError(f"{where}: instructions[{skill!r}][{split!r}] must be non-empty phrasings")
     for field_name in ("make_env", "make_expert", "make_play_agent"):
         if not callable(getattr(spec, field_name)):
             raise ConfigError(f"{where}: {field_name} must be callable")

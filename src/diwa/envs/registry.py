@@ -53,6 +53,8 @@ class EnvSpec:
     play_options: type[BaseModel] | None = None  # the model of params play.agent_options (None: a plain dict)
     env_options: type[BaseModel] | None = None  # the model of params env.options (None: a plain dict)
     packages: tuple[str, ...] = ()  # distributions whose versions are part of the env (recorded by env_info)
+    # skill -> {"train": phrasings, "heldout": phrasings}: what the language stages embed (embed_instructions)
+    instructions: Mapping[str, Mapping[str, tuple[str, ...]]] = field(default_factory=dict)
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
@@ -132,6 +134,7 @@ def _playtable_play_agent(rng: np.random.Generator, noise: float, **options: Any
 
 def _playtable() -> EnvSpec:
     from diwa.envs import layout, skills
+    from diwa.language.instructions import PLAYTABLE
 
     tracked = {name: ("scene", slice(i, i + 1)) for name, i in layout.SCENE_INDEX.items()}
     tracked.update({name: ("blocks", slice(7 * i, 7 * i + 3)) for i, name in enumerate(layout.BLOCKS)})
@@ -149,6 +152,7 @@ def _playtable() -> EnvSpec:
         play_options=PlayAgentOptions,
         env_options=PlayTableOptions,
         packages=("mujoco",),
+        instructions=PLAYTABLE,
     )
 
 

@@ -1,13 +1,15 @@
-"""Natural-language instructions per PlayTable skill: phrasings for training and held-out ones for evaluation.
+"""Natural-language instructions per skill: phrasings for training and held-out ones for evaluation.
 
-The held-out phrasings are written differently from the training ones (synonyms, word order,
+An env gives its own as `EnvSpec.instructions` (skill -> {"train": ..., "heldout": ...}); the tables here are
+PlayTable's (its spec's `instructions` is `PLAYTABLE`). The held-out phrasings are written differently from the training ones (synonyms, word order,
 politeness, indirect requests), so a policy that only memorised strings fails on them.
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Mapping, Sequence
 
 Split = Literal["train", "heldout"]
+Table = Mapping[str, Mapping[str, Sequence[str]]]  # skill -> split -> phrasings
 
 TRAIN: dict[str, tuple[str, ...]] = {
     "open_drawer": (
@@ -90,16 +92,22 @@ HELDOUT: dict[str, tuple[str, ...]] = {
 }
 
 
-def instructions(skill: str, split: Split = "train") -> tuple[str, ...]:
-    """The phrasings of one skill in one split; a clear error for an unknown skill or split."""
-    table = {"train": TRAIN, "heldout": HELDOUT}.get(split)
-    if table is None:
+PLAYTABLE: dict[str, dict[str, tuple[str, ...]]] = {s: {"train": TRAIN[s], "heldout": HELDOUT[s]} for s in TRAIN}
+
+
+def instructions(skill: str, split: Split = "train", table: Table | None = None) -> tuple[str, ...]:
+    """The phrasings of one skill in one split of `table` (None: PlayTable's); a clear error for an unknown skill
+    or split."""
+    if split not in ("train", "heldout"):
         raise ValueError(f"unknown instruction split {split!r} (allowed: train, heldout)")
-    if skill not in table:
-        raise KeyError(f"no instructions for skill {skill!r} (known: {', '.join(sorted(table))})")
-    return table[skill]
+    table = PLAYTABLE if table is None else table
+    if skill not in table or not table[skill].get(split):
+        raise KeyError(f"no instructions for skill {skill!r} in split {split} (skills with instructions: "
+                       f"{', '.join(sorted(table)) or 'none'}; an env gives them as EnvSpec.instructions)")
+    return tuple(table[skill][split])
 
 
-def all_instructions(skills: list[str] | tuple[str, ...], split: Split = "train") -> list[tuple[str, str]]:
-    """(skill, phrasing) pairs of the given skills in one split, in a fixed order."""
-    return [(skill, text) for skill in skills for text in instructions(skill, split)]
+def all_instructions(skills: list[str] | tuple[str, ...], split: Split = "train",
+                     table: Table | None = None) -> list[tuple[str, str]]:
+    """(skill, phrasing) pairs of the given skills in one split of `table` (None: PlayTable's), in a fixed order."""
+    return [(skill, text) for skill in skills for text in instructions(skill, split, table)]
