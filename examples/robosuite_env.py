@@ -6,6 +6,8 @@ robosuite 1.5 needs MuJoCo 3.x, so it lives in its own venv beside diwa (MuJoCo 
 Observations: proprio = eef xyz, eef quat, finger qpos (9); object = cube xyz, cube quat, gripper-to-cube (10).
 The oracle reads `object` (cube z above the table by 4 cm), robosuite's own `_check_success` is info["success"]:
 check-env compares the two. env.options: control_freq (Hz), offscreen (a renderer for agentview images/strips).
+Play (play.agent_options: pick_prob) mixes noisy, cut-off pick attempts with random drifts, so that the world model
+sees the cube grasped and lifted. The language stages read INSTRUCTIONS. The whole DAG: examples/robosuite_params.yaml.
 """
 from __future__ import annotations
 
@@ -149,14 +151,38 @@ class PickExpert:
         return np.clip(a, -1, 1)
 
 
-class Wander:
-    """Play: uniform random deltas, the gripper toggled now and then."""
+class PlayOptions(BaseModel):
+    """play.agent_options of robosuite Lift."""
 
-    def __init__(self, rng: np.random.Generator, noise: float) -> None:
-        self.rng = rng
+    model_config = ConfigDict(extra="forbid")
+    pick_prob: float = Field(0.5, ge=0, le=1, description="Share of play segments that are noisy pick attempts.")
+
+
+class Play:
+    """Play in segments: a noisy pick attempt (cut off wherever the segment ends) with probability pick_prob,
+    else a drift in a random direction with noise, the gripper held open or closed."""
+
+    def __init__(self, rng: np.random.Generator, noise: float, pick_prob: float = 0.5) -> None:
+        self.rng, self.noise, self.pick_prob, self.left = rng, noise, pick_prob, 0
 
     def act(self, env: gym.Env) -> np.ndarray:
-        return self.rng.uniform(-1, 1, 7)
+        if self.left == 0:
+            pick = self.rng.random() < self.pick_prob
+            self.left = int(self.rng.integers(30, 70) if pick else self.rng.integers(10, 30))
+            self.pick = PickExpert(self.rng, max(self.noise, 0.2)) if pick else None
+            self.drift = np.append(self.rng.uniform(-1, 1, 6) * [1, 1, 1, .2, .2, .2], self.rng.choice([-1.0, 1.0]))
+        self.left -= 1
+        if self.pick is not None:
+            return self.pick.act(env)
+        return np.clip(self.drift + np.append(self.noise * self.rng.standard_normal(6), 0), -1, 1)
+
+
+INSTRUCTIONS = {"lift": {
+    "train": ("lift the cube", "pick up the cube", "raise the red cube", "grasp the cube and lift it",
+              "pick the block up", "lift the block off the table", "take the cube and raise it", "cube: lift it",
+              "grab the cube and pull it up", "pick up the red block"),
+    "heldout": ("could you please hoist the box", "the cube should be in the air", "I need the block held up high",
+                "cube up, please", "get that little box off the tabletop")}}
 
 
 def register() -> EnvSpec:
@@ -164,8 +190,8 @@ def register() -> EnvSpec:
     return EnvSpec(
         name="robosuite_lift", make_env=RobosuiteLift, skills={"lift": Lift()},
         make_expert=lambda skill, env, rng, noise: PickExpert(rng, noise),
-        make_play_agent=lambda rng, noise: Wander(rng, noise),
+        make_play_agent=lambda rng, noise, **options: Play(rng, noise, **options), play_options=PlayOptions,
         obs_shapes={"proprio": (9,), "object": (10,)}, images={"rgb_agentview": "agentview"},
         cameras=("agentview",), oracle_keys=("object",), tracked_objects={"cube": ("object", slice(0, 3))},
-        env_options=LiftOptions, packages=("robosuite", "mujoco"),
+        env_options=LiftOptions, packages=("robosuite", "mujoco"), instructions=INSTRUCTIONS,
     )
