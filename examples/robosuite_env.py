@@ -24,6 +24,7 @@ from diwa.envs import EnvSpec
 TABLE_TOP = 0.8  # Lift's table_offset z
 LIFTED = 0.04  # robosuite's margin: the cube counts as lifted this far above the table top
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+GRIP = 2  # the Panda gripper's integrated command: robosuite resets it to zeros(1), a step makes it (2,)
 OBS = {"proprio": ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"),
        "object": ("cube_pos", "cube_quat", "gripper_to_cube_pos")}
 
@@ -69,17 +70,16 @@ class RobosuiteLift(gym.Env):
 
     def get_state(self) -> np.ndarray:
         """MuJoCo's integration state (qpos, qvel, warm start, ctrl, ...), then the Panda gripper's integrated
-        command (robosuite keeps it in Python: the fingers' next action depends on it), float64."""
+        command (robosuite keeps it in Python: the fingers' next action depends on it; GRIP values), float64."""
         sim = self._env.sim
         state = np.empty(mujoco.mj_stateSize(sim.model._model, STATE))
         mujoco.mj_getState(sim.model._model, sim.data._data, state, STATE)
-        return np.concatenate([state, np.ravel(self._gripper.current_action)])
+        return np.concatenate([state, np.broadcast_to(np.ravel(self._gripper.current_action), GRIP)])
 
     def set_state(self, state: np.ndarray) -> None:
         """Restore a get_state() vector in place (the episode's skill and start stay)."""
         sim, state = self._env.sim, np.asarray(state, np.float64)
-        n = np.size(self._gripper.current_action)
-        physics, grip = state[:-n], state[-n:]
+        physics, grip = state[:-GRIP], state[-GRIP:]
         mujoco.mj_setState(sim.model._model, sim.data._data, physics, STATE)
         sim.forward()  # positions, contacts, sensors for the observations; it overwrites qacc_warmstart, so:
         mujoco.mj_setState(sim.model._model, sim.data._data, physics, STATE)  # the solver's warm start as saved

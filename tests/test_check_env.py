@@ -54,6 +54,24 @@ class ForgetfulState(external_env.PointReach):
         return super().step(self.vel)
 
 
+class GrowingState(external_env.PointReach):
+    """Keeps a command that is (1,) after reset and (2,) after a step (as robosuite's Panda gripper does)."""
+
+    def reset(self, *, seed=None, options=None):
+        self.command = np.zeros(1)
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        self.command = np.zeros(2)
+        return super().step(action)
+
+    def get_state(self):
+        return np.concatenate([self.pos, self.command])
+
+    def set_state(self, state):
+        self.pos, self.command = np.array(state[:2], dtype=np.float64), np.array(state[2:])
+
+
 class LenientSuccess(external_env.PointReach):
     """Says success past x = 0.8, where the skill's oracle asks for x > 0.9."""
 
@@ -68,6 +86,7 @@ def _spec(env_cls: type, name: str) -> EnvSpec:
 @pytest.mark.parametrize("env_cls, failing, detail", [
     (WrongDims, "observations", "scene has shape (3,), the spec declares (2,)"),
     (ForgetfulState, "state round-trip", "step 1 of the replay: 'proprio' differs"),
+    (GrowingState, "state round-trip", "get_state() is (3,) after reset but (4,) after 5 steps"),
     (LenientSuccess, "oracle agreement", "reach_right expert episode 0 step"),
 ])
 def test_a_broken_env_fails_on_its_own_line(env_cls: type, failing: str, detail: str) -> None:

@@ -194,8 +194,11 @@ def _round_trip(env: gym.Env, skill: str, s: CheckSettings) -> str:
     """Mid-episode get_state, N steps, set_state, the same N steps: bit-identical observations, rewards, success."""
     rng = np.random.default_rng(s.seed + 1)
     env.reset(seed=s.seed, options={"skill": skill})
+    at_reset = np.shape(env.unwrapped.get_state())
     _run(env, [_random_action(env.action_space, rng) for _ in range(5)])
     state = np.array(env.unwrapped.get_state(), copy=True)
+    if state.shape != at_reset:  # the recorders stack one state per frame (data/*.hdf5 `states`)
+        raise _Failed(f"get_state() is {at_reset} after reset but {state.shape} after 5 steps: its size must not change")
     actions = [_random_action(env.action_space, rng) for _ in range(s.replay_steps)]
     first = _run(env, actions)
     env.unwrapped.set_state(state)
