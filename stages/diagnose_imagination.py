@@ -128,10 +128,11 @@ def _chunks(imagination: Any, result: Any, gate: Any, spec: Any) -> dict[str, An
 
 
 def _scene_names(spec: Any, key: str, dim: int) -> list[str]:
-    """The name of each dim of obs `key`: the env's tracked object there (EnvSpec.tracked_objects), else key[i]."""
+    """The name of each dim of obs `key`: the env's tracked object there (EnvSpec.tracked_objects), else key_i
+    (the names go into MLflow metric names, which allow no brackets)."""
     named = {where.start: name for name, (k, where) in spec.tracked_objects.items()
              if k == key and where.stop - where.start == 1}
-    return [named.get(i, f"{key}[{i}]") for i in range(dim)]
+    return [named.get(i, f"{key}_{i}") for i in range(dim)]
 
 
 if __name__ == "__main__":

@@ -123,3 +123,14 @@ def test_editing_the_external_env_module_reruns_what_builds_the_env(tmp_path: Pa
     assert repro() == ["env_info"]  # the fingerprint is taken again, the same: nothing that builds the env re-runs
     module.write_text(module.read_text().replace("0.05 * np.clip", "0.04 * np.clip"))
     assert repro() == ["env_info", "uses_env"]  # the module outside the repo changed: its users re-run
+
+
+def test_the_gate_names_untracked_scene_dims_as_mlflow_accepts() -> None:
+    import external_env
+    from mlflow.utils.validation import _validate_metric_name
+    from stages.diagnose_imagination import _scene_names
+
+    names = _scene_names(external_env.register(), "scene", 2)
+    assert names == ["point_x", "scene_1"]  # a tracked 1-dim object by its name, the rest key_i
+    for name in names:
+        _validate_metric_name(f"chunks/events/{name}/real")
