@@ -72,12 +72,9 @@ def backoff(retries: int, first_delay_s: float) -> list[float]:
 
 
 @task(name="dvc-stage", task_run_name="{name}", cache_policy=NO_CACHE, persist_result=False)
-def run_stage(name: str, root: str, extra_env: dict[str, str], up_to_date: bool = False) -> dict[str, Any]:
-    """Reproduce one DVC stage (DVC skips it when up to date); return StageResult.as_dict() (outcome only if skipped)."""
+def run_stage(name: str, root: str, extra_env: dict[str, str]) -> dict[str, Any]:
+    """Reproduce one DVC stage (DVC skips it when up to date); return StageResult.as_dict()."""
     logger = get_run_logger()
-    if up_to_date:  # DVC's check at the start of the flow run said so, and nothing upstream runs
-        logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", name)
-        return {"outcome": Outcome.SKIPPED.value}
     result = run_stage_process(name, Path(root), extra_env, logger.info)
     if result.outcome == Outcome.RAN:
         logger.info("stage %s: %.1f s wall, %.1f s CPU, %.0f MB peak", name, result.wall_s, result.cpu_s,
@@ -118,7 +115,7 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
     early instead of in dvc.yaml's order. A stage whose upstream failed is `not run`.
 
     One in-process DVC check first (about a second) spares a `dvc repro` process (about two seconds
-    each) for every stage that is up to date with nothing upstream of it to run; the others run
+    each), and a Prefect task, for every stage that is up to date with nothing upstream of it to run; the others run
     `dvc repro --single-item`, which checks again and may still skip them. A stage DVC always finds
     changed (always_changed: env_info, which reads files outside the repo) with nothing upstream runs
     before that check, so that only what its new output changes counts as changed downstream.
@@ -140,6 +137,8 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
     running: set[str] = set()
     blocked: dict[str, str] = {}  # stage -> why it was not run
     ok = {n for n, f in futures.items() if f.state.is_completed()}
+    skipped = set()  # up to date by the check above, nothing upstream to run: no task, no process
+    logger = get_run_logger()
     while waiting or running:
         for name in [n for n in running if _done(futures[n])]:
             running.discard(name)
@@ -152,9 +151,13 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
             if failed:
                 blocked[stage.name] = f"upstream stage {failed[0]} did not complete"
                 waiting.remove(stage)
+            elif stage.name not in to_run:
+                logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", stage.name)
+                skipped.add(stage.name)
+                ok.add(stage.name)
+                waiting.remove(stage)
             elif all(u in ok for u in ups) and (slots is None or len(running) < slots):
-                futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env,
-                                                        up_to_date=stage.name not in to_run)
+                futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env)
                 running.add(stage.name)
                 waiting.remove(stage)
         if running:
@@ -164,6 +167,9 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
         name = stage.name
         if name in blocked:
             outcomes[name] = Outcome.NOT_RUN.value
+            continue
+        if name in skipped:
+            outcomes[name] = Outcome.SKIPPED.value
             continue
         outcomes[name], message = _outcome(futures[name])
         if outcomes[name] == Outcome.FAILED.value:
