@@ -78,9 +78,9 @@ def read_profiles(folder: Path) -> dict[str, dict[str, float]]:
 def latest_pipeline(root: Path) -> tuple[Any, list[Any]]:
     """The latest finished pipeline parent run in the repo's MLflow store and its stage runs."""
     from diwa.compare import PIPELINE_ID_TAG, PIPELINE_KIND, RUN_KIND_TAG
-    from pipelines.runs import _client, tracking_config
+    from pipelines.runs import tracking_client, tracking_config
 
-    client, experiment_id = _client(root, tracking_config(root))
+    client, experiment_id = tracking_client(root, tracking_config(root))
     parents = client.search_runs([experiment_id], f"tags.`{RUN_KIND_TAG}` = '{PIPELINE_KIND}' and "
                                  "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"],
                                  max_results=1)

@@ -135,7 +135,7 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
     in_dag = {s.name for s in dag}
     waiting = sorted((s for s in dag if s.name not in futures), key=lambda s: -rank[s.name])
     running: set[str] = set()
-    blocked: dict[str, str] = {}  # stage -> why it was not run
+    blocked: set[str] = set()  # an upstream stage failed or was not run: `not run`
     ok = {n for n, f in futures.items() if f.state.is_completed()}
     skipped = set()  # up to date by the check above, nothing upstream to run: no task, no process
     logger = get_run_logger()
@@ -149,7 +149,8 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
             ups = [u for u in stage.upstream if u in in_dag]
             failed = [u for u in ups if u in blocked or (u in futures and u not in running and u not in ok)]
             if failed:
-                blocked[stage.name] = f"upstream stage {failed[0]} did not complete"
+                logger.info("Stage '%s' not run: upstream stage %s did not complete", stage.name, failed[0])
+                blocked.add(stage.name)
                 waiting.remove(stage)
             elif stage.name not in to_run:
                 logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", stage.name)
@@ -192,7 +193,7 @@ def _slots() -> int | None:
     ctx = FlowRunContext.get()
     runner = ctx.task_runner if ctx is not None else None
     workers = getattr(runner, "_max_workers", None) if isinstance(runner, ThreadPoolTaskRunner) else None
-    return workers if isinstance(workers, int) and workers < 1024 else None
+    return workers if isinstance(workers, int) and workers < sys.maxsize else None  # maxsize: Prefect's "no limit"
 
 
 def _has_new_data(root: Path, cfg: TrackingConfig) -> bool:

@@ -70,7 +70,8 @@ class ParentRun:
         return {"DIWA_PARENT_RUN_ID": self.run_id, "DIWA_PIPELINE_RUN_ID": self.pipeline_run_id}
 
 
-def _client(root: Path, cfg: TrackingConfig) -> tuple[MlflowClient, str]:
+def tracking_client(root: Path, cfg: TrackingConfig) -> tuple[MlflowClient, str]:
+    """An MlflowClient on the repo's tracking store and the experiment's id (both created if missing)."""
     experiment_id = init_store(root, cfg)  # creates/migrates the store under its lock, before stages run in parallel
     return open_store(tracking_uri(root, cfg.tracking_uri)), experiment_id
 
@@ -80,7 +81,7 @@ def start_parent_run(root: Path, cfg: TrackingConfig, pipeline_run_id: str, tags
 
     Parent runs left RUNNING by a flow process that is gone (killed) are marked KILLED first.
     """
-    client, experiment_id = _client(root, cfg)
+    client, experiment_id = tracking_client(root, cfg)
     close_stale_runs(client, experiment_id, {RUN_KIND_TAG: PIPELINE_KIND})
     all_tags = {**process_tags(), RUN_KIND_TAG: PIPELINE_KIND, PIPELINE_ID_TAG: pipeline_run_id,
                 "diwa.git_commit": git_commit(root), **tags}
@@ -119,7 +120,7 @@ def finish_parent_run(parent: ParentRun, root: Path, dag: Sequence[DagStage], ou
 
 def last_fingerprint(root: Path, cfg: TrackingConfig) -> str | None:
     """The data fingerprint recorded by the latest pipeline run (any final status), or None."""
-    client, experiment_id = _client(root, cfg)
+    client, experiment_id = tracking_client(root, cfg)
     runs = client.search_runs([experiment_id], f"tags.`{RUN_KIND_TAG}` = '{PIPELINE_KIND}'",
                               order_by=["attributes.start_time DESC"], max_results=20)
     for run in runs:
