@@ -1,0 +1,141 @@
+"""Probe: where does the state dynamics lose the base policy's real successes, at contact or in free space?
+
+    python -m bench.probes.contact [--dynamics data/dynamics.pt] [--skills ...] [--start-seed 5000]
+                                   [--episodes 100] [--threads 1]
+
+The base policy runs `--episodes` real episodes per skill from the validation starts. Two measures,
+both on the dynamics' imagined *state* judged by the skill's oracle (no RSSM, no classifier, so the
+dynamics alone is scored):
+
+- **shrinkage**, one chunk ahead from every real state: where an object's scene dim really moved (by
+  more than 5% of its training range), the least-squares slope and the median ratio of the imagined
+  move to the real one (1: the full move; an MSE regression that is unsure about contact predicts
+  P(contact) x the move), and how many chunks without a real move the model moves it anyway.
+- **replay**, each real episode's actions open loop, as long as the real episode ran: P(oracle
+  success in imagination | real success / real failure), and the same with the support check
+  (imagination.support_radius). `anchored`: the end effector's position is put back to the real one
+  at every chunk's start, so what still fails is contact, not drift.
+
+Not a test; it reads data/world_model.pt (for the filter the rollouts need), the base policies and demos.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from bench.probes.common import validation_seeds
+from diwa import paths
+from diwa.config import load_stage_params, resolve_device
+from diwa.envs import oracle_keys
+from diwa.evaluation.rollout import evaluate_policy, numpy_act
+from diwa.imagination.support import SuccessSupport
+from diwa.policy import load_policy
+from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
+from diwa.world_model.featurizer import Featurizer
+from diwa.world_model.train import load_world_model
+from stages.common import demo_success_positions, make_env, repo_root, skill_spec
+
+
+def shrinkage(dynamics, states: torch.Tensor, actions: torch.Tensor, after: torch.Tensor, scene: slice,
+              event_size: torch.Tensor) -> list[tuple[int, int, float, float, int, int]]:
+    """Per scene dim that really moved in >= 5 chunks: (dim, moves, slope, median ratio, false moves, still chunks);
+    states (N, S), actions (N, Ta, A), after (N, S) the real state after the chunk."""
+    with torch.no_grad():
+        imagined = dynamics(states, actions)[:, -1]  # (N, S)
+    real_move, imagined_move = (after - states)[:, scene], (imagined - states)[:, scene]  # (N, K)
+    moved = real_move.abs() > event_size
+    rows = []
+    for j in range(real_move.shape[1]):
+        m = moved[:, j]
+        if int(m.sum()) < 5:
+            continue
+        r, p = real_move[m, j], imagined_move[m, j]
+        false = int(((~m) & (imagined_move[:, j].abs() > event_size[j])).sum())
+        rows.append((j, int(m.sum()), float((p * r).sum() / (r * r).sum()), float((p.abs() / r.abs()).median()),
+                     false, int((~m).sum())))
+    return rows
+
+
+def replay_outcome(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success, scene: slice,
+                   position: slice, support: SuccessSupport, anchored: bool) -> tuple[bool, bool]:
+    """One real episode's actions (L, A) replayed from its first state (real (L+1, S)): (oracle success in
+    imagination at some chunk's end, that success inside the support)."""
+    steps = len(actions)
+    padded = torch.from_numpy(np.concatenate([actions, np.zeros(((-steps) % execute, actions.shape[1]), np.float32)]))
+    start_scene = real[0, scene].double().numpy()
+    state = real[0].clone()
+    for lo in range(0, len(padded), execute):
+        if anchored:
+            state[position] = real[min(lo, steps), position]
+        with torch.no_grad():
+            state = dynamics(state[None], padded[None, lo: lo + execute])[0, -1]
+        if success(start_scene, state[scene].double().numpy()):
+            return True, bool(support(state[None])[0])
+    return False, False
+
+
+def main() -> None:
+    """Print the shrinkage and replay rows per skill, and the replay means."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
+    parser.add_argument("--dynamics", default=None, help="default: data/dynamics.pt")
+    parser.add_argument("--skills", nargs="*", default=None, help="default: demos.skills")
+    parser.add_argument("--seed", type=int, default=None, help="policy seed (default: the first of params seeds)")
+    parser.add_argument("--start-seed", type=int, default=5000)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    root = repo_root()
+    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
+    seed = params.seeds[0] if args.seed is None else args.seed
+    starts = validation_seeds(params.evaluate, args.start_seed, args.episodes)
+    device = resolve_device(params.device)
+    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
+    featurizer = Featurizer(model, device)
+    dynamics, keys = load_dynamics(args.dynamics or str(root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
+    slices = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)
+    scene = slices["scene"]
+    position = slice(slices[params.imagination.support_key].start, slices[params.imagination.support_key].start + 3)
+    first = getattr(dynamics, "members", [dynamics])[0]
+    event_size = 0.05 * (first.high - first.low)[scene]  # (K,) 5% of each scene dim's training range
+    means: dict[str, list[np.ndarray]] = {"open": [], "anchored": []}
+    for skill in args.skills or params.demos.skills:
+        spec = skill_spec(params.env.name, skill)
+        if oracle_keys(spec) != ("scene",):
+            raise SystemExit(f"{skill}: the probe reads the oracle's scene from the state; it reads {oracle_keys(spec)}")
+        env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(params.evaluate.num_envs)]
+        policy = load_policy(str(root / paths.policy(skill, seed, "base")), device, made_by="pretrain_policy")
+        torch.manual_seed(seed)
+        result = evaluate_policy(envs, numpy_act(policy.act_batch, device), featurizer, skill=skill, start_seeds=starts,
+                                 max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
+        execute = policy.cfg.execute
+        real = [torch.from_numpy(stack_state(o, keys)) for o in result.observations]  # (L+1, S) each
+        windows = [(r[lo], a[lo: lo + execute], r[lo + execute]) for r, a in zip(real, result.actions)
+                   for lo in range(0, len(a) - execute + 1, execute)]
+        s, a, f = (torch.stack([torch.as_tensor(w[i]) for w in windows]) for i in range(3))
+        rows = shrinkage(dynamics, s, a, f, scene, event_size)
+        print(f"{skill:20s} real {np.mean(result.successes):.2f}  shrinkage " + "; ".join(
+            f"scene[{j}] {n} moves: slope {slope:.2f}, median ratio {ratio:.2f}, false moves {false}/{still}"
+            for j, n, slope, ratio, false, still in rows))
+        support = SuccessSupport(demo_success_positions(params.imagination, root, skill),
+                                 params.imagination.support_radius or 1e9, position)
+        ok = np.asarray(result.successes, bool)
+        for mode in means:
+            out = np.array([replay_outcome(dynamics, r, acts, execute, spec.skills[skill].success, scene, position,
+                                           support, mode == "anchored") for r, acts in zip(real, result.actions)])
+            rates = np.array([out[ok, 0].mean() if ok.any() else np.nan, out[~ok, 0].mean() if (~ok).any() else np.nan,
+                              out[ok, 1].mean() if ok.any() else np.nan, out[~ok, 1].mean() if (~ok).any() else np.nan])
+            means[mode].append(rates)
+            print(f"{'':20s} replay {mode:8s} P(im | ok) {rates[0]:.2f}  P(im | fail) {rates[1]:.2f}  "
+                  f"supported: {rates[2]:.2f} / {rates[3]:.2f}", flush=True)
+    for mode, rows in means.items():
+        m = np.nanmean(np.stack(rows), 0)
+        print(f"mean replay {mode:8s} P(im | ok) {m[0]:.3f}  P(im | fail) {m[1]:.3f}  supported: {m[2]:.3f} / {m[3]:.3f}")
+
+
+if __name__ == "__main__":
+    main()
