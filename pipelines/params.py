@@ -1,6 +1,7 @@
 """`--params-set key=value`: validate against diwa's schema, then edit params.yaml in place (comments kept)."""
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,12 +36,79 @@ def _set(doc: Any, parts: list[str], value: Any) -> None:
     node[last] = value
 
 
+def _render(value: Any) -> str:
+    """A value as one line of YAML flow text: 25, null, [0, 1, 2], abc."""
+    return yaml.safe_dump([value], default_flow_style=True, width=4096).strip()[1:-1]
+
+
+def _value_span(lines: list[str], line: int, col: int) -> tuple[int, int, int]:
+    """Where the value that starts at (line, col) ends: (end line, end col, the comment's column or -1); an anchor
+    (&name) before it is not part of the span's start, which `col` already skips."""
+    text = lines[line]
+    if col < len(text) and text[col] in "[{":  # a flow collection, maybe over several lines
+        depth, quote = 0, ""
+        for ln in range(line, len(lines)):
+            for c in range(col if ln == line else 0, len(lines[ln])):
+                ch = lines[ln][c]
+                if quote:
+                    quote = "" if ch == quote else quote
+                elif ch in "'\"":
+                    quote = ch
+                elif ch in "[{":
+                    depth += 1
+                elif ch in "]}":
+                    depth -= 1
+                    if depth == 0:
+                        rest = lines[ln][c + 1:]
+                        hash_at = rest.find("#")
+                        return ln, c + 1, -1 if hash_at < 0 else c + 1 + hash_at
+        raise ValueError("unclosed flow collection")
+    hash_at = text.find(" #", col)
+    end = len(text.rstrip()) if hash_at < 0 else len(text[:hash_at].rstrip())
+    return line, end, -1 if hash_at < 0 else hash_at + 1
+
+
+def _edit_text(text: str, parts: list[str], value: Any) -> str | None:
+    """`text` with the value at `parts` replaced in place (every other byte kept), or None where the key is not
+    written as `key: value` in the file (then the caller re-dumps the document)."""
+    from ruamel.yaml import YAML
+
+    node: Any = YAML().load(text)
+    for part in parts[:-1]:
+        node = node[int(part)] if isinstance(node, list) else node.get(part) if hasattr(node, "get") else None
+        if node is None:
+            return None
+    if isinstance(node, list) or not hasattr(node, "lc") or parts[-1] not in node:
+        return None
+    line, key_col = node.lc.key(parts[-1])  # the value's own position points at an alias's anchor instead
+    lines = text.split("\n")
+    after = lines[line][key_col:]
+    colon = after.find(":")
+    if colon < 0 or not after[colon + 1:].strip() or after[colon + 1:].lstrip().startswith("#"):
+        return None  # a block value on the next lines
+    col = key_col + colon + 1 + (len(after[colon + 1:]) - len(after[colon + 1:].lstrip()))
+    if lines[line][col] == "&":  # keep `&name ` so the file's aliases follow the new value
+        col = lines[line].index(" ", col) + 1
+    try:
+        end_line, end_col, comment = _value_span(lines, line, col)
+    except ValueError:
+        return None
+    new = _render(value)
+    head, tail = lines[line][:col], lines[end_line][end_col:]
+    if comment >= 0 and end_line == line:  # keep the comment in its column where the new value fits
+        tail = " " * max(1, comment - col - len(new)) + lines[line][comment:]
+    lines[line: end_line + 1] = [head + new + tail]
+    return "\n".join(lines)
+
+
 def apply_params_set(params_file: Path, overrides: Sequence[str]) -> None:
     """Validate `key.path=value` overrides (the stages' `--set` syntax) and write them into params_file.
 
     Like `dvc exp run -S` in the workspace, the change stays in params.yaml afterwards, so
     params.yaml, dvc.lock and the outputs agree and `git diff params.yaml` shows what was run.
-    Only the overridden values change; comments and layout are kept.
+    Only the overridden values change: each is replaced in the text where it is written as `key: value`
+    (every other line, comment and anchor kept byte for byte); a key the file does not hold is added by a
+    round-trip re-dump of the document.
     """
     from ruamel.yaml import YAML
 
@@ -50,15 +118,24 @@ def apply_params_set(params_file: Path, overrides: Sequence[str]) -> None:
         raise ConfigError(f"{params_file}: not found (--params-set edits the repository's params.yaml)")
     load_params(params_file, overrides)  # an unknown key or a bad value fails here, before any edit
     before = params_file.read_text()
-    rt = YAML()  # round-trip mode
-    rt.preserve_quotes = True
-    rt.width = 4096
-    doc = rt.load(before)
+    text = before
     for override in overrides:
-        _set(doc, *_parse(override))
+        parts, value = _parse(override)
+        edited = _edit_text(text, parts, value)
+        if edited is None:
+            rt = YAML()  # round-trip mode
+            rt.preserve_quotes = True
+            rt.width = 4096
+            rt.representer.add_representer(
+                type(None), lambda r, _: r.represent_scalar("tag:yaml.org,2002:null", "null"))
+            doc = rt.load(text)
+            _set(doc, parts, value)
+            buffer = io.StringIO()
+            rt.dump(doc, buffer)
+            edited = buffer.getvalue()
+        text = edited
     tmp = params_file.with_name(f"{params_file.name}.tmp-params-set")
-    with tmp.open("w") as fh:
-        rt.dump(doc, fh)
+    tmp.write_text(text)
     tmp.replace(params_file)
     try:
         load_params(params_file)  # what was written must validate

@@ -347,7 +347,12 @@ def test_params_set_validates_then_edits_in_place_keeping_comments(tmp_path: Pat
     loaded = load_params(params)
     assert loaded.demos.episodes == 2 and loaded.demos.skills == ["open_drawer", "turn_on_led"]
     text = params.read_text()
-    assert "skills: [open_drawer, turn_on_led]" in text and "# std of Gaussian noise on expert actions" in text
+    assert "skills: &skills [open_drawer, turn_on_led]" in text and "# std of Gaussian noise on expert actions" in text
+    before = (REPO / "params.yaml").read_text().splitlines()
+    changed = [line for line in text.splitlines() if line not in before]  # every other line kept byte for byte
+    assert [line.split("#")[0].strip() for line in changed] == [
+        "skills: &skills [open_drawer, turn_on_led]", "episodes: 2", "skills: [turn_on_led]"]
+    assert len(text.splitlines()) == len(before) - 1  # the two-line skills list is one line now
 
 
 def test_flow_cli_rejects_bad_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
