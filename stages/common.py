@@ -41,7 +41,11 @@ PROFILE_ENV = "DIWA_PROFILE"  # a folder: each stage run writes <stage>[@<skill>
 
 
 def _profile_name(main: Callable[..., None], argv: Sequence[str]) -> str:
-    stage = main.__module__.rsplit(".", 1)[-1]
+    module = main.__module__
+    if module == "__main__":  # `python -m stages.X`: the module's own name is on its spec
+        spec = getattr(sys.modules["__main__"], "__spec__", None)
+        module = spec.name if spec is not None else Path(sys.argv[0]).stem
+    stage = module.rsplit(".", 1)[-1]
     args = list(argv)
     if "--skill" in args[:-1]:
         stage += "@" + args[args.index("--skill") + 1]

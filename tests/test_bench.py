@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -23,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imagination",
            "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
            "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity",
-           "bench.probes.policy_matrix", "bench.dag_profile"]
+           "bench.probes.policy_matrix", "bench.probes.contact", "bench.dag_profile"]
 
 
 @pytest.mark.parametrize("module", MODULES)
@@ -130,3 +131,22 @@ def test_dag_profile_replays_stage_times_under_both_schedules() -> None:
     # dvc.yaml order: a | quick, then b waits on a (10-20), long 10-40, c 40-70; critical path first: long, c end at 60
     assert simulate(dag, seconds, 2, fifo=True) == 70 and simulate(dag, seconds, 2, fifo=False) == 60
     assert simulate(dag, seconds, 1, fifo=True) == simulate(dag, seconds, 1, fifo=False) == 81
+
+
+def test_a_profiled_stage_is_named_by_its_module_and_skill(tmp_path: Path) -> None:
+    """`DIWA_PROFILE=dir python -m stages.X --skill S` writes dir/X@S.prof, not __main__@S.prof."""
+    import subprocess
+
+    script = ("import sys\nfrom stages.common import run_main\n"
+              "def main(argv=None):\n    pass\n"
+              "if __name__ == '__main__':\n    run_main(main)\n")
+    pkg = tmp_path / "stages_probe"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "toy_stage.py").write_text(script)
+    env = dict(os.environ, DIWA_PROFILE=str(tmp_path / "prof"),
+               PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO), os.environ.get("PYTHONPATH", "")]))
+    subprocess.run([sys.executable, "-m", "stages_probe.toy_stage", "--skill", "open_drawer"], env=env, check=True,
+                   cwd=tmp_path)
+    assert sorted(p.name for p in (tmp_path / "prof").iterdir()) == ["toy_stage@open_drawer.json",
+                                                                   "toy_stage@open_drawer.prof"]
