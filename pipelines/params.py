@@ -88,7 +88,10 @@ def _edit_text(text: str, parts: list[str], value: Any) -> str | None:
         return None  # a block value on the next lines
     col = key_col + colon + 1 + (len(after[colon + 1:]) - len(after[colon + 1:].lstrip()))
     if lines[line][col] == "&":  # keep `&name ` so the file's aliases follow the new value
-        col = lines[line].index(" ", col) + 1
+        rest = lines[line][col:].split(None, 1)
+        if len(rest) < 2 or rest[1].startswith("#"):
+            return None  # `key: &name` then a block value on the next lines
+        col = lines[line].index(rest[1], col + len(rest[0]))
     try:
         end_line, end_col, comment = _value_span(lines, line, col)
     except ValueError:

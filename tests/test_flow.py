@@ -353,6 +353,13 @@ def test_params_set_validates_then_edits_in_place_keeping_comments(tmp_path: Pat
     assert [line.split("#")[0].strip() for line in changed] == [
         "skills: &skills [open_drawer, turn_on_led]", "episodes: 2", "skills: [turn_on_led]"]
     assert len(text.splitlines()) == len(before) - 1  # the two-line skills list is one line now
+    import yaml
+
+    block = tmp_path / "block.yaml"  # block-style lists behind an anchor (yaml.safe_dump's layout): re-dumped
+    block.write_text(yaml.safe_dump(yaml.safe_load((REPO / "params.yaml").read_text()), sort_keys=False))
+    apply_params_set(block, TINY_SET)
+    loaded = load_params(block)
+    assert loaded.demos.skills == ["open_drawer", "turn_on_led"] and loaded.online.skills == ["turn_on_led"]
 
 
 def test_flow_cli_rejects_bad_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
