@@ -137,7 +137,6 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
     running: set[str] = set()
     blocked: set[str] = set()  # an upstream stage failed or was not run: `not run`
     ok = {n for n, f in futures.items() if f.state.is_completed()}
-    skipped = set()  # up to date by the check above, nothing upstream to run: no task, no process
     logger = get_run_logger()
     while waiting or running:
         for name in [n for n in running if _done(futures[n])]:
@@ -154,8 +153,7 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
                 waiting.remove(stage)
             elif stage.name not in to_run:
                 logger.info("Stage '%s' didn't change, skipping (DVC's check at the start of the flow run)", stage.name)
-                skipped.add(stage.name)
-                ok.add(stage.name)
+                ok.add(stage.name)  # no task, no process
                 waiting.remove(stage)
             elif all(u in ok for u in ups) and (slots is None or len(running) < slots):
                 futures[stage.name] = stage_task.submit(stage.name, str(root), extra_env)
@@ -169,7 +167,7 @@ def run_dag(dag: Sequence[DagStage], root: Path, extra_env: dict[str, str], retr
         if name in blocked:
             outcomes[name] = Outcome.NOT_RUN.value
             continue
-        if name in skipped:
+        if name not in futures:  # up to date by the check above, nothing upstream to run
             outcomes[name] = Outcome.SKIPPED.value
             continue
         outcomes[name], message = _outcome(futures[name])

@@ -41,31 +41,28 @@ def _render(value: Any) -> str:
     return yaml.safe_dump([value], default_flow_style=True, width=4096).strip()[1:-1]
 
 
-def _value_span(lines: list[str], line: int, col: int) -> tuple[int, int, int]:
-    """Where the value that starts at (line, col) ends: (end line, end col, the comment's column or -1); an anchor
-    (&name) before it is not part of the span's start, which `col` already skips."""
+def _value_end(lines: list[str], line: int, col: int) -> tuple[int, int]:
+    """Where the value written from (line, col) ends, before any comment: (end line, end col); a flow collection
+    may run over several lines."""
     text = lines[line]
-    if col < len(text) and text[col] in "[{":  # a flow collection, maybe over several lines
-        depth, quote = 0, ""
-        for ln in range(line, len(lines)):
-            for c in range(col if ln == line else 0, len(lines[ln])):
-                ch = lines[ln][c]
-                if quote:
-                    quote = "" if ch == quote else quote
-                elif ch in "'\"":
-                    quote = ch
-                elif ch in "[{":
-                    depth += 1
-                elif ch in "]}":
-                    depth -= 1
-                    if depth == 0:
-                        rest = lines[ln][c + 1:]
-                        hash_at = rest.find("#")
-                        return ln, c + 1, -1 if hash_at < 0 else c + 1 + hash_at
-        raise ValueError("unclosed flow collection")
-    hash_at = text.find(" #", col)
-    end = len(text.rstrip()) if hash_at < 0 else len(text[:hash_at].rstrip())
-    return line, end, -1 if hash_at < 0 else hash_at + 1
+    if text[col] not in "[{":
+        hash_at = text.find(" #", col)
+        return line, len((text if hash_at < 0 else text[:hash_at]).rstrip())
+    depth, quote = 0, ""
+    for ln in range(line, len(lines)):
+        for c in range(col if ln == line else 0, len(lines[ln])):
+            ch = lines[ln][c]
+            if quote:
+                quote = "" if ch == quote else quote
+            elif ch in "'\"":
+                quote = ch
+            elif ch in "[{":
+                depth += 1
+            elif ch in "]}":
+                depth -= 1
+                if depth == 0:
+                    return ln, c + 1
+    raise ValueError("unclosed flow collection")
 
 
 def _edit_text(text: str, parts: list[str], value: Any) -> str | None:
@@ -93,15 +90,31 @@ def _edit_text(text: str, parts: list[str], value: Any) -> str | None:
             return None  # `key: &name` then a block value on the next lines
         col = lines[line].index(rest[1], col + len(rest[0]))
     try:
-        end_line, end_col, comment = _value_span(lines, line, col)
+        end_line, end_col = _value_end(lines, line, col)
     except ValueError:
         return None
     new = _render(value)
     head, tail = lines[line][:col], lines[end_line][end_col:]
-    if comment >= 0 and end_line == line:  # keep the comment in its column where the new value fits
-        tail = " " * max(1, comment - col - len(new)) + lines[line][comment:]
+    comment = tail.lstrip()
+    if comment.startswith("#") and end_line == line:  # keep the comment in its column where the new value fits
+        tail = " " * max(1, end_col + len(tail) - len(comment) - col - len(new)) + comment
     lines[line: end_line + 1] = [head + new + tail]
     return "\n".join(lines)
+
+
+def _redump(text: str, parts: list[str], value: Any) -> str:
+    """`text` with the value at `parts` set through a round-trip load and dump (ruamel keeps the comments)."""
+    from ruamel.yaml import YAML
+
+    rt = YAML()  # round-trip mode
+    rt.preserve_quotes = True
+    rt.width = 4096
+    rt.representer.add_representer(type(None), lambda r, _: r.represent_scalar("tag:yaml.org,2002:null", "null"))
+    doc = rt.load(text)
+    _set(doc, parts, value)
+    buffer = io.StringIO()
+    rt.dump(doc, buffer)
+    return buffer.getvalue()
 
 
 def apply_params_set(params_file: Path, overrides: Sequence[str]) -> None:
@@ -113,8 +126,6 @@ def apply_params_set(params_file: Path, overrides: Sequence[str]) -> None:
     (every other line, comment and anchor kept byte for byte); a key the file does not hold is added by a
     round-trip re-dump of the document.
     """
-    from ruamel.yaml import YAML
-
     from diwa.config import load_params
 
     if not params_file.exists():
@@ -125,18 +136,7 @@ def apply_params_set(params_file: Path, overrides: Sequence[str]) -> None:
     for override in overrides:
         parts, value = _parse(override)
         edited = _edit_text(text, parts, value)
-        if edited is None:
-            rt = YAML()  # round-trip mode
-            rt.preserve_quotes = True
-            rt.width = 4096
-            rt.representer.add_representer(
-                type(None), lambda r, _: r.represent_scalar("tag:yaml.org,2002:null", "null"))
-            doc = rt.load(text)
-            _set(doc, parts, value)
-            buffer = io.StringIO()
-            rt.dump(doc, buffer)
-            edited = buffer.getvalue()
-        text = edited
+        text = _redump(text, parts, value) if edited is None else edited
     tmp = params_file.with_name(f"{params_file.name}.tmp-params-set")
     tmp.write_text(text)
     tmp.replace(params_file)

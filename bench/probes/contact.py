@@ -8,7 +8,7 @@ both on the dynamics' imagined *state* judged by the skill's oracle (no RSSM, no
 dynamics alone is scored):
 
 - **shrinkage**, one chunk ahead from every real state: where an object's scene dim really moved (by
-  more than 5% of its training range), the least-squares slope and the median ratio of the imagined
+  more than gate.event_fraction of its training range, as the gate counts events), the least-squares slope and the median ratio of the imagined
   move to the real one (1: the full move; an MSE regression that is unsure about contact predicts
   P(contact) x the move), and how many chunks without a real move the model moves it anyway.
 - **replay**, each real episode's actions open loop, as long as the real episode ran: P(oracle
@@ -16,7 +16,9 @@ dynamics alone is scored):
   (imagination.support_radius). `anchored`: the end effector's position is put back to the real one
   at every chunk's start, so what still fails is contact, not drift.
 
-Not a test; it reads data/world_model.pt (for the filter the rollouts need), the base policies and demos.
+dynamics_replay prints the end-effector error and scene motion of the same replays per episode; the gate's
+chunk_fidelity counts one-chunk events and EE error. This adds how much of a move is predicted and whether
+the oracle sees the success. Not a test; it reads data/world_model.pt (for the filter the rollouts need), the base policies and demos.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from diwa.envs import oracle_keys
 from diwa.evaluation.rollout import evaluate_policy, numpy_act
 from diwa.imagination.support import SuccessSupport
 from diwa.policy import load_policy
-from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
+from diwa.world_model.dynamics import chunk_windows, load_dynamics, stack_state, state_slices
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
 from stages.common import demo_success_positions, make_env, repo_root, skill_spec
@@ -89,7 +91,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     root = repo_root()
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
+    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination", "gate"])
     seed = params.seeds[0] if args.seed is None else args.seed
     starts = validation_seeds(params.evaluate, args.start_seed, args.episodes)
     device = resolve_device(params.device)
@@ -100,7 +102,7 @@ def main() -> None:
     scene = slices["scene"]
     position = slice(slices[params.imagination.support_key].start, slices[params.imagination.support_key].start + 3)
     first = getattr(dynamics, "members", [dynamics])[0]
-    event_size = 0.05 * (first.high - first.low)[scene]  # (K,) 5% of each scene dim's training range
+    event_size = params.gate.event_fraction * (first.high - first.low)[scene]  # (K,) as diagnose_imagination's
     means: dict[str, list[np.ndarray]] = {"open": [], "anchored": []}
     for skill in args.skills or params.demos.skills:
         spec = skill_spec(params.env.name, skill)
@@ -113,11 +115,9 @@ def main() -> None:
         result = evaluate_policy(envs, numpy_act(policy.act_batch, device), featurizer, skill=skill, start_seeds=starts,
                                  max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
         execute = policy.cfg.execute
-        real = [torch.from_numpy(stack_state(o, keys)) for o in result.observations]  # (L+1, S) each
-        windows = [(r[lo], a[lo: lo + execute], r[lo + execute]) for r, a in zip(real, result.actions)
-                   for lo in range(0, len(a) - execute + 1, execute)]
-        s, a, f = (torch.stack([torch.as_tensor(w[i]) for w in windows]) for i in range(3))
-        rows = shrinkage(dynamics, s, a, f, scene, event_size)
+        states = [stack_state(o, keys) for o in result.observations]  # (L+1, S) each
+        first_states, chunks, frames = chunk_windows(states, result.actions, execute, stride=execute)  # executed chunks
+        rows = shrinkage(dynamics, first_states, chunks, frames[:, -1], scene, event_size)
         print(f"{skill:20s} real {np.mean(result.successes):.2f}  shrinkage " + "; ".join(
             f"scene[{j}] {n} moves: slope {slope:.2f}, median ratio {ratio:.2f}, false moves {false}/{still}"
             for j, n, slope, ratio, false, still in rows))
@@ -125,8 +125,9 @@ def main() -> None:
                                  params.imagination.support_radius or 1e9, position)
         ok = np.asarray(result.successes, bool)
         for mode in means:
-            out = np.array([replay_outcome(dynamics, r, acts, execute, spec.skills[skill].success, scene, position,
-                                           support, mode == "anchored") for r, acts in zip(real, result.actions)])
+            out = np.array([replay_outcome(dynamics, torch.from_numpy(r), acts, execute, spec.skills[skill].success,
+                                           scene, position, support, mode == "anchored")
+                            for r, acts in zip(states, result.actions)])
             rates = np.array([out[ok, 0].mean() if ok.any() else np.nan, out[~ok, 0].mean() if (~ok).any() else np.nan,
                               out[ok, 1].mean() if ok.any() else np.nan, out[~ok, 1].mean() if (~ok).any() else np.nan])
             means[mode].append(rates)
