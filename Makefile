@@ -15,8 +15,8 @@ all: setup repro  ## set everything up and run the whole pipeline at the default
 setup:  ## install system libraries, the venv, torch (CPU) and diwa
 	@scripts/setup.sh
 
-repro: setup  ## the whole DVC DAG: every stage by `dvc repro --single-item`, independent ones in parallel (the Prefect flow), one torch thread each
-	DIWA_TORCH_THREADS=1 python -m pipelines.flow --task-runner threads --max-workers $$(nproc)
+repro: setup  ## the whole DVC DAG: every stage by `dvc repro --single-item`, independent ones in parallel (the Prefect flow), one torch thread each; nothing starts when every stage is up to date
+	@python -m pipelines.uptodate || DIWA_TORCH_THREADS=1 python -m pipelines.flow --task-runner threads --max-workers $$(nproc)
 	@$(MAKE) --no-print-directory results
 
 repro-serial: setup  ## plain `dvc repro`: the same DAG one stage at a time, grouped as one pipeline run in MLflow

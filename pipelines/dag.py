@@ -4,7 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -187,3 +187,42 @@ def data_fingerprint(root: str | Path, prefixes: Sequence[str] = DATA_STAGE_PREF
         repo.close()
     blob = json.dumps(parts, sort_keys=True).encode()
     return Fingerprint(digest=hashlib.sha256(blob).hexdigest()[:16], parts=parts)
+
+
+def stale_stages(root: str | Path, refresh: Callable[[DagStage], bool]) -> set[str] | None:
+    """Every stage DVC would run, asked without running any: None when that cannot be known here.
+
+    A stage marked always_changed (env_info) is out of date for DVC by definition; `refresh(stage)` re-runs
+    its command in place, outside DVC, and it counts as up to date when its outputs, deps and definition
+    still match dvc.lock afterwards. That is only sound for a stage with no upstream whose outputs DVC
+    does not cache (it would otherwise bypass the cache): for any other always_changed stage, or when
+    `refresh` fails or DVC's lock is busy, the answer is None.
+    """
+    from dvc.lock import LockError
+    from dvc.repo import lock_repo
+    from dvc.stage import PipelineStage
+
+    dag = {s.name: s for s in load_dag(root)}
+    for stage in dag.values():
+        if stage.always_changed and (stage.upstream or not refresh(stage)):
+            return None
+    repo, stages, _ = _index_stages(Path(root))
+    try:
+        with lock_repo(repo):
+            stale = set()
+            for s in stages:
+                name = _address(s, repo.root_dir)
+                if name not in dag or not isinstance(s, PipelineStage):
+                    continue
+                if dag[name].always_changed:
+                    if any(o.use_cache for o in s.outs):
+                        return None
+                    if s.changed_stage() or s._changed_deps() or s.changed_outs():  # DVC's check, less always_changed
+                        stale.add(name)
+                elif s.changed():
+                    stale.add(name)
+            return stale
+    except LockError:
+        return None
+    finally:
+        repo.close()

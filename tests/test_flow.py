@@ -442,6 +442,21 @@ def test_an_always_changed_stage_runs_first_and_spares_what_its_output_leaves_al
     assert attempts(repo, "fingerprint") == 2 and attempts(repo, "after") == 1
 
 
+def test_uptodate_answers_without_prefect_rerunning_only_the_always_changed_stage(tmp_path: Path) -> None:
+    from pipelines.uptodate import main as uptodate
+
+    repo = make_repo(tmp_path / "r", ALWAYS_DAG)
+    subprocess.run(["dvc", "repro", "-q"], cwd=repo, check=True, env=_git_env())
+    assert uptodate(["--repo", str(repo)]) == 0  # fingerprint re-ran in place, wrote the same file
+    assert attempts(repo, "fingerprint") == 2 and attempts(repo, "after") == 1
+    (repo / "out" / "after.txt").write_text("edited")
+    assert uptodate(["--repo", str(repo)]) == 1  # a stage DVC would run
+    subprocess.run(["dvc", "repro", "-q"], cwd=repo, check=True, env=_git_env())
+    (repo / "dvc.yaml").write_text(ALWAYS_DAG.replace("fingerprint.txt:\n          cache: false", "fingerprint.txt"))  # its output now cached
+    subprocess.run(["dvc", "repro", "-q"], cwd=repo, check=True, env=_git_env())
+    assert uptodate(["--repo", str(repo)]) == 1  # re-running it outside DVC would bypass the cache: cannot tell
+
+
 def test_the_critical_path_counts_a_stage_and_its_longest_downstream_chain(tmp_path: Path) -> None:
     from pipelines.dag import DEFAULT_COST_S, critical_path_s
 
