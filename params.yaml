@@ -105,6 +105,7 @@ dynamics:              # MLP on the vector state (proprio, scene): what imaginat
   lr: 1.0e-3           # Adam, cosine decay to lr/100
   eval_chunks: 8       # held-out forecast horizon in chunks
   members: 1           # >1: an ensemble, a random member per imagined chunk (MBPO)
+  fourier_periods: [0.01, 0.02, 0.04, 0.08, 0.16, 0.32]  # sin/cos of the end effector's xyz at these periods (m): sharp contact
 
 classifier:            # latent success classifier, the reward: NT-Xent + cross-entropy (paper [512, 512] + [512, 512])
   embed: [256, 256]    # embedding MLP widths

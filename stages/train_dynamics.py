@@ -28,7 +28,8 @@ from stages.common import parse_args, progress, repo_root, run_main, save_figure
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
-    params = load_stage_params(args.params, ["env", "world_model", "dynamics", "policy", "tracking"], args.overrides)
+    params = load_stage_params(args.params, ["env", "world_model", "dynamics", "policy", "imagination", "tracking"],
+                               args.overrides)
     cfg, root, chunk = params.dynamics, repo_root(), params.policy.execute
     missing = [k for k in cfg.keys if k not in params.env.obs_keys]
     if missing:
@@ -75,10 +76,14 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
     actions = [ep.actions.astype(np.float32) for ep in episodes]
     key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
+    if cfg.fourier_periods and params.imagination.support_key not in key_slices:
+        raise ConfigError(f"dynamics.fourier_periods encode imagination.support_key "
+                          f"{params.imagination.support_key!r}, which dynamics.keys ({', '.join(cfg.keys)}) lack")
     start = time.perf_counter()
     members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
-                                    layers=cfg.layers, seed=params.seed + m,
+                                    layers=cfg.layers, seed=params.seed + m, periods=cfg.fourier_periods,
+                                    position=key_slices[params.imagination.support_key].start,
                                     on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
                for m in range(cfg.members)]
     model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)

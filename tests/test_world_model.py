@@ -241,6 +241,40 @@ def test_chunk_dynamics_learns_a_toy_system_forecasts_it_and_round_trips(tmp_pat
     torch.testing.assert_close(loaded(state, actions), model(state, actions))
 
 
+def _button_episodes(n: int, rng: np.random.Generator, length: int = 30) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The end effector jumps to a random x in [-10, 10] cm every frame; the lamp is lit in the frame after it
+    was within 0.75 cm of a button at x = 2 cm. State (x, y, z, lamp), no actions."""
+    out = []
+    for _ in range(n):
+        x = rng.uniform(-0.1, 0.1, length).astype(np.float32)
+        lit = np.concatenate([[0.0], np.abs(x[:-1] - 0.02) < 0.0075]).astype(np.float32)
+        out.append((np.stack([x, 0 * x, 0 * x, lit], 1), np.zeros((length, 1), np.float32)))
+    return out
+
+
+def test_fourier_features_let_the_dynamics_see_a_centimetre_button(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    train, test = _button_episodes(200, rng), _button_episodes(50, rng)
+    state = torch.as_tensor(np.concatenate([s[:-1] for s, _ in test]))  # (N, 4)
+    lit = torch.as_tensor(np.concatenate([s[1:, 3] for s, _ in test])) > 0.5  # (N,)
+    recall = {}
+    for periods in [(), (0.01, 0.02, 0.04, 0.08, 0.16)]:
+        model = train_chunk_dynamics([s for s, _ in train], [a for _, a in train], 1, steps=500, batch=256,
+                                     hidden=32, layers=2, periods=periods, position=0)
+        with torch.no_grad():
+            recall[periods] = float((model(state, torch.zeros(len(state), 1, 1))[lit, 0, 3] > 0.5).float().mean())
+    assert recall[()] < 0.3  # raw coordinates: the MLP smooths the 1.5 cm button away
+    assert recall[(0.01, 0.02, 0.04, 0.08, 0.16)] > 0.8
+    torch.save(dynamics_checkpoint(model, ["point"]), tmp_path / "dyn.pt")
+    loaded, _ = load_dynamics(str(tmp_path / "dyn.pt"))
+    assert loaded.periods == [0.01, 0.02, 0.04, 0.08, 0.16]
+    torch.testing.assert_close(loaded(state, torch.zeros(len(state), 1, 1)), model(state, torch.zeros(len(state), 1, 1)))
+    with pytest.raises(ValueError, match="periods"):
+        ChunkDynamics(4, 1, 1, periods=[0.0])
+    with pytest.raises(ValueError, match="position"):
+        ChunkDynamics(4, 1, 1, periods=[0.01], position=2)
+
+
 def _constant_step_dynamics(step: float) -> ChunkDynamics:
     """A ChunkDynamics (state 2, chunk 2, action 1) whose every frame moves every dim by `step` per action."""
     model = ChunkDynamics(2, 2, 1, hidden=8, layers=1)

@@ -192,6 +192,9 @@ class DynamicsConfig(_Section):
     eval_chunks: int = Field(8, ge=1, description="Held-out forecast horizon in chunks (chained predictions).")
     members: int = Field(1, ge=1, description="Models trained (member i at seed + i): more than one makes an "
                          "ensemble, and imagination steps each chunk with a member drawn at random.")
+    fourier_periods: list[Annotated[float, Field(gt=0.0)]] = Field(
+        [], description="Periods (m) of the sin/cos features of the end effector's xyz (the first 3 dims of "
+        "imagination.support_key) the model also reads; empty: none.")
 
 
 class ClassifierConfig(_Section):

@@ -19,13 +19,27 @@ from diwa.nn import mlp
 
 
 class ChunkDynamics(nn.Module):
-    """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals."""
+    """state (B, S) and actions (B, Ta, A) -> the Ta states after each action (B, Ta, S), as normalised residuals.
 
-    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3) -> None:
+    With `periods` (m) the end effector's xyz (state dims position..position+3) also enters as sin/cos at
+    each period: an MLP on raw coordinates draws smooth boundaries (spectral bias), and whether the
+    gripper meets a 2 cm button or presses the table beside it is a boundary at the centimetre scale.
+    """
+
+    def __init__(self, state_dim: int, chunk: int, action_dim: int, hidden: int = 512, layers: int = 3,
+                 periods: Sequence[float] = (), position: int = 0) -> None:
         super().__init__()
         self.state_dim, self.chunk, self.action_dim = state_dim, chunk, action_dim
         self.hidden, self.layers = hidden, layers
-        self.net = mlp(state_dim + chunk * action_dim, [hidden] * layers, chunk * state_dim, act=nn.SiLU)
+        self.periods, self.position = [float(p) for p in periods], position
+        if any(p <= 0 for p in self.periods):
+            raise ValueError(f"periods must be > 0, got {self.periods}")
+        if self.periods and not 0 <= position <= state_dim - 3:
+            raise ValueError(f"position {position}: the end effector's 3 dims must lie in the {state_dim}-d state")
+        self.register_buffer("frequencies", 2 * torch.pi / torch.tensor(self.periods, dtype=torch.float32),
+                             persistent=False)  # rebuilt from periods
+        self.net = mlp(state_dim + chunk * action_dim + 6 * len(self.periods), [hidden] * layers, chunk * state_dim,
+                       act=nn.SiLU)
         self.register_buffer("x_mean", torch.zeros(state_dim + chunk * action_dim))
         self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
@@ -34,7 +48,11 @@ class ChunkDynamics(nn.Module):
         self.register_buffer("high", torch.full((state_dim,), torch.inf))
 
     def _inputs(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
+        x = (torch.cat([state, actions.flatten(1)], -1) - self.x_mean) / self.x_std  # (B, S + Ta*A)
+        if not self.periods:
+            return x
+        phase = state[:, self.position: self.position + 3, None] * self.frequencies  # (B, 3, P)
+        return torch.cat([x, phase.sin().flatten(1), phase.cos().flatten(1)], -1)  # (B, S + Ta*A + 6P)
 
     def fit_normalisers(self, state: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor) -> None:
         """Per-dim mean and std of inputs and of residuals frames - state (a floor keeps static dims finite),
@@ -166,14 +184,15 @@ def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], c
 
 def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int, *, steps: int,
                          batch: int = 1024, lr: float = 1e-3, hidden: int = 512, layers: int = 3, seed: int = 0,
-                         on_step: Any = None) -> ChunkDynamics:
+                         periods: Sequence[float] = (), position: int = 0, on_step: Any = None) -> ChunkDynamics:
     """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step.
 
     A NaN/Inf loss or final weight is a NonFiniteError.
     """
     torch.manual_seed(seed)
     start, acts, frames = chunk_windows(states, actions, chunk)
-    model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers)
+    model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers, periods=periods,
+                          position=position)
     model.fit_normalisers(start, acts, frames)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps, eta_min=lr / 100)
@@ -219,7 +238,8 @@ def dynamics_checkpoint(model: ChunkDynamics | DynamicsEnsemble, keys: Sequence[
     if isinstance(model, DynamicsEnsemble):
         return {"keys": list(keys), "members": [dynamics_checkpoint(m, keys) for m in model.members]}
     return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
-            "hidden": model.hidden, "layers": model.layers, "keys": list(keys), "state_dict": model.state_dict()}
+            "hidden": model.hidden, "layers": model.layers, "periods": model.periods, "position": model.position,
+            "keys": list(keys), "state_dict": model.state_dict()}
 
 
 def load_dynamics(path: str, device: torch.device | str = "cpu",
@@ -238,6 +258,7 @@ def load_dynamics(path: str, device: torch.device | str = "cpu",
 
 
 def _from_checkpoint(ckpt: dict) -> ChunkDynamics:
-    model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"])
+    model = ChunkDynamics(ckpt["state_dim"], ckpt["chunk"], ckpt["action_dim"], ckpt["hidden"], ckpt["layers"],
+                          ckpt.get("periods", ()), ckpt.get("position", 0))
     model.load_state_dict(ckpt["state_dict"])
     return model
