@@ -132,8 +132,9 @@ def main() -> None:
     ppo.policy.eval()
     execute = pol_cfg.execute
     state_dim = PROPRIO_DIM + SCENE_DIM
-    dynamics = ChunkDynamics(state_dim, execute, ACTION_DIM, hidden=params.dynamics.hidden,
-                             layers=params.dynamics.layers).to(device)
+    dynamics = ChunkDynamics(state_dim, execute, ACTION_DIM, hidden=params.dynamics.hidden,  # proprio first:
+                             layers=params.dynamics.layers, periods=params.dynamics.fourier_periods,  # EE at 0
+                             position=0).to(device)
     start_states = torch.rand(len(feats), state_dim, device=device)  # (N, S) paired with feats
     dynamics.fit_normalisers(start_states, torch.rand(len(feats), execute, ACTION_DIM, device=device) * 2 - 1,
                              start_states[:, None] + 0.01 * torch.randn(len(feats), execute, state_dim, device=device))

@@ -94,24 +94,29 @@ def _toposort(stages: list[DagStage]) -> list[DagStage]:
     return order
 
 
-def load_dag(root: str | Path) -> list[DagStage]:
-    """Every stage with a command, in dependency order, read from DVC's index (dvc.yaml + foreach)."""
+def _dag(repo, stages, graph) -> list[DagStage]:  # noqa: ANN001 - dvc types
+    """The DagStages of an index's stages with a command, in dependency order."""
     from dvc.stage import PipelineStage
 
+    names = {s: _address(s, repo.root_dir) for s in stages if isinstance(s, PipelineStage) and s.cmd}
+    dag = []
+    for s, name in names.items():
+        # DVC's graph points from a stage to the stages it depends on.
+        upstream = tuple(sorted(names[d] for d in graph.successors(s) if d in names))
+        cmd = s.cmd if isinstance(s.cmd, str) else " && ".join(s.cmd)
+        dag.append(DagStage(name=name, cmd=cmd, upstream=upstream,
+                            outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
+                            metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric),
+                            always_changed=bool(getattr(s, "always_changed", False)),
+                            cost_s=float((s.meta or {}).get("cost_s", DEFAULT_COST_S))))
+    return _toposort(dag)
+
+
+def load_dag(root: str | Path) -> list[DagStage]:
+    """Every stage with a command, in dependency order, read from DVC's index (dvc.yaml + foreach)."""
     repo, stages, graph = _index_stages(Path(root))
     try:
-        names = {s: _address(s, repo.root_dir) for s in stages if isinstance(s, PipelineStage) and s.cmd}
-        dag = []
-        for s, name in names.items():
-            # DVC's graph points from a stage to the stages it depends on.
-            upstream = tuple(sorted(names[d] for d in graph.successors(s) if d in names))
-            cmd = s.cmd if isinstance(s.cmd, str) else " && ".join(s.cmd)
-            dag.append(DagStage(name=name, cmd=cmd, upstream=upstream,
-                                outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
-                                metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric),
-                                always_changed=bool(getattr(s, "always_changed", False)),
-                                cost_s=float((s.meta or {}).get("cost_s", DEFAULT_COST_S))))
-        return _toposort(dag)
+        return _dag(repo, stages, graph)
     finally:
         repo.close()
 
@@ -142,7 +147,7 @@ def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:
     repo, _, _ = _index_stages(Path(root))
     try:
         with lock_repo(repo):
-            return {name for s in repo.index.stages if (name := _address(s, repo.root_dir)) in wanted and s.changed()}
+            return {name for s in repo.index.stages if (name := _address(s, repo.root_dir)) in wanted and _changed(s)}
     except LockError:
         return None
     finally:
@@ -189,39 +194,37 @@ def data_fingerprint(root: str | Path, prefixes: Sequence[str] = DATA_STAGE_PREF
     return Fingerprint(digest=hashlib.sha256(blob).hexdigest()[:16], parts=parts)
 
 
+def _changed(stage, always_changed_counts: bool = True) -> bool:  # noqa: ANN001 - a dvc Stage
+    """DVC's check (`Stage.changed()`); with always_changed_counts False a stage marked always_changed is
+    judged like any other, on its definition, deps and outputs."""
+    if always_changed_counts or not getattr(stage, "always_changed", False):
+        return stage.changed()
+    return stage.changed_stage() or stage._changed_deps() or stage.changed_outs()
+
+
 def stale_stages(root: str | Path, refresh: Callable[[DagStage], bool]) -> set[str] | None:
     """Every stage DVC would run, asked without running any: None when that cannot be known here.
 
     A stage marked always_changed (env_info) is out of date for DVC by definition; `refresh(stage)` re-runs
     its command in place, outside DVC, and it counts as up to date when its outputs, deps and definition
     still match dvc.lock afterwards. That is only sound for a stage with no upstream whose outputs DVC
-    does not cache (it would otherwise bypass the cache): for any other always_changed stage, or when
-    `refresh` fails or DVC's lock is busy, the answer is None.
+    does not cache (it would otherwise bypass the cache): for any other always_changed stage (asked before
+    anything runs), or when `refresh` fails or DVC's lock is busy, the answer is None.
     """
     from dvc.lock import LockError
     from dvc.repo import lock_repo
-    from dvc.stage import PipelineStage
 
-    dag = {s.name: s for s in load_dag(root)}
-    for stage in dag.values():
-        if stage.always_changed and (stage.upstream or not refresh(stage)):
-            return None
-    repo, stages, _ = _index_stages(Path(root))
+    repo, stages, graph = _index_stages(Path(root))
     try:
+        dag = {s.name: s for s in _dag(repo, stages, graph)}
+        by_name = {name: s for s in stages if (name := _address(s, repo.root_dir)) in dag}
+        always = [dag[name] for name in by_name if dag[name].always_changed]
+        if any(a.upstream or any(o.use_cache for o in by_name[a.name].outs) for a in always):
+            return None
+        if not all(refresh(a) for a in always):
+            return None
         with lock_repo(repo):
-            stale = set()
-            for s in stages:
-                name = _address(s, repo.root_dir)
-                if name not in dag or not isinstance(s, PipelineStage):
-                    continue
-                if dag[name].always_changed:
-                    if any(o.use_cache for o in s.outs):
-                        return None
-                    if s.changed_stage() or s._changed_deps() or s.changed_outs():  # DVC's check, less always_changed
-                        stale.add(name)
-                elif s.changed():
-                    stale.add(name)
-            return stale
+            return {name for name, s in by_name.items() if _changed(s, always_changed_counts=False)}
     except LockError:
         return None
     finally:

@@ -10,7 +10,6 @@ that cannot be known (DVC's lock busy, env_info failing): then the flow runs and
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 from typing import Sequence
@@ -27,8 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         root = find_root(args.repo)
 
         def refresh(stage: DagStage) -> bool:
-            return subprocess.run(stage.cmd, shell=True, cwd=root, env=os.environ.copy(),
-                                  stdout=subprocess.DEVNULL).returncode == 0
+            return subprocess.run(stage.cmd, shell=True, cwd=root, stdout=subprocess.DEVNULL).returncode == 0
 
         stale = stale_stages(root, refresh)
     except DagError as err:

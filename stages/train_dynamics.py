@@ -76,14 +76,17 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     states = [stack_state(ep.obs, cfg.keys) for ep in episodes]  # (T, S) each
     actions = [ep.actions.astype(np.float32) for ep in episodes]
     key_slices = state_slices({k: episodes[0].obs[k].shape[-1] for k in cfg.keys}, cfg.keys)
-    if cfg.fourier_periods and params.imagination.support_key not in key_slices:
-        raise ConfigError(f"dynamics.fourier_periods encode imagination.support_key "
-                          f"{params.imagination.support_key!r}, which dynamics.keys ({', '.join(cfg.keys)}) lack")
+    position = 0  # where the end effector's xyz starts in the state (read only with fourier_periods)
+    if cfg.fourier_periods:
+        if params.imagination.support_key not in key_slices:
+            raise ConfigError(f"dynamics.fourier_periods encode imagination.support_key "
+                              f"{params.imagination.support_key!r}, which dynamics.keys ({', '.join(cfg.keys)}) lack")
+        position = key_slices[params.imagination.support_key].start
     start = time.perf_counter()
     members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
                                     layers=cfg.layers, seed=params.seed + m, periods=cfg.fourier_periods,
-                                    position=key_slices[params.imagination.support_key].start,
+                                    position=position,
                                     on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
                for m in range(cfg.members)]
     model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)

@@ -193,7 +193,8 @@ class DynamicsConfig(_Section):
     members: int = Field(1, ge=1, description="Models trained (member i at seed + i): more than one makes an "
                          "ensemble, and imagination steps each chunk with a member drawn at random.")
     fourier_periods: list[Annotated[float, Field(gt=0.0)]] = Field(
-        [0.01, 0.02, 0.04, 0.08, 0.16, 0.32], description="Periods (m) of the sin/cos features of the end effector's xyz (the first 3 dims of "
+        [0.01, 0.02, 0.04, 0.08, 0.16, 0.32],
+        description="Periods (m) of the sin/cos features of the end effector's xyz (the first 3 dims of "
         "imagination.support_key) the model also reads; empty: none.")
 
 

@@ -38,10 +38,10 @@ class ChunkDynamics(nn.Module):
             raise ValueError(f"position {position}: the end effector's 3 dims must lie in the {state_dim}-d state")
         self.register_buffer("frequencies", 2 * torch.pi / torch.tensor(self.periods, dtype=torch.float32),
                              persistent=False)  # rebuilt from periods
-        self.net = mlp(state_dim + chunk * action_dim + 6 * len(self.periods), [hidden] * layers, chunk * state_dim,
-                       act=nn.SiLU)
-        self.register_buffer("x_mean", torch.zeros(state_dim + chunk * action_dim))
-        self.register_buffer("x_std", torch.ones(state_dim + chunk * action_dim))
+        raw = state_dim + chunk * action_dim  # the inputs the normalisers see
+        self.net = mlp(raw + 6 * len(self.periods), [hidden] * layers, chunk * state_dim, act=nn.SiLU)
+        self.register_buffer("x_mean", torch.zeros(raw))
+        self.register_buffer("x_std", torch.ones(raw))
         self.register_buffer("d_mean", torch.zeros(chunk * state_dim))
         self.register_buffer("d_std", torch.ones(chunk * state_dim))
         self.register_buffer("low", torch.full((state_dim,), -torch.inf))  # the training states' range per dim
