@@ -5,7 +5,9 @@ Before any fine-tuning, the base policy runs `gate.episodes` real episodes from 
 
 - chunks: every executed chunk predicted one chunk ahead from its real first state by the state
   dynamics: end-effector error in free space and at contact, scene events real vs imagined
-  (diwa.evaluation.fidelity.chunk_fidelity);
+  (diwa.evaluation.fidelity.chunk_fidelity); with `imagination.dynamics: rssm` by the world model's prior
+  from the real frame's posterior, the end effector decoded (prior_chunk_fidelity; events only when the
+  world model decodes the scene, so none for the vision model);
 - replay: each real episode's actions replayed open loop in imagination, P(imagined success | real
   success) and P(imagined success | real failure);
 - imagined: the base policy closed loop in imagination from each real first frame, the same two;
@@ -28,12 +30,12 @@ from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.errors import ConfigError
 from diwa.evaluation import evaluate_policy, imagination_calibration
-from diwa.evaluation.fidelity import chunk_fidelity, ordering, reward_on_real_frames
+from diwa.evaluation.fidelity import chunk_fidelity, ordering, prior_chunk_fidelity, reward_on_real_frames
 from diwa.evaluation.rollout import numpy_act
 from diwa.evaluation.sensitivity import with_action_noise
 from diwa.policy import load_policy
 from diwa.tracking import stage_run
-from diwa.world_model.dynamics import stack_state, state_slices
+from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import load_world_model
 from stages.common import (feature_reward, make_env, parse_args, progress, repo_root, run_main, seeded_params,
@@ -67,7 +69,8 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
     spec = skill_spec(params.env.name, skill)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
-    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
+    recorded = [k for k in (gate.position_key, gate.scene_key) if k not in model.obs_shapes]  # contact, for the prior
+    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes) + recorded})
     envs = [make_env(spec, env_cfg, skill=skill) for _ in range(min(params.evaluate.num_envs, gate.episodes))]
     policy = load_policy(str(root / paths.policy(skill, params.seed, "base")), device, made_by="pretrain_policy")
     imagination = skill_imagination(params.imagination, model, spec, skill, policy, root, dynamics_path)
@@ -84,7 +87,8 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
             torch.manual_seed(params.seed)
             act_batch = with_action_noise(policy.act_batch, noise, space.low, space.high) if noise else policy.act_batch
             result = evaluate_policy(envs, numpy_act(act_batch, device), featurizer, skill=skill, start_seeds=starts,
-                                     max_steps=max_steps, execute=execute, obs_horizon=policy.cfg.obs_horizon)
+                                     max_steps=max_steps, execute=execute, obs_horizon=policy.cfg.obs_horizon,
+                                     extra_keys=recorded)
             torch.manual_seed(params.seed)
             imagined = imagine_from_real_starts(imagination, policy, result, gate.repeats, max_steps, act=act_batch)
             calibration = imagination_calibration(result.successes, imagined.cpu().numpy())
@@ -99,7 +103,7 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
                     feature_reward(params.imagination, imagination, spec, skill, root, device), result,
                     execute=execute, success_threshold=params.imagination.success_threshold,
                     success_frames=params.imagination.success_frames, device=device)
-                out["chunks"] = _chunks(imagination, result, gate, spec)
+                out["chunks"] = _chunks(imagination, result, gate, spec, dynamics_path, execute)
             bar.advance(task)
     out["policies"] = {name: {"real": real_rates[name], "imagined": imagined_rates[name]} for name in real_rates}
     out["ordering"] = ordering(real_rates, imagined_rates)
@@ -107,10 +111,20 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
     return out
 
 
-def _chunks(imagination: Any, result: Any, gate: Any, spec: Any) -> dict[str, Any] | None:
-    """chunk_fidelity of the state dynamics on the real episodes (None when the RSSM prior imagines: no state)."""
+def _chunks(imagination: Any, result: Any, gate: Any, spec: Any, dynamics_path: str, execute: int) -> dict[str, Any]:
+    """chunk_fidelity of the state dynamics on the real episodes, or with the RSSM prior imagining
+    prior_chunk_fidelity of chunks of `execute` actions (event sizes from the play range of the state dynamics file
+    at `dynamics_path`)."""
     if imagination.dynamics is None:
-        return None
+        dynamics, keys = load_dynamics(dynamics_path, "cpu", made_by="train_dynamics")
+        if gate.scene_key not in keys:
+            raise ConfigError(f"gate: obs key {gate.scene_key!r} is not in {dynamics_path}'s state {keys} (its "
+                              "play range sizes the events)")
+        scene = state_slices({k: spec.obs_shapes[k][0] for k in keys}, keys)[gate.scene_key]
+        event_size = _event_size(dynamics, scene, gate.event_fraction)
+        return prior_chunk_fidelity(imagination.model, result.features, result.observations, result.actions,
+                                    chunk=execute, position_key=gate.position_key, scene_key=gate.scene_key,
+                                    event_size=event_size, names=_scene_names(spec, gate.scene_key, len(event_size)))
     keys = imagination.state_keys
     for name in (gate.position_key, gate.scene_key):
         if name not in keys:
@@ -120,11 +134,16 @@ def _chunks(imagination: Any, result: Any, gate: Any, spec: Any) -> dict[str, An
     position = slice(slices[gate.position_key].start, slices[gate.position_key].start + 3)
     scene = slices[gate.scene_key]
     dynamics = imagination.dynamics
-    first = getattr(dynamics, "members", [dynamics])[0]  # an ensemble's members share the training range
-    event_size = (gate.event_fraction * (first.high - first.low)[scene]).cpu().numpy()  # (K,) of each range
     states = [stack_state(o, keys) for o in result.observations]  # (L+1, S) each
-    return chunk_fidelity(dynamics, states, result.actions, position=position, scene=scene, event_size=event_size,
+    return chunk_fidelity(dynamics, states, result.actions, position=position, scene=scene,
+                          event_size=_event_size(dynamics, scene, gate.event_fraction),
                           names=_scene_names(spec, gate.scene_key, sizes[gate.scene_key]))
+
+
+def _event_size(dynamics: Any, scene: slice, fraction: float) -> np.ndarray:
+    """(K,) the event size of each scene variable: `fraction` of its range in the dynamics' training play."""
+    first = getattr(dynamics, "members", [dynamics])[0]  # an ensemble's members share the training range
+    return (fraction * (first.high - first.low)[scene]).cpu().numpy()
 
 
 def _scene_names(spec: Any, key: str, dim: int) -> list[str]:

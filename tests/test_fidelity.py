@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from diwa.evaluation.fidelity import chunk_fidelity, ordering, pooled
+from diwa.evaluation.fidelity import chunk_fidelity, ordering, pooled, prior_chunk_fidelity
 from diwa.world_model.dynamics import chunk_windows
 
 CHUNK = 2
@@ -79,6 +79,63 @@ def test_a_model_that_is_off_and_invents_toggles_is_caught() -> None:
     assert score["events"]["light"] == {"real": 1, "imagined": 6, "both": 1}  # a toggle in every chunk
     assert score["event_precision"] == pytest.approx(1 / 6)
     assert score["false_events_per_100_chunks"] == pytest.approx(100 * 5 / 6)
+
+
+class PriorIntegrator(nn.Module):
+    """A world model whose features are the toy's xyz: its prior integrates the actions, its decoder reads proprio
+    (xyz, then `offset` m in x) and, with `decodes_scene`, a light that is always off."""
+
+    def __init__(self, offset: float = 0.0, decodes_scene: bool = False) -> None:
+        super().__init__()
+        self.unused = nn.Parameter(torch.zeros(1))
+        self.offset, self.decodes_scene = offset, decodes_scene
+        self.vector_keys = ["proprio", "scene"] if decodes_scene else ["proprio"]
+        self.rssm = self
+
+    def split_features(self, feat: torch.Tensor) -> "_Xyz":
+        return _Xyz(feat)
+
+    def img_step(self, state: "_Xyz", action: torch.Tensor, sample: bool) -> "_Xyz":
+        return _Xyz(state.xyz + action[:, :3])
+
+    def decode(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = {"proprio": feat + torch.tensor([self.offset, 0.0, 0.0])}
+        if self.decodes_scene:
+            out["scene"] = torch.zeros(len(feat), 1)
+        return out
+
+
+class _Xyz:
+    """The toy prior's latent state: the end effector's xyz (B, 3)."""
+
+    def __init__(self, xyz: torch.Tensor) -> None:
+        self.xyz = xyz
+
+    def features(self) -> torch.Tensor:
+        return self.xyz
+
+
+def _prior_score(model: nn.Module) -> dict:
+    states, actions = _episodes()
+    observations = [{"proprio": s[:, :3], "scene": s[:, 3:]} for s in states]
+    features = [s[:, :3] for s in states]  # the posterior of each real frame: its xyz
+    return prior_chunk_fidelity(model, features, observations, actions, chunk=CHUNK, position_key="proprio",
+                                scene_key="scene", event_size=np.array([0.5]), names=["light"])
+
+
+def test_the_prior_variant_scores_the_decoded_end_effector() -> None:
+    right = _prior_score(PriorIntegrator())
+    assert right["chunks"] == 6 and right["contact_chunks"] == 1  # contact from the real scene
+    assert right["ee_error_free_cm"] == pytest.approx(0.0, abs=1e-5)
+    assert right["ee_error_contact_cm"] == pytest.approx(0.0, abs=1e-5)
+    assert right["false_events_per_100_chunks"] is None and right["events"]["light"]["imagined"] is None  # no scene
+    off = _prior_score(PriorIntegrator(offset=0.02, decodes_scene=True))
+    assert off["ee_error_free_cm"] == pytest.approx(2.0, abs=1e-4)
+    # the decoded light stays off: the real switch-on is missed, and the chunk after it imagines it off again
+    assert off["events"]["light"] == {"real": 1, "imagined": 1, "both": 0} and off["event_recall"] == 0.0
+    with pytest.raises(ValueError, match="decodes"):
+        prior_chunk_fidelity(PriorIntegrator(), [], [], [], chunk=CHUNK, position_key="blocks", scene_key="scene",
+                             event_size=np.array([0.5]), names=["light"])
 
 
 def test_ordering_counts_pairs_and_ties_as_disagreement() -> None:

@@ -2,8 +2,8 @@
 
 Three views, cheapest first:
 
-- `chunk_fidelity`: every executed chunk of real episodes predicted from its real first state, so no
-  error compounds: the end-effector error at the chunk's end in free space and at contact, and per
+- `chunk_fidelity` (state dynamics) and `prior_chunk_fidelity` (the RSSM prior): every executed chunk of real
+  episodes predicted from its real first state, so no error compounds: the end-effector error at the chunk's end in free space and at contact, and per
   scene variable whether it changed (an *event*: |change| above its event size) for real, in the
   prediction, or both. A model that invents presses has many imagined-only events.
 - replayed outcomes (`imagination_calibration` of replays, in the stage): each real episode's actions
@@ -23,6 +23,7 @@ from diwa.evaluation.rollout import EvalResult
 from diwa.evaluation.stats import imagination_calibration
 from diwa.imagination.base import RewardFn, filtered_successes
 from diwa.world_model.dynamics import chunk_windows
+from diwa.world_model.rssm import WorldModel
 
 
 @torch.no_grad()
@@ -41,23 +42,67 @@ def chunk_fidelity(dynamics: Any, states: Sequence[np.ndarray], actions: Sequenc
     device = next(dynamics.parameters()).device
     predicted = dynamics(first.to(device), acts.to(device))[:, -1].cpu().numpy()  # (N, S) an ensemble's mean
     first, end = first.numpy(), frames[:, -1].numpy()  # (N, S) before and after each chunk
+    return _chunk_scores(first[:, position], end[:, position], predicted[:, position], first[:, scene],
+                         end[:, scene], predicted[:, scene], event_size, names)
+
+
+@torch.no_grad()
+def prior_chunk_fidelity(model: WorldModel, features: Sequence[np.ndarray], observations: Sequence[Mapping[str, np.ndarray]],
+                         actions: Sequence[np.ndarray], *, chunk: int, position_key: str, scene_key: str,
+                         event_size: np.ndarray, names: Sequence[str]) -> dict[str, Any]:
+    """chunk_fidelity of the RSSM prior: each executed chunk imagined from its real first frame's posterior
+    features (L+1, D per episode), the end effector read from the frame decoded at the chunk's end.
+
+    `observations` hold each episode's real `position_key` (first 3 dims: xyz) and `scene_key` (L+1, d); the scene
+    says which chunks are at contact. Imagined events are counted only when the world model decodes the scene
+    (a vision model does not: its event fields are None).
+    """
+    if position_key not in model.vector_keys:
+        raise ValueError(f"the world model decodes {model.vector_keys}, not the end effector's {position_key!r}")
+    real = [np.concatenate([o[position_key][:, :3], o[scene_key]], 1) for o in observations]  # (L+1, 3 + K)
+    start_feats, acts, _ = chunk_windows(features, actions, chunk, stride=chunk)  # (N, D), (N, Ta, A)
+    first, _, frames = chunk_windows(real, actions, chunk, stride=chunk)  # (N, 3 + K), (N, Ta, 3 + K)
+    if len(first) == 0:
+        raise ValueError(f"no episode has a whole chunk of {chunk} actions")
+    device = next(model.parameters()).device
+    rssm = model.rssm
+    state = rssm.split_features(start_feats.to(device))
+    for j in range(chunk):
+        state = rssm.img_step(state, acts[:, j].to(device), False)  # the latents' modes, as imagination runs
+    decoded = model.decode(state.features())
+    predicted_pos = decoded[position_key][:, :3].cpu().numpy()  # (N, 3)
+    predicted_scene = decoded[scene_key].cpu().numpy() if scene_key in decoded else None  # (N, K) or None
+    first, end = first.numpy(), frames[:, -1].numpy()
+    return _chunk_scores(first[:, :3], end[:, :3], predicted_pos, first[:, 3:], end[:, 3:], predicted_scene,
+                         event_size, names)
+
+
+def _chunk_scores(first_pos: np.ndarray, end_pos: np.ndarray, predicted_pos: np.ndarray, first_scene: np.ndarray,
+                  end_scene: np.ndarray, predicted_scene: np.ndarray | None, event_size: np.ndarray,
+                  names: Sequence[str]) -> dict[str, Any]:
+    """chunk_fidelity's measures from positions (N, 3) and scenes (N, K) before, after and predicted (None: the
+    model predicts no scene, so no imagined events)."""
     size = np.asarray(event_size, dtype=np.float64)
-    real_event = np.abs(end[:, scene] - first[:, scene]) > size  # (N, K)
-    imagined_event = np.abs(predicted[:, scene] - first[:, scene]) > size  # (N, K)
+    real_event = np.abs(end_scene - first_scene) > size  # (N, K)
     contact = real_event.any(1)  # (N,)
-    error_cm = 100 * np.linalg.norm(predicted[:, position] - end[:, position], axis=1)  # (N,)
+    error_cm = 100 * np.linalg.norm(predicted_pos - end_pos, axis=1)  # (N,)
+    out: dict[str, Any] = {"chunks": len(first_pos), "contact_chunks": int(contact.sum()),
+                           "ee_error_free_cm": _mean(error_cm[~contact]),
+                           "ee_error_contact_cm": _mean(error_cm[contact])}
+    if predicted_scene is None:
+        return {**out, "event_recall": None, "event_precision": None, "false_events_per_100_chunks": None,
+                "events": {name: {"real": int(real_event[:, k].sum()), "imagined": None, "both": None}
+                           for k, name in enumerate(names)}}
+    imagined_event = np.abs(predicted_scene - first_scene) > size  # (N, K)
     events = {name: {"real": int(real_event[:, k].sum()), "imagined": int(imagined_event[:, k].sum()),
                      "both": int((real_event[:, k] & imagined_event[:, k]).sum())} for k, name in enumerate(names)}
     real_n, im_n = int(real_event.sum()), int(imagined_event.sum())
     both_n = int((real_event & imagined_event).sum())
     return {
-        "chunks": len(first),
-        "contact_chunks": int(contact.sum()),
-        "ee_error_free_cm": _mean(error_cm[~contact]),
-        "ee_error_contact_cm": _mean(error_cm[contact]),
+        **out,
         "event_recall": both_n / real_n if real_n else None,  # real events the model also predicts
         "event_precision": both_n / im_n if im_n else None,  # predicted events that really happen
-        "false_events_per_100_chunks": 100 * (im_n - both_n) / len(first),
+        "false_events_per_100_chunks": 100 * (im_n - both_n) / len(first_pos),
         "events": events,
     }
 

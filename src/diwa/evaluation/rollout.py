@@ -69,29 +69,32 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: Cameras) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
+               camera: Cameras, extra_keys: Sequence[str] = ()) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
                                          list[np.ndarray], list[dict[str, np.ndarray]]]:
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
     each episode executed, its filtered features (start frame first) and its observations (start frame first,
-    each key (L+1, d), the world model's keys)."""
+    each key (L+1, d), the world model's keys and `extra_keys`)."""
     envs = envs[:len(seeds)]
     obs = [env.reset(seed=int(s), options={"skill": skill})[0] for env, s in zip(envs, seeds)]
     return replan_episodes(envs, obs, act, featurizer, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
-                           render=render, camera=camera)
+                           render=render, camera=camera, extra_keys=extra_keys)
 
 
 def replan_episodes(envs: Sequence[Any], obs: list[dict[str, np.ndarray]], act: ActFn, featurizer: Featurizer, *,
                     max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool] | None = None,
-                    camera: Cameras = ()) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
-                                                   list[np.ndarray], list[dict[str, np.ndarray]]]:
+                    camera: Cameras = (), extra_keys: Sequence[str] = ()) -> tuple[
+                        list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                        list[dict[str, np.ndarray]]]:
     """The replanning loop from each env's reset observation `obs` (one per env): a fresh filter from that frame,
     a chunk from the last obs_horizon features, `execute` actions of it, until success or max_steps. Returns
-    _run_batch's tuple (successes, lengths, rendered frames, executed actions, filtered features, observations)."""
+    _run_batch's tuple (successes, lengths, rendered frames, executed actions, filtered features, observations:
+    the world model's keys and the env's `extra_keys`)."""
     n = len(envs)
     render = [False] * n if render is None else render
     keys = list(featurizer.model.obs_shapes)
+    recorded = keys + [k for k in extra_keys if k not in keys]
     obs = list(obs)
-    seen: list[list[dict[str, np.ndarray]]] = [[{k: np.array(o[k]) for k in keys}] for o in obs]  # per episode
+    seen: list[list[dict[str, np.ndarray]]] = [[{k: np.array(o[k]) for k in recorded}] for o in obs]  # per episode
     action_dim = envs[0].action_space.shape[0]
     state = featurizer.initial(n)
     state, feats = featurizer.step(state, _stack_obs(obs, keys), np.zeros((n, action_dim), np.float32),
@@ -126,19 +129,19 @@ def replan_episodes(envs: Sequence[Any], obs: list[dict[str, np.ndarray]], act: 
             history.append(feats)
             for i in np.flatnonzero(stepped):
                 filtered[i].append(feats[i])
-                seen[i].append({k: np.array(obs[i][k]) for k in keys})
-    observations = [{k: np.stack([o[k] for o in episode]) for k in keys} for episode in seen]
+                seen[i].append({k: np.array(obs[i][k]) for k in recorded})
+    observations = [{k: np.stack([o[k] for o in episode]) for k in recorded} for episode in seen]
     return (success.tolist(), lengths.tolist(), [np.stack(f) for f in frames if f],
             [np.stack(a) for a in executed], [np.stack(f) for f in filtered], observations)
 
 
 def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, skill: str,
                     start_seeds: Sequence[int], max_steps: int, execute: int, obs_horizon: int = 1,
-                    render_episodes: int = 0, camera: Cameras = (),
+                    render_episodes: int = 0, camera: Cameras = (), extra_keys: Sequence[str] = (),
                     on_batch: Callable[[int], None] | None = None) -> EvalResult:
     """Roll `act` out from every seeded start (skill precondition met), len(envs) episodes at a time; the first
     `render_episodes` are rendered from `camera` (several cameras: side by side in each frame), one the env spec
-    declares (EnvSpec.cameras)."""
+    declares (EnvSpec.cameras). Observations keep the world model's keys and the env's `extra_keys`."""
     if not envs:
         raise ValueError("evaluate_policy needs at least one env")
     if render_episodes > 0 and not camera:
@@ -149,7 +152,7 @@ def evaluate_policy(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, *, 
         render = [lo + i < render_episodes for i in range(len(seeds))]
         successes, lengths, frames, executed, filtered, observations = _run_batch(
             envs, act, featurizer, seeds, skill=skill, max_steps=max_steps, execute=execute, obs_horizon=obs_horizon,
-            render=render, camera=camera)
+            render=render, camera=camera, extra_keys=extra_keys)
         result.seeds += seeds
         result.successes += successes
         result.lengths += lengths
