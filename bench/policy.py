@@ -4,7 +4,9 @@
 
 Sizes come from the params' policy section (only the backbone is varied). Prints, per backbone and
 batch (1 and 50), the median wall time of one `sample` call (one chunk for every batch element),
-and the time of one training step at the configured batch. Not a test.
+the time of one training step at the configured batch, and of one fine-tuning minibatch
+(finetune.minibatch samples through one denoising step twice, the PPO and the BC term, then backward):
+what fine-tuning a backbone costs, as PPO's update is most of it. Not a test.
 """
 from __future__ import annotations
 
@@ -32,9 +34,10 @@ def median_ms(fn: Callable[[], object], repeats: int) -> float:
     return 1000 * statistics.median(times)
 
 
-def _bench(cfg: PolicyConfig, cond_dim: int, ddim: int, repeats: int, device: torch.device
-           ) -> tuple[float, float, list[tuple[int, float, float]]]:
-    """Parameters (M), one training step (ms) and, per batch, DDPM and DDIM sampling (ms per call)."""
+def _bench(cfg: PolicyConfig, cond_dim: int, ddim: int, repeats: int, device: torch.device, minibatch: int
+           ) -> tuple[float, float, float, list[tuple[int, float, float]]]:
+    """Parameters (M), one training step (ms), one fine-tuning minibatch (ms) and, per batch, DDPM and DDIM
+    sampling (ms per call)."""
     policy = build_policy(cfg, cond_dim, ACTION_DIM, seed=0).to(device)
     cond = torch.randn(max(cfg.batch, 50), cfg.obs_horizon, cond_dim, device=device)
     actions = torch.rand(len(cond), cfg.chunk, ACTION_DIM, device=device) * 2 - 1
@@ -46,8 +49,17 @@ def _bench(cfg: PolicyConfig, cond_dim: int, ddim: int, repeats: int, device: to
         policy.loss(cond[:cfg.batch], actions[:cfg.batch]).backward()
         opt.step()
 
+    x = torch.randn(minibatch, cfg.chunk, ACTION_DIM, device=device)
+    t = torch.randint(0, cfg.denoising_steps, (minibatch,), device=device)
+    c = torch.randn(minibatch, cfg.obs_horizon * cond_dim, device=device)
+
+    def ppo_minibatch() -> None:  # PPO's log-prob and the BC term's: two passes of one step, one backward
+        opt.zero_grad(set_to_none=True)
+        (policy.net(x, t, c).square().mean() + policy.net(x.flip(0), t, c).square().mean()).backward()
+
     policy.train()
     train_ms = median_ms(train_step, repeats)
+    ppo_ms = median_ms(ppo_minibatch, repeats)
     policy.eval()
     rows = []
     for batch in (1, 50):
@@ -56,7 +68,7 @@ def _bench(cfg: PolicyConfig, cond_dim: int, ddim: int, repeats: int, device: to
             ddpm_ms = median_ms(lambda c=c: policy.sample(c), repeats)
             ddim_ms = median_ms(lambda c=c: policy.sample(c, ddim_steps=ddim), repeats)
         rows.append((batch, ddpm_ms, ddim_ms))
-    return sum(p.numel() for p in policy.parameters()) / 1e6, train_ms, rows
+    return sum(p.numel() for p in policy.parameters()) / 1e6, train_ms, ppo_ms, rows
 
 
 def main() -> None:
@@ -69,23 +81,23 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["policy"])
-    cfg, device = params.policy, resolve_device(params.device)
+    params = load_stage_params(args.params, ["policy", "finetune"])
+    cfg, device, minibatch = params.policy, resolve_device(params.device), params.finetune.minibatch
     steps = cfg.denoising_steps
     ddim = min(args.ddim, steps)
     print(f"device {device}, torch threads {torch.get_num_threads()}, cond {cfg.obs_horizon}x{args.cond_dim}, "
           f"chunk {cfg.chunk}x{ACTION_DIM}, K {steps}, DDIM {ddim}")
     header = (f"{'backbone':<12}{'params':>9}{'batch':>7}{f'DDPM {steps} ms':>13}{f'DDIM {ddim} ms':>12}"
-              f"{'ms/step':>9}{f'train b{cfg.batch} ms':>15}")
+              f"{'ms/step':>9}{f'train b{cfg.batch} ms':>15}{f'PPO mb{minibatch} ms':>16}")
     print(header)
     print("-" * len(header))
     for backbone in ("mlp", "unet1d", "transformer"):
-        n_params, train_ms, rows = _bench(cfg.model_copy(update={"backbone": backbone}), args.cond_dim, ddim,
-                                          args.repeats, device)
+        n_params, train_ms, ppo_ms, rows = _bench(cfg.model_copy(update={"backbone": backbone}), args.cond_dim,
+                                                  ddim, args.repeats, device, minibatch)
         for batch, ddpm_ms, ddim_ms in rows:
-            train = f"{train_ms:.1f}" if batch == 1 else ""
+            train, ppo = (f"{train_ms:.1f}", f"{ppo_ms:.0f}") if batch == 1 else ("", "")
             print(f"{backbone:<12}{n_params:>8.2f}M{batch:>7}{ddpm_ms:>13.2f}{ddim_ms:>12.2f}"
-                  f"{ddpm_ms / steps:>9.3f}{train:>15}")
+                  f"{ddpm_ms / steps:>9.3f}{train:>15}{ppo:>16}")
 
 if __name__ == "__main__":
     main()
