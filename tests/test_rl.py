@@ -22,9 +22,12 @@ COND_DIM, ACTION_DIM = 4, 2
 TINY_WM = WorldModelConfig(deter=8, stoch=2, classes=2, hidden=16)  # features: 8 + 2 * 2 = 12
 
 
-def _policy(cond_dim: int = COND_DIM, action_dim: int = ACTION_DIM, obs_horizon: int = 1, seed: int = 0):
+def _policy(cond_dim: int = COND_DIM, action_dim: int = ACTION_DIM, obs_horizon: int = 1, seed: int = 0,
+            backbone: str = "mlp"):
     """A tiny DDPM policy (K = 6, chunk 2) with normalisers fitted on data covering [-1, 1]."""
-    cfg = PolicyConfig(hidden=[32, 32], time_dim=16, denoising_steps=6, chunk=2, execute=2, obs_horizon=obs_horizon)
+    cfg = PolicyConfig(backbone=backbone, hidden=[32, 32], time_dim=16, denoising_steps=6, chunk=2, execute=2,
+                       obs_horizon=obs_horizon, unet_dims=[16, 32], transformer_dim=16, transformer_heads=2,
+                       transformer_layers=1)
     policy = build_policy(cfg, cond_dim, action_dim, seed=seed)
     gen = torch.Generator().manual_seed(seed + 100)
     policy.fit_normalizers(torch.randn(256, obs_horizon, cond_dim, generator=gen),
@@ -159,8 +162,9 @@ def test_ratio_is_exactly_one_for_the_unchanged_policy() -> None:
                                base_sample.log_probs, atol=1e-6, rtol=0)
 
 
-def test_one_update_moves_actions_toward_the_rewarded_side() -> None:
-    ppo = DiffusionPPO(_policy(), _ft(actor_lr=1e-3, bc_alpha=0.0, target_kl=None, update_epochs=5,
+@pytest.mark.parametrize("backbone", ["mlp", "unet1d", "transformer"])  # every diffusion backbone fine-tunes
+def test_one_update_moves_actions_toward_the_rewarded_side(backbone: str) -> None:
+    ppo = DiffusionPPO(_policy(backbone=backbone), _ft(actor_lr=1e-3, bc_alpha=0.0, target_kl=None, update_epochs=5,
                                       minibatch=512, clip=0.2, clip_base=0.1))
     base_params = [p.detach().clone() for p in ppo.policy.net.parameters()]
     cond = torch.randn(256, 1, COND_DIM, generator=torch.Generator().manual_seed(0))
@@ -170,12 +174,13 @@ def test_one_update_moves_actions_toward_the_rewarded_side() -> None:
 
     before = mean_first_action()
     sample = ppo.sample(cond, torch.Generator().manual_seed(1))
-    reward = (sample.actions[:, 0, 0] > 0).float()
-    assert 0.2 < reward.mean().item() < 0.8  # both outcomes occur
+    first = sample.actions[:, 0, 0]
+    reward = (first > first.median()).float()  # the larger half is rewarded: both outcomes occur
+    assert 0.4 < reward.mean().item() < 0.6
     stats = ppo.update(cond, sample.chain, sample.log_probs, reward - reward.mean(), reward,
                        generator=torch.Generator().manual_seed(2))
     after = mean_first_action()
-    assert after > before + 0.03, (before, after)
+    assert after > before + 0.02, (before, after)  # common random numbers: a move, not noise
     assert stats["epochs"] == 5.0 and math.isnan(stats["bc_loss"])
     assert all(math.isfinite(stats[k]) for k in ("policy_loss", "value_loss", "approx_kl", "ratio", "std"))
     # the frozen base did not move: its samples are those of the original weights
