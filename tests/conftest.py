@@ -14,10 +14,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from diwa.envs.rendering import select_backend
 
 REPO = Path(__file__).resolve().parents[1]
+TINY = yaml.safe_load((REPO / "tests" / "tiny_params.yaml").read_text())  # section -> its tiny values (end-to-end tests)
 select_backend("auto")
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 

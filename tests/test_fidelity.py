@@ -95,8 +95,8 @@ class PriorIntegrator(nn.Module):
     def split_features(self, feat: torch.Tensor) -> "_Xyz":
         return _Xyz(feat)
 
-    def img_step(self, state: "_Xyz", action: torch.Tensor, sample: bool) -> "_Xyz":
-        return _Xyz(state.xyz + action[:, :3])
+    def imagine(self, state: "_Xyz", actions: torch.Tensor, sample: bool) -> "_Xyz":
+        return _Xyz(state.xyz[:, None] + torch.cumsum(actions[..., :3], 1))  # (B, H, 3) every step's xyz
 
     def decode(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
         out = {"proprio": feat + torch.tensor([self.offset, 0.0, 0.0])}
@@ -106,7 +106,7 @@ class PriorIntegrator(nn.Module):
 
 
 class _Xyz:
-    """The toy prior's latent state: the end effector's xyz (B, 3)."""
+    """The toy prior's latent state: the end effector's xyz (B, 3), or (B, H, 3) over an imagined horizon."""
 
     def __init__(self, xyz: torch.Tensor) -> None:
         self.xyz = xyz

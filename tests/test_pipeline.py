@@ -16,11 +16,10 @@ import torch
 import pytest
 import yaml
 
-from conftest import Phase, copy_repo, subprocess_env
+from conftest import TINY, Phase, copy_repo, subprocess_env
 from diwa.data.hdf5 import EpisodeReader
 from diwa.evaluation import wilson_interval
 
-TINY = yaml.safe_load((Path(__file__).parent / "tiny_params.yaml").read_text())  # section -> its tiny values
 
 
 def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:

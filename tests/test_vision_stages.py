@@ -11,10 +11,9 @@ import mlflow
 import pytest
 import yaml
 
-from conftest import REPO, Phase, subprocess_env
+from conftest import REPO, TINY, Phase, subprocess_env
 from diwa.data.hdf5 import EpisodeReader
 
-TINY = yaml.safe_load((Path(__file__).parent / "tiny_params.yaml").read_text())  # section -> its tiny values
 VISION = {
     # scene is recorded for the oracles and the gate's contact chunks; the world model sees proprio and pixels only
     "env": {"obs_keys": ["proprio", "scene", "rgb_static", "rgb_gripper"], "image_size": 32},
@@ -28,10 +27,10 @@ VISION = {
     "classifier": {"decoded_keys": None},  # the latent classifier: a vision world model decodes no scene
 }
 SKILL = "turn_on_led"
+SEEDED = ("--skill", SKILL, "--seed", "0")
 STAGES = (["collect_play"], ["collect_demos", "--skill", SKILL], ["train_world_model"], ["encode_demos", "--skill", SKILL],
-          ["encode_play"], ["train_dynamics"], ["train_classifier", "--skill", SKILL],
-          ["pretrain_policy", "--skill", SKILL, "--seed", "0"], ["diagnose_imagination", "--skill", SKILL, "--seed", "0"],
-          ["finetune", "--skill", SKILL, "--seed", "0"], ["evaluate", "--skill", SKILL, "--seed", "0"])
+          ["encode_play"], ["train_dynamics"], ["train_classifier", "--skill", SKILL], ["pretrain_policy", *SEEDED],
+          ["diagnose_imagination", *SEEDED], ["finetune", *SEEDED], ["evaluate", *SEEDED])
 
 
 def _vision_stages(tmp_path: Path, phase: Phase) -> dict[str, str]:

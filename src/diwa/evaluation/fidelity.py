@@ -2,9 +2,9 @@
 
 Three views, cheapest first:
 
-- `chunk_fidelity` (state dynamics) and `prior_chunk_fidelity` (the RSSM prior): every executed chunk of real
-  episodes predicted from its real first state, so no error compounds: the end-effector error at the chunk's end in free space and at contact, and per
-  scene variable whether it changed (an *event*: |change| above its event size) for real, in the
+- `chunk_fidelity` (state dynamics) and `prior_chunk_fidelity` (the RSSM prior): every executed chunk of
+  real episodes predicted from its real first state, so no error compounds: the end-effector error at the
+  chunk's end in free space and at contact, and per scene variable whether it changed (an *event*: |change| above its event size) for real, in the
   prediction, or both. A model that invents presses has many imagined-only events.
 - replayed outcomes (`imagination_calibration` of replays, in the stage): each real episode's actions
   open loop in imagination, P(imagined success | real success) and P(imagined success | real failure).
@@ -47,8 +47,8 @@ def chunk_fidelity(dynamics: Any, states: Sequence[np.ndarray], actions: Sequenc
 
 
 @torch.no_grad()
-def prior_chunk_fidelity(model: WorldModel, features: Sequence[np.ndarray], observations: Sequence[Mapping[str, np.ndarray]],
-                         actions: Sequence[np.ndarray], *, chunk: int, position_key: str, scene_key: str,
+def prior_chunk_fidelity(model: WorldModel, features: Sequence[np.ndarray],
+                         observations: Sequence[Mapping[str, np.ndarray]], actions: Sequence[np.ndarray], *, chunk: int, position_key: str, scene_key: str,
                          event_size: np.ndarray, names: Sequence[str]) -> dict[str, Any]:
     """chunk_fidelity of the RSSM prior: each executed chunk imagined from its real first frame's posterior
     features (L+1, D per episode), the end effector read from the frame decoded at the chunk's end.
@@ -66,10 +66,9 @@ def prior_chunk_fidelity(model: WorldModel, features: Sequence[np.ndarray], obse
         raise ValueError(f"no episode has a whole chunk of {chunk} actions")
     device = next(model.parameters()).device
     rssm = model.rssm
-    state = rssm.split_features(start_feats.to(device))
-    for j in range(chunk):
-        state = rssm.img_step(state, acts[:, j].to(device), False)  # the latents' modes, as imagination runs
-    decoded = model.decode(state.features())
+    # the latents' modes, as imagination runs; the chunk's last frame is decoded
+    end_feats = rssm.imagine(rssm.split_features(start_feats.to(device)), acts.to(device), sample=False).features()
+    decoded = model.decode(end_feats[:, -1])  # (N, D) -> key -> (N, d)
     predicted_pos = decoded[position_key][:, :3].cpu().numpy()  # (N, 3)
     predicted_scene = decoded[scene_key].cpu().numpy() if scene_key in decoded else None  # (N, K) or None
     first, end = first.numpy(), frames[:, -1].numpy()
@@ -88,23 +87,22 @@ def _chunk_scores(first_pos: np.ndarray, end_pos: np.ndarray, predicted_pos: np.
     error_cm = 100 * np.linalg.norm(predicted_pos - end_pos, axis=1)  # (N,)
     out: dict[str, Any] = {"chunks": len(first_pos), "contact_chunks": int(contact.sum()),
                            "ee_error_free_cm": _mean(error_cm[~contact]),
-                           "ee_error_contact_cm": _mean(error_cm[contact])}
+                           "ee_error_contact_cm": _mean(error_cm[contact]),
+                           "event_recall": None, "event_precision": None, "false_events_per_100_chunks": None,
+                           "events": {name: {"real": int(real_event[:, k].sum()), "imagined": None, "both": None}
+                                      for k, name in enumerate(names)}}
     if predicted_scene is None:
-        return {**out, "event_recall": None, "event_precision": None, "false_events_per_100_chunks": None,
-                "events": {name: {"real": int(real_event[:, k].sum()), "imagined": None, "both": None}
-                           for k, name in enumerate(names)}}
+        return out
     imagined_event = np.abs(predicted_scene - first_scene) > size  # (N, K)
-    events = {name: {"real": int(real_event[:, k].sum()), "imagined": int(imagined_event[:, k].sum()),
-                     "both": int((real_event[:, k] & imagined_event[:, k]).sum())} for k, name in enumerate(names)}
+    for k, name in enumerate(names):
+        out["events"][name].update(imagined=int(imagined_event[:, k].sum()),
+                                   both=int((real_event[:, k] & imagined_event[:, k]).sum()))
     real_n, im_n = int(real_event.sum()), int(imagined_event.sum())
     both_n = int((real_event & imagined_event).sum())
-    return {
-        **out,
-        "event_recall": both_n / real_n if real_n else None,  # real events the model also predicts
-        "event_precision": both_n / im_n if im_n else None,  # predicted events that really happen
-        "false_events_per_100_chunks": 100 * (im_n - both_n) / len(first_pos),
-        "events": events,
-    }
+    out["event_recall"] = both_n / real_n if real_n else None  # real events the model also predicts
+    out["event_precision"] = both_n / im_n if im_n else None  # predicted events that really happen
+    out["false_events_per_100_chunks"] = 100 * (im_n - both_n) / len(first_pos)
+    return out
 
 
 def reward_on_real_frames(reward_fn: RewardFn, result: EvalResult, *, execute: int, success_threshold: float,

@@ -69,8 +69,9 @@ def _stack_obs(obs: list[dict[str, np.ndarray]], keys: Sequence[str]) -> dict[st
 
 def _run_batch(envs: Sequence[Any], act: ActFn, featurizer: Featurizer, seeds: Sequence[int], *, skill: str,
                max_steps: int, execute: int, obs_horizon: int, render: Sequence[bool],
-               camera: Cameras, extra_keys: Sequence[str] = ()) -> tuple[list[bool], list[int], list[np.ndarray], list[np.ndarray],
-                                         list[np.ndarray], list[dict[str, np.ndarray]]]:
+               camera: Cameras, extra_keys: Sequence[str] = ()) -> tuple[
+                   list[bool], list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                   list[dict[str, np.ndarray]]]:
     """Run len(seeds) episodes at once, one per env; returns successes, lengths, rendered frames, the actions
     each episode executed, its filtered features (start frame first) and its observations (start frame first,
     each key (L+1, d), the world model's keys and `extra_keys`)."""
