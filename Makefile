@@ -8,7 +8,7 @@ export DVC_NO_ANALYTICS := 1
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS := 120
 
-.PHONY: all setup repro repro-serial results flow schedule compare test test-fast bench experts mlflow-ui clean
+.PHONY: all setup repro repro-serial language results flow schedule compare test test-fast bench experts mlflow-ui clean
 
 all: setup repro  ## set everything up and run the whole pipeline at the default scale
 
@@ -18,6 +18,10 @@ setup:  ## install system libraries, the venv, torch (CPU) and diwa
 repro: setup  ## the whole DVC DAG: every stage by `dvc repro --single-item`, independent ones in parallel (the Prefect flow), one torch thread each; nothing starts when every stage is up to date
 	@python -m pipelines.uptodate || DIWA_TORCH_THREADS=1 python -m pipelines.flow --task-runner threads --max-workers $$(nproc)
 	@$(MAKE) --no-print-directory results
+
+language: setup  ## the language pipeline (language/dvc.yaml: LAD planner, baselines, chains, its report) through the flow, after whatever default stage it reads is out of date
+	@python -m pipelines.uptodate --stages language/dvc.yaml || DIWA_TORCH_THREADS=1 python -m pipelines.flow --task-runner threads --max-workers $$(nproc) --stages language/dvc.yaml
+	@echo; cat data/report/language.md
 
 repro-serial: setup  ## plain `dvc repro`: the same DAG one stage at a time, grouped as one pipeline run in MLflow
 	DIWA_PIPELINE_RUN_ID=$$(python -c 'import uuid; print(uuid.uuid4().hex)') dvc repro

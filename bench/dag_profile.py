@@ -217,11 +217,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     profiles = read_profiles(args.profiles) if args.profiles else {}
     print(render(summarise(rows, profiles), args.markdown))
     if args.simulate:
-        from pipelines.dag import load_dag
+        from pipelines.dag import load_dag, select_stages
 
-        dag, seconds = load_dag(args.root.resolve()), {n: r["wall_s"] for n, r in rows.items() if "wall_s" in r}
+        dag = select_stages(load_dag(args.root.resolve()), None)  # the default pipeline, what `make` runs
+        seconds = {n: r["wall_s"] for n, r in rows.items() if "wall_s" in r and n in {s.name for s in dag}}
         old, new = (simulate(dag, seconds, args.simulate, fifo) for fifo in (True, False))
-        print(f"replayed on {args.simulate} workers: dvc.yaml order {old / 60:.1f} min, critical path first "
+        print(f"the default pipeline ({len(dag)} stages) replayed on {args.simulate} workers: dvc.yaml order {old / 60:.1f} min, critical path first "
               f"{new / 60:.1f} min (sum of stage times {sum(seconds.values()) / 60:.1f} min, the longest chain "
               f"{max(critical_path_s_of(dag, seconds).values(), default=0.0) / 60:.1f} min)")
     print("wall_s/cpu_s: the stages' `dvc repro` processes (sums over per-skill stages); outside_s: their wall "

@@ -13,6 +13,7 @@ from diwa.errors import DiwaError
 # Stages whose outputs are the pipeline's raw data: the new-data trigger fingerprints them.
 DATA_STAGE_PREFIXES = ("collect_",)
 DEFAULT_COST_S = 30.0  # a stage's expected seconds when dvc.yaml's `meta: {cost_s: ...}` does not say
+DEFAULT_DVCFILE = "dvc.yaml"  # the default pipeline (what plain `dvc repro` runs); others, e.g. language/dvc.yaml, on demand
 
 
 class DagError(DiwaError):
@@ -21,7 +22,8 @@ class DagError(DiwaError):
 
 @dataclass(frozen=True)
 class DagStage:
-    """One runnable DVC stage: `name` is DVC's address (`collect_demos@open_drawer`)."""
+    """One runnable DVC stage: `name` is DVC's address (`collect_demos@open_drawer`, `language/dvc.yaml:report_language`
+    for a stage of another pipeline file)."""
 
     name: str
     cmd: str
@@ -30,11 +32,18 @@ class DagStage:
     metrics: tuple[str, ...] = field(default=(), compare=False)
     always_changed: bool = field(default=False, compare=False)  # dvc.yaml's always_changed (env_info)
     cost_s: float = field(default=DEFAULT_COST_S, compare=False)  # dvc.yaml's meta.cost_s: the flow runs long chains first
+    dvcfile: str = field(default=DEFAULT_DVCFILE, compare=False)  # the pipeline file defining it, relative to the root
 
     @property
     def group(self) -> str:
         """The dvc.yaml entry the stage comes from (`collect_demos` for `collect_demos@open_drawer`)."""
         return self.name.split("@", 1)[0]
+
+    def matches(self, name: str) -> bool:
+        """Whether `name` selects this stage: its address, its foreach group, either without the pipeline
+        file's prefix (`evaluate_language`), or its pipeline file (`language/dvc.yaml`: all of that file)."""
+        bare = self.name.rsplit(":", 1)[-1]
+        return name in (self.name, self.group, bare, bare.split("@", 1)[0], self.dvcfile)
 
 
 @dataclass(frozen=True)
@@ -108,7 +117,8 @@ def _dag(repo, stages, graph) -> list[DagStage]:  # noqa: ANN001 - dvc types
                             outs=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs),
                             metrics=tuple(_rel(repo.root_dir, o.fs_path) for o in s.outs if o.metric),
                             always_changed=bool(getattr(s, "always_changed", False)),
-                            cost_s=float((s.meta or {}).get("cost_s", DEFAULT_COST_S))))
+                            cost_s=float((s.meta or {}).get("cost_s", DEFAULT_COST_S)),
+                            dvcfile=_rel(repo.root_dir, s.dvcfile.path)))
     return _toposort(dag)
 
 
@@ -155,14 +165,13 @@ def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:
 
 
 def select_stages(dag: Sequence[DagStage], names: Iterable[str] | None) -> list[DagStage]:
-    """The named stages (exact name, or a foreach group like `collect_demos`) plus everything upstream."""
-    names = list(names or [])
-    if not names:
-        return list(dag)
+    """The named stages (see `DagStage.matches`) plus everything upstream; no names: the default pipeline
+    (dvc.yaml's stages, what plain `dvc repro` runs)."""
+    names = list(names or [DEFAULT_DVCFILE])
     by_name = {s.name: s for s in dag}
     wanted: set[str] = set()
     for name in names:
-        hits = [s.name for s in dag if s.name == name or s.group == name]
+        hits = [s.name for s in dag if s.matches(name)]
         if not hits:
             raise DagError(f"unknown stage {name!r} (stages: {', '.join(s.name for s in dag)})")
         wanted.update(hits)
@@ -202,8 +211,10 @@ def _changed(stage, always_changed_counts: bool = True) -> bool:  # noqa: ANN001
     return stage.changed_stage() or stage._changed_deps() or stage.changed_outs()
 
 
-def stale_stages(root: str | Path, refresh: Callable[[DagStage], bool]) -> set[str] | None:
-    """Every stage DVC would run, asked without running any: None when that cannot be known here.
+def stale_stages(root: str | Path, refresh: Callable[[DagStage], bool],
+                 names: Iterable[str] | None = None) -> set[str] | None:
+    """Every stage DVC would run for `names` (`select_stages`; default: the default pipeline), asked without
+    running any: None when that cannot be known here.
 
     A stage marked always_changed (env_info) is out of date for DVC by definition; `refresh(stage)` re-runs
     its command in place, outside DVC, and it counts as up to date when its outputs, deps and definition
@@ -216,7 +227,7 @@ def stale_stages(root: str | Path, refresh: Callable[[DagStage], bool]) -> set[s
 
     repo, stages, graph = _index_stages(Path(root))
     try:
-        dag = {s.name: s for s in _dag(repo, stages, graph)}
+        dag = {s.name: s for s in select_stages(_dag(repo, stages, graph), names)}
         by_name = {name: s for s in stages if (name := _address(s, repo.root_dir)) in dag}
         always = [dag[name] for name in by_name if dag[name].always_changed]
         if any(a.upstream or any(o.use_cache for o in by_name[a.name].outs) for a in always):

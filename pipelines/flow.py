@@ -3,6 +3,8 @@
   python -m pipelines.flow [--stages NAME ...] [--params-set KEY=VALUE ...]
                            [--task-runner threads|dask] [--max-workers N] [--dask-address tcp://HOST:8786]
 
+Without --stages it runs the default pipeline, dvc.yaml (what plain `dvc repro` runs); `--stages
+language/dvc.yaml` runs the language pipeline and whatever it reads from upstream.
 DVC decides what is out of date (an unchanged stage prints "Stage ... didn't change, skipping");
 Prefect orders the stages, runs independent ones in parallel, retries failures with backoff and
 keeps every stage's output in the flow run's logs. One MLflow parent run per flow run.
@@ -325,7 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.flow", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--stages", nargs="+", metavar="NAME",
-                        help="run these stages (or foreach groups) and their upstream stages only")
+                        help="run these stages (or foreach groups, or a pipeline file such as language/dvc.yaml) "
+                             "and their upstream stages only (default: dvc.yaml's stages)")
     parser.add_argument("--params-set", nargs="+", metavar="KEY=VALUE",
                         help="edit params.yaml IN PLACE before running (kept afterwards, like dvc exp run -S)")
     add_runner_arguments(parser)

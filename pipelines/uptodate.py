@@ -1,6 +1,6 @@
 """Exit 0 when the whole DAG is up to date, without starting Prefect or an MLflow run; 1 when a stage would run.
 
-    python -m pipelines.uptodate [--repo DIR]
+    python -m pipelines.uptodate [--repo DIR] [--stages NAME ...]
 
 What `make repro` asks first: a flow run that would skip every stage costs a Prefect server's start
 (~20 s) for nothing. The always-changed env_info stage re-runs its command in place (its output is not in
@@ -21,6 +21,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Print what would run (or that nothing would) and return the exit code."""
     parser = argparse.ArgumentParser(prog="python -m pipelines.uptodate", description=__doc__.splitlines()[0])
     parser.add_argument("--repo", default=None, help="the DVC repository (default: the current directory's)")
+    parser.add_argument("--stages", nargs="+", metavar="NAME", default=None,
+                        help="ask about these stages (or groups, or a pipeline file) and their upstream stages only "
+                             "(default: dvc.yaml's, the default pipeline)")
     args = parser.parse_args(argv)
     try:
         root = find_root(args.repo)
@@ -28,7 +31,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         def refresh(stage: DagStage) -> bool:
             return subprocess.run(stage.cmd, shell=True, cwd=root, stdout=subprocess.DEVNULL).returncode == 0
 
-        stale = stale_stages(root, refresh)
+        stale = stale_stages(root, refresh, args.stages)
     except DagError as err:
         print(f"uptodate: {err}", file=sys.stderr)
         return 1

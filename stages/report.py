@@ -5,8 +5,9 @@ params `seeds`: a skill's success pools the episodes of all its seeds (Wilson an
 intervals on the pooled counts) and, with several seeds, the spread of the difference over seeds
 is given too. Where the evaluations recognised strategies (evaluate's `modes`), a mode-coverage table
 follows: each strategy's share in the demos and among each policy's successful episodes. It writes
-data/report/summary.json and summary.md, and plots of real success per skill, of imagined
-against real success before and after fine-tuning, and of the language models' chain success per position.
+data/report/summary.json and summary.md, and plots of real success per skill and of imagined
+against real success before and after fine-tuning. The language models have their own report
+(stages/report_language.py, in the language pipeline).
 """
 from __future__ import annotations
 
@@ -26,7 +27,6 @@ from stages.common import (parse_args, read_metrics, repo_root, require_keys, ru
 
 SUCCESS_PLOT = paths.plot("report_success")
 IMAGINED_PLOT = paths.plot("report_imagined_vs_real")
-CHAINS_PLOT = paths.plot("report_language_chains")
 _COUNTS = ("success_rate", "successes", "episodes")  # what pooling needs of an evaluated policy
 
 
@@ -241,10 +241,6 @@ def markdown(summary: dict[str, Any]) -> str:
                   f"the end effector is {cell(g['ee_error_free_cm'])} cm off in free space and "
                   f"{cell(g['ee_error_contact_cm'])} cm at contact; imagination orders {g['pairs_agree']} of "
                   f"{g['pairs']} policy pairs (base vs action noise) as reality does (data/metrics/gate.json)."]
-    if "language" in summary:
-        lines += ["", *language_lines(summary)]
-        if any("chains" in m for m in summary["language"]["models"].values()):
-            lines += ["", *chain_lines(summary)]
     return "\n".join(lines) + "\n"
 
 
@@ -273,78 +269,6 @@ def mode_lines(summary: dict[str, Any]) -> list[str]:
         lines.append(f"| {skill} | {' / '.join(m['modes'])} | {shares(m['demo_share'], m['modes'])} "
                      f"| {policy(m, 'base')} | {policy(m, 'finetuned')} | {accuracy} |")
     return lines
-
-
-def language_lines(summary: dict[str, Any]) -> list[str]:
-    """The language models' table: one model for all skills from an instruction, beside each skill's own policy."""
-    models = summary["language"]["models"]
-    names = {"planner": "LAD planner", "policy": "plan-free policy"}
-    head = " | ".join(f"{names.get(m, m)}, {split} phrasings" for m in models for split in ("training", "held-out"))
-    lines = ["One language-conditioned model for every skill (data/metrics/language/eval.json), the same evaluation "
-             "starts, seed 0:", "", f"| skill | its own base policy | {head} |",
-             "| --- | --- |" + " --- |" * (2 * len(models))]
-    for skill in next(iter(models.values()))["skills"]:
-        own = summary["skills"].get(skill, {}).get("base")
-        cells = [f"{_pct(r['success_rate'])} [{_pct(r['ci_low'])}, {_pct(r['ci_high'])}]"
-                 for m in models.values() for r in (m["skills"][skill]["train"], m["skills"][skill]["heldout"])]
-        lines.append(f"| {skill} | {_pct(own['success_rate']) if own else '—'} | " + " | ".join(cells) + " |")
-    means = [f"**{_pct(m[k])}**" for m in models.values() for k in ("mean_train", "mean_heldout")]
-    lines.append(f"| **mean** | {_pct(summary['mean_base'])} | " + " | ".join(means) + " |")
-    return lines
-
-
-_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy"}
-_SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
-
-
-def chain_lines(summary: dict[str, Any]) -> list[str]:
-    """The language models' chains table: per model and phrasing split, CALVIN's average length and rates 1..L."""
-    models = {n: m["chains"] for n, m in summary["language"]["models"].items() if "chains" in m}
-    first = next(iter(next(iter(models.values())).values()))
-    length, seeds = first["length"], summary["language"].get("chain_seeds")
-    where = f" (seeds {seeds[0]}-{seeds[1]})" if seeds else ""
-    lines = [f"Chains of {length} instructions in a row from {first['chains']} reset scenes{where}, each feasible "
-             "after the previous ones (CALVIN's average successful length, 0-" f"{length}; the share of chains "
-             "completing at least k, 95% Wilson interval):", "",
-             "| model | phrasings | average length | " + " | ".join(f"{k}" for k in range(1, length + 1)) + " |",
-             "| --- | --- | --- |" + " --- |" * length]
-    for name, splits in models.items():
-        for split, r in sorted(splits.items(), key=lambda item: list(_SPLIT_NAMES).index(item[0])
-                               if item[0] in _SPLIT_NAMES else len(_SPLIT_NAMES)):  # training first (JSON sorts keys)
-            cells = [f"{_pct(p['success_rate'])} [{_pct(p['ci_low'])}, {_pct(p['ci_high'])}]" for p in r["positions"]]
-            lines.append(f"| {_MODEL_NAMES.get(name, name)} | {_SPLIT_NAMES.get(split, split)} | "
-                         f"**{r['average_length']:.2f}** | " + " | ".join(cells) + " |")
-    return lines
-
-
-def _chains_plot(summary: dict[str, Any]):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    models = summary.get("language", {}).get("models", {})
-    lines = [(name, split, r) for name, m in models.items() for split, r in sorted(m.get("chains", {}).items())]
-    for i, (name, split, r) in enumerate(lines):  # shifted a little sideways so that the intervals do not hide
-        k = [p["position"] + 0.06 * (i - (len(lines) - 1) / 2) for p in r["positions"]]
-        rate = np.array([p["success_rate"] for p in r["positions"]])
-        err = np.array([[p["success_rate"] - p["ci_low"] for p in r["positions"]],
-                        [p["ci_high"] - p["success_rate"] for p in r["positions"]]])
-        ax.errorbar(k, rate, yerr=err, capsize=3, marker="o", linestyle="-" if split == "train" else "--",
-                    color=f"C{list(models).index(name)}", alpha=1.0 if split == "train" else 0.6,
-                    label=f"{_MODEL_NAMES.get(name, name)}, {_SPLIT_NAMES.get(split, split)} "
-                          f"(avg len {r['average_length']:.2f})")
-        ax.set_xticks(range(1, len(r["positions"]) + 1))
-    if lines:
-        ax.legend(fontsize=7)
-    else:
-        ax.text(0.5, 0.5, "no language chains evaluated", ha="center", va="center", transform=ax.transAxes)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("chain position k")
-    ax.set_ylabel("chains completing ≥ k (real simulator)")
-    fig.tight_layout()
-    return fig
 
 
 def _success_plot(summary: dict[str, Any]):
@@ -410,9 +334,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     gate = read_metrics(root, paths.metrics("gate"), "gate")
     if gate is not None:
         summary["gate"] = require_keys(gate, ["pooled"], paths.metrics("gate"), "gate")["pooled"]
-    language = read_metrics(root, paths.metrics("language/eval"), "evaluate_language")
-    if language is not None:
-        summary["language"] = require_keys(language, ["models"], paths.metrics("language/eval"), "evaluate_language")
     with stage_run("report", repo_root=root, cfg=params.tracking, params={"skills": params.demos.skills,
                                                                                "seeds": params.seeds}) as run:
         write_json(root / paths.REPORT_JSON, summary)
@@ -420,8 +341,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_text(root / paths.REPORT_MD, table)
         save_figure(_success_plot(summary), root / SUCCESS_PLOT)
         save_figure(_imagined_plot(summary), root / IMAGINED_PLOT)
-        save_figure(_chains_plot(summary), root / CHAINS_PLOT)
-        for path in (SUCCESS_PLOT, IMAGINED_PLOT, CHAINS_PLOT, paths.REPORT_MD, paths.REPORT_JSON):
+        for path in (SUCCESS_PLOT, IMAGINED_PLOT, paths.REPORT_MD, paths.REPORT_JSON):
             run.log_artifact(root / path)
         flat = {"mean_base": summary["mean_base"]}
         for key in ("mean_finetuned", "mean_difference"):

@@ -139,7 +139,7 @@ def test_scripted_experts_complete_chains_and_a_still_policy_completes_none(feat
 
 def test_the_report_tables_and_plots_the_chains(tmp_path):
     from stages.common import save_figure
-    from stages.report import _chains_plot, chain_lines
+    from stages.report_language import _chains_plot, chain_lines
 
     chains = {split: chain_summary(lengths, 3)
               for split, lengths in (("heldout", [0, 0, 1, 1]), ("train", [3, 1, 0, 2]))}  # JSON order

@@ -70,7 +70,8 @@ def test_the_fingerprint_follows_an_external_env_module(tmp_path: Path, monkeypa
 
 
 def test_every_stage_that_builds_the_env_depends_on_env_json() -> None:
-    dag = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    dag = {name: stage for dvcfile in ("dvc.yaml", "language/dvc.yaml")  # the default and the language pipeline
+           for name, stage in yaml.safe_load((REPO / dvcfile).read_text())["stages"].items()}
     assert dag["env_info"]["always_changed"] is True and dag["env_info"]["params"] == ["env.name"]
     readers = sorted(p.stem for p in (REPO / "stages").glob("*.py")
                      if re.search(r"\b(get_env_spec|skill_spec)\(", p.read_text()) and p.stem != "common")

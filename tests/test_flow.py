@@ -285,6 +285,27 @@ def test_dag_comes_from_dvc_with_foreach_expanded(tmp_path: Path) -> None:
         select_stages(dag, ["nope"])
 
 
+def test_a_second_pipeline_file_runs_only_when_named(tmp_path: Path) -> None:
+    repo = make_repo(tmp_path / "r", RETRY_DAG)
+    (repo / "extra").mkdir()
+    (repo / "extra" / "dvc.yaml").write_text('''\
+stages:
+  later:
+    wdir: ..
+    cmd: python step.py later
+    deps: [out/after.txt]
+    outs: [out/later.txt]
+''')
+    dag = load_dag(repo)
+    later = next(s for s in dag if s.name == "extra/dvc.yaml:later")
+    assert later.dvcfile == "extra/dvc.yaml" and later.upstream == ("after",)  # across pipeline files
+    assert "extra/dvc.yaml:later" not in {s.name for s in select_stages(dag, None)}  # the default: dvc.yaml's
+    assert {s.name for s in select_stages(dag, None)} == {"flaky", "sleepy@a", "sleepy@b", "after"}
+    for name in ("extra/dvc.yaml", "later", "extra/dvc.yaml:later"):  # the file, the bare name, the address
+        assert [s.name for s in select_stages(dag, [name])][-1] == "extra/dvc.yaml:later"
+        assert len(select_stages(dag, [name])) == 5  # with everything upstream
+
+
 def test_only_changed_stages_and_their_downstream_need_dvc_repro() -> None:
     from pipelines.dag import DagStage
     from pipelines.flow import backoff, may_run

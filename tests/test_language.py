@@ -200,7 +200,7 @@ def test_the_instruction_projection_keeps_what_tells_skills_apart_and_drops_the_
 
 
 def test_the_report_puts_each_language_model_beside_the_skills_own_policy():
-    from stages.report import language_lines
+    from stages.report_language import language_lines
 
     cell = {"success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
     models = {name: {"skills": {"open_drawer": {"train": cell, "heldout": {**cell, "success_rate": 0.25}}},

@@ -66,7 +66,9 @@ def _tiny_pipeline(work: Path, phase: Phase) -> dict:
     assert "resuming from data/checkpoints/world_model.pt at step" in resumed.stdout + resumed.stderr
     # the no-op run: before the assertions on the outputs, which it does not touch (it runs env_info only)
     second = phase.run(["dvc", "repro"], work, env)
-    return {"work": work, "env": env, "params": params, "second": second}
+    # the language pipeline, on demand: it reads the default one's outputs and re-runs none of them
+    language = phase.run(["dvc", "repro", "language/dvc.yaml"], work, env)
+    return {"work": work, "env": env, "params": params, "second": second, "language": language}
 
 
 @pytest.mark.slow
@@ -146,7 +148,13 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
         assert set(block["skills"]) == set(TINY["demos"]["skills"])
         assert all(block["skills"][s][split]["episodes"] == 3 for s in block["skills"] for split in ("train", "heldout"))
         assert all(block["chains"][split]["chains"] == 2 for split in ("train", "heldout"))
-    assert "LAD planner, training phrasings" in (work / "data/report/summary.md").read_text()
+    assert "LAD planner, training phrasings" in (work / "data/report/language.md").read_text()
+    assert "LAD planner" not in (work / "data/report/summary.md").read_text()  # the default report has none
+    assert (work / "data/plots/report_language_chains.png").stat().st_size > 1000
+    ran = re.findall(r"Running stage '([^']+)'", done["language"].stdout)
+    assert ran[0] == "env_info" and sorted(ran[1:]) == [  # nothing of the default pipeline but the fingerprint
+        f"language/dvc.yaml:{s}" for s in ("embed_instructions", "evaluate_language", "report_language",
+                                           "train_language_policy", "train_planner")], ran
 
     second = done["second"]
     # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing

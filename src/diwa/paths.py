@@ -15,6 +15,7 @@ PLANNER = "data/language/planner.pt"  # the language-conditioned latent planner 
 LANGUAGE_POLICY = "data/language/policy.pt"  # the plan-free language baseline (train_language_policy)
 REPORT_MD = "data/report/summary.md"
 REPORT_JSON = "data/report/summary.json"
+LANGUAGE_REPORT_MD = "data/report/language.md"  # the language pipeline's tables (report_language)
 
 
 def demos(skill: str) -> str:
