@@ -90,6 +90,31 @@ stages:
       - data/metrics/language/policy.json:
           cache: false
 
+  train_language_gaussian:  # the MCIL-like baseline: the same network and data, a Gaussian (MSE) head instead of diffusion
+    wdir: ..
+    cmd: python -m stages.train_language_policy --gaussian
+    meta: {cost_s: 260}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
+    deps:
+      - data/language/instructions.npz
+      - data/latents
+      - src/diwa/nn.py
+      - src/diwa/policy
+      - src/diwa/language/flat.py
+      - stages/train_language_policy.py
+      - stages/train_planner.py
+    params:
+      - seed
+      - device
+      - demos.skills
+      - policy
+      - language.skills
+      - language.baseline_epochs
+    outs:
+      - data/language/gaussian.pt
+    metrics:
+      - data/metrics/language/gaussian.json:
+          cache: false
+
   evaluate_language:  # the planner in the real env from the evaluation starts, training and held-out phrasings
     wdir: ..
     cmd: python -m stages.evaluate_language
@@ -98,6 +123,7 @@ stages:
       - data/env.json  # the env module and its packages (env_info)
       - data/language/planner.pt
       - data/language/policy.pt
+      - data/language/gaussian.pt
       - data/language/instructions.npz
       - data/world_model.pt
       - src/diwa/envs

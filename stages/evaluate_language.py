@@ -44,15 +44,23 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
     models = {"planner": (lambda tab, pick: planner.bind(tab.tokens[pick].to(device), tab.mask[pick].to(device),
                                                          guidance=cfg.guidance, ddim_steps=cfg.ddim_steps),
                           cfg.execute, 1, skills)}
-    if (root / paths.LANGUAGE_POLICY).exists():
-        checkpoint = read_checkpoint(root / paths.LANGUAGE_POLICY, made_by="train_language_policy")
-        if "instruction_projection" not in checkpoint:
-            raise DataError(f"{paths.LANGUAGE_POLICY} has no instruction projection: re-run train_language_policy")
-        policy = load_policy(checkpoint, device, made_by="train_language_policy")
-        project = InstructionProjection.from_state(checkpoint["instruction_projection"])
-        models["policy"] = (lambda tab, pick: instruction_act(policy, project(tab.pooled[pick])), policy.cfg.execute,
-                            policy.cfg.obs_horizon, list(checkpoint["skills"]))
+    for name, path, made_by in (("policy", paths.LANGUAGE_POLICY, "train_language_policy"),
+                                ("gaussian", paths.LANGUAGE_GAUSSIAN, "train_language_gaussian")):
+        if (root / path).exists():
+            models[name] = _instruction_policy(root, path, device, made_by)
     return models
+
+
+def _instruction_policy(root: Path, rel: str, device: torch.device, made_by: str
+                        ) -> tuple[Callable[..., Any], int, int, list[str]]:
+    """A plan-free language baseline's entry of `_models`, from its checkpoint at root / rel."""
+    checkpoint = read_checkpoint(root / rel, made_by=made_by)
+    if "instruction_projection" not in checkpoint:
+        raise DataError(f"{rel} has no instruction projection: re-run {made_by}")
+    policy = load_policy(checkpoint, device, made_by=made_by)
+    project = InstructionProjection.from_state(checkpoint["instruction_projection"])
+    return (lambda tab, pick: instruction_act(policy, project(tab.pooled[pick])), policy.cfg.execute,
+            policy.cfg.obs_horizon, list(checkpoint["skills"]))
 
 
 def chain_picks(chains: Sequence[Chain], indices: Sequence[int], k: int, skills: Sequence[str],

@@ -19,6 +19,8 @@ from stages.common import parse_args, read_metrics, repo_root, require_keys, run
 from stages.report import _pct
 
 CHAINS_PLOT = paths.plot("report_language_chains")
+_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy", "gaussian": "Gaussian (MSE) policy"}
+_SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
 
 
 def markdown(summary: dict[str, Any]) -> str:
@@ -32,8 +34,7 @@ def markdown(summary: dict[str, Any]) -> str:
 def language_lines(summary: dict[str, Any]) -> list[str]:
     """The language models' table: one model for all skills from an instruction, beside each skill's own policy."""
     models = summary["language"]["models"]
-    names = {"planner": "LAD planner", "policy": "plan-free policy"}
-    head = " | ".join(f"{names.get(m, m)}, {split} phrasings" for m in models for split in ("training", "held-out"))
+    head = " | ".join(f"{_MODEL_NAMES.get(m, m)}, {split} phrasings" for m in models for split in ("training", "held-out"))
     lines = ["One language-conditioned model for every skill (data/metrics/language/eval.json), the same evaluation "
              "starts, seed 0:", "", f"| skill | its own base policy | {head} |",
              "| --- | --- |" + " --- |" * (2 * len(models))]
@@ -47,8 +48,6 @@ def language_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
-_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy"}
-_SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
 
 
 def chain_lines(summary: dict[str, Any]) -> list[str]:

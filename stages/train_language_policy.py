@@ -4,7 +4,8 @@ The per-skill policy's network (the `policy` section: backbone, chunk, horizons)
 every skill's encoded demos, its condition the features and the projected pooled embedding of a
 training phrasing of the demo's skill (each sample draws one phrasing, fixed for the run; the
 projection is fit on the training phrasings and saved in the checkpoint). LAD compares its planner
-with such a policy; so does evaluate_language.
+with such a policy; so does evaluate_language. With --gaussian the same network regresses the chunk
+with a Gaussian (MSE) head instead of diffusing it, MCIL-like → data/language/gaussian.pt.
 """
 from __future__ import annotations
 
@@ -23,12 +24,15 @@ from stages.train_planner import load_instructions
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = parse_args(__doc__.splitlines()[0], argv)
+    args = parse_args(__doc__.splitlines()[0], argv, lambda p: p.add_argument(
+        "--gaussian", action="store_true", help="a Gaussian (MSE) head instead of diffusion (the MCIL-like baseline)"))
     params = load_stage_params(args.params, ["demos", "policy", "language", "tracking"], args.overrides)
     root, lang = repo_root(), params.language
+    name, out = ("gaussian", paths.LANGUAGE_GAUSSIAN) if args.gaussian else ("policy", paths.LANGUAGE_POLICY)
     cfg = params.policy.model_copy(update={"epochs": lang.baseline_epochs,
                                            "ema_start_epoch": min(params.policy.ema_start_epoch,
-                                                                  lang.baseline_epochs - 1)})
+                                                                  lang.baseline_epochs - 1),
+                                           **({"backbone": "gaussian"} if args.gaussian else {})})
     skills = lang.skills or params.demos.skills
     device = resolve_device(params.device)
     table = load_instructions(root, skills, "train")
@@ -50,10 +54,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     cond, actions = np.concatenate(conds), np.concatenate(acts)
     policy = build_policy(cfg, cond.shape[2], actions.shape[2], seed=params.seed)
     section = {"seed": params.seed, "device": params.device, "policy": cfg.model_dump(), "skills": skills}
-    with stage_run("train_language_policy", repo_root=root, cfg=params.tracking, params=section, seed=params.seed,
+    with stage_run(f"train_language_{name}", repo_root=root, cfg=params.tracking, params=section, seed=params.seed,
                    params_hash=params_hash(params, ["policy", "language"])) as run:
         with progress() as bar:
-            task = bar.add_task("train language policy", total=cfg.epochs)
+            task = bar.add_task(f"train language {name}", total=cfg.epochs)
 
             def on_epoch(epoch: int, loss: float) -> None:
                 bar.advance(task)
@@ -63,10 +67,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         checkpoint = policy_checkpoint(policy, cfg, cond.shape[2], actions.shape[2])
         checkpoint["skills"] = list(skills)
         checkpoint["instruction_projection"] = projection.state()
-        save_torch(checkpoint, root / paths.LANGUAGE_POLICY)
+        save_torch(checkpoint, root / out)
         metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
                    "samples": int(len(cond)), "skills": len(skills), "backbone": cfg.backbone}
-        write_json(root / paths.metrics("language/policy"), metrics)
+        write_json(root / paths.metrics(f"language/{name}"), metrics)
         run.log_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
 
 

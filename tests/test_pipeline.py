@@ -143,7 +143,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     instructions = np.load(work / "data/language/instructions.npz")
     assert set(instructions["skill"]) == set(TINY["demos"]["skills"]) and instructions["tokens"].shape[2] == 384
     language = json.loads((work / "data/metrics/language/eval.json").read_text())
-    assert set(language["models"]) == {"planner", "policy"} and language["start_seeds"] == evaluation["start_seeds"]
+    assert set(language["models"]) == {"planner", "policy", "gaussian"}
+    assert language["start_seeds"] == evaluation["start_seeds"]
     for block in language["models"].values():
         assert set(block["skills"]) == set(TINY["demos"]["skills"])
         assert all(block["skills"][s][split]["episodes"] == 3 for s in block["skills"] for split in ("train", "heldout"))
@@ -154,7 +155,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     ran = re.findall(r"Running stage '([^']+)'", done["language"].stdout)
     assert ran[0] == "env_info" and sorted(ran[1:]) == [  # nothing of the default pipeline but the fingerprint
         f"language/dvc.yaml:{s}" for s in ("embed_instructions", "evaluate_language", "report_language",
-                                           "train_language_policy", "train_planner")], ran
+                                           "train_language_gaussian", "train_language_policy", "train_planner")], ran
 
     second = done["second"]
     # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing
