@@ -23,6 +23,12 @@ _MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy", "gaussia
 _SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
 
 
+def _in_order(models: dict[str, Any]) -> dict[str, Any]:
+    """The models planner, policy, gaussian first (JSON sorts keys), any other after them."""
+    rank = {name: i for i, name in enumerate(_MODEL_NAMES)}
+    return dict(sorted(models.items(), key=lambda item: rank.get(item[0], len(rank))))
+
+
 def markdown(summary: dict[str, Any]) -> str:
     """The language report: the per-skill table, then the chains table where chains were evaluated."""
     lines = ["# Language: one model for every skill, from an instruction", "", *language_lines(summary)]
@@ -33,7 +39,7 @@ def markdown(summary: dict[str, Any]) -> str:
 
 def language_lines(summary: dict[str, Any]) -> list[str]:
     """The language models' table: one model for all skills from an instruction, beside each skill's own policy."""
-    models = summary["language"]["models"]
+    models = _in_order(summary["language"]["models"])
     head = " | ".join(f"{_MODEL_NAMES.get(m, m)}, {split} phrasings" for m in models for split in ("training", "held-out"))
     lines = ["One language-conditioned model for every skill (data/metrics/language/eval.json), the same evaluation "
              "starts, seed 0:", "", f"| skill | its own base policy | {head} |",
@@ -52,7 +58,7 @@ def language_lines(summary: dict[str, Any]) -> list[str]:
 
 def chain_lines(summary: dict[str, Any]) -> list[str]:
     """The language models' chains table: per model and phrasing split, CALVIN's average length and rates 1..L."""
-    models = {n: m["chains"] for n, m in summary["language"]["models"].items() if "chains" in m}
+    models = {n: m["chains"] for n, m in _in_order(summary["language"]["models"]).items() if "chains" in m}
     first = next(iter(next(iter(models.values())).values()))
     length, seeds = first["length"], summary["language"].get("chain_seeds")
     where = f" (seeds {seeds[0]}-{seeds[1]})" if seeds else ""
@@ -77,7 +83,7 @@ def _chains_plot(summary: dict[str, Any]):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    models = summary.get("language", {}).get("models", {})
+    models = _in_order(summary.get("language", {}).get("models", {}))
     lines = [(name, split, r) for name, m in models.items() for split, r in sorted(m.get("chains", {}).items())]
     for i, (name, split, r) in enumerate(lines):  # shifted a little sideways so that the intervals do not hide
         k = [p["position"] + 0.06 * (i - (len(lines) - 1) / 2) for p in r["positions"]]
