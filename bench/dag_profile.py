@@ -220,7 +220,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         from pipelines.dag import load_dag, select_stages
 
         dag = select_stages(load_dag(args.root.resolve()), None)  # the default pipeline, what `make` runs
-        seconds = {n: r["wall_s"] for n, r in rows.items() if "wall_s" in r and n in {s.name for s in dag}}
+        names = {s.name for s in dag}
+        seconds = {n: r["wall_s"] for n, r in rows.items() if "wall_s" in r and n in names}
         old, new = (simulate(dag, seconds, args.simulate, fifo) for fifo in (True, False))
         print(f"the default pipeline ({len(dag)} stages) replayed on {args.simulate} workers: dvc.yaml order {old / 60:.1f} min, critical path first "
               f"{new / 60:.1f} min (sum of stage times {sum(seconds.values()) / 60:.1f} min, the longest chain "

@@ -162,13 +162,13 @@ def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _pct(x: float) -> str:
+def percent(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
 def _interval(block: dict[str, Any]) -> str:
     """'30% [18%, 45%]': a success rate and its 95% interval."""
-    return f"{_pct(block['success_rate'])} [{_pct(block['ci_low'])}, {_pct(block['ci_high'])}]"
+    return f"{percent(block['success_rate'])} [{percent(block['ci_low'])}, {percent(block['ci_high'])}]"
 
 
 def _online_cell(r: dict[str, Any]) -> str:
@@ -177,7 +177,7 @@ def _online_cell(r: dict[str, Any]) -> str:
         return "—"
     cell = ", ".join("not reached" if v is None else f"{v:,}" for v in r["online_steps_to_match"])
     cell += f" (of {', '.join('—' if v is None else f'{v:,}' for v in r['online_env_steps'])})"
-    return f"{_pct(r['online_success_rate'])} · {cell}" if "online_success_rate" in r else cell
+    return f"{percent(r['online_success_rate'])} · {cell}" if "online_success_rate" in r else cell
 
 
 def _skill_line(skill: str, r: dict[str, Any]) -> str:
@@ -191,24 +191,24 @@ def _skill_line(skill: str, r: dict[str, Any]) -> str:
             diff += f" (sd over seeds {100 * d['seed_sd']:.0f})"
     imagined, at_eval = "—", "—"
     if "imagined_success_rate" in r:
-        imagined = f"{_pct(r['imagined_success_rate']['first'])} → {_pct(r['imagined_success_rate']['last'])}"
+        imagined = f"{percent(r['imagined_success_rate']['first'])} → {percent(r['imagined_success_rate']['last'])}"
     if "imagined_at_eval" in r:
-        at_eval = " → ".join(_pct(r["imagined_at_eval"][k]) for k in ("base", "finetuned")
+        at_eval = " → ".join(percent(r["imagined_at_eval"][k]) for k in ("base", "finetuned")
                              if k in r["imagined_at_eval"])
     return f"| {skill} | {_interval(r['base'])} | {tuned} | {diff} | {imagined} | {at_eval} | {_online_cell(r)} |"
 
 
 def _mean_line(summary: dict[str, Any]) -> str:
     """The mean row of the results table: means over skills, the pooled difference interval, the seed spread."""
-    online = f" {_pct(summary['mean_online_success_rate'])}" if "mean_online_success_rate" in summary else ""
+    online = f" {percent(summary['mean_online_success_rate'])}" if "mean_online_success_rate" in summary else ""
     tuned, diff = "—", "—"
     if "mean_finetuned" in summary:
         lo, hi = summary["pooled_difference_ci"]
-        tuned = _pct(summary["mean_finetuned"])
+        tuned = percent(summary["mean_finetuned"])
         diff = f"{100 * summary['mean_difference']:+.0f} pts [{100 * lo:+.0f}, {100 * hi:+.0f}] (pooled)"
         if "mean_difference_seed_sd" in summary:
             diff += f", sd over seeds {100 * summary['mean_difference_seed_sd']:.0f}"
-    return f"| **mean** | {_pct(summary['mean_base'])} | {tuned} | {diff} | | |{online} |"
+    return f"| **mean** | {percent(summary['mean_base'])} | {tuned} | {diff} | | |{online} |"
 
 
 def markdown(summary: dict[str, Any]) -> str:
@@ -247,13 +247,13 @@ def markdown(summary: dict[str, Any]) -> str:
 def mode_lines(summary: dict[str, Any]) -> list[str]:
     """The mode-coverage table: each strategy's share in the demos and among each policy's successful episodes."""
     def shares(block: dict[str, float | None], modes: list[str]) -> str:  # in the order of `modes` (JSON sorts keys)
-        return " / ".join("—" if block[k] is None else _pct(block[k]) for k in modes)
+        return " / ".join("—" if block[k] is None else percent(block[k]) for k in modes)
 
     def policy(m: dict[str, Any], name: str) -> str:
         if name not in m:
             return "—"
         p = m[name]
-        between = "" if p["between"] is None else f", {_pct(p['between'])} between"
+        between = "" if p["between"] is None else f", {percent(p['between'])} between"
         return f"{shares(p['share'], m['modes'])}{between} (of {p['rollouts']})"
 
     lines = ["Mode coverage: which of the expert's two strategies the successful evaluation episodes followed "
@@ -265,7 +265,7 @@ def mode_lines(summary: dict[str, Any]) -> list[str]:
         if "modes" not in r:
             continue
         m = r["modes"]
-        accuracy = "—" if m["accuracy"] is None else _pct(m["accuracy"])
+        accuracy = "—" if m["accuracy"] is None else percent(m["accuracy"])
         lines.append(f"| {skill} | {' / '.join(m['modes'])} | {shares(m['demo_share'], m['modes'])} "
                      f"| {policy(m, 'base')} | {policy(m, 'finetuned')} | {accuracy} |")
     return lines
