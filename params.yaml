@@ -42,6 +42,11 @@ language:              # LAD: one diffusion planner over latent plans for every 
   model_dim: 64        # transformer token width
   layers: 2            # transformer decoder layers
   unet_dims: [64, 128] # U-Net channels per level
+  instruction: projected  # planner reads: projected (one token, the LDA-projected pooled embedding) | tokens (LAD's)
+  text_noise:          # per model, std of noise on its projected instruction in training (LDA units)
+    planner: 1.0       # the planner's (instruction: projected only; 0 -> 1: held out 50% -> 56%, seen 68% -> 60%)
+    policy: 0.0        # the plan-free diffusion policy's
+    gaussian: 2.0      # the Gaussian (MSE) policy's (0 -> 2: held out 55% -> 69%)
   text_dim: 128        # width the instruction's token embeddings are projected to
   heads: 4             # attention heads
   time_dim: 32         # sinusoidal timestep embedding size (even)
@@ -56,6 +61,7 @@ language:              # LAD: one diffusion planner over latent plans for every 
   epochs: 300          # epochs over the pooled demos (100 -> 300: 15% -> 36% on the validation starts)
   ema_decay: 0.995     # EMA of the weights (warmed up)
   baseline_epochs: 200 # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
+  finetune_envs: 200   # imagined envs of finetune_language, spread over the skills (finetune section: the rest)
   chains: 100          # CALVIN-style chains per model and phrasing split in evaluate_language (0: none)
   chain_length: 5      # instructions in a row per chain
   chain_start_seed: 8000  # chain i starts from the reset scene of seed 8000 + i (evaluate: 1000+, validation: 5000-6999)

@@ -41,6 +41,8 @@ stages:
       - language.skills
       - language.horizon
       - language.plan_state_dim
+      - language.instruction
+      - language.text_noise.planner
       - language.backbone
       - language.model_dim
       - language.layers
@@ -83,6 +85,7 @@ stages:
       - demos.skills
       - policy
       - language.skills
+      - language.text_noise.policy
       - language.baseline_epochs
     outs:
       - data/language/policy.pt
@@ -108,11 +111,52 @@ stages:
       - demos.skills
       - policy
       - language.skills
+      - language.text_noise.gaussian
       - language.baseline_epochs
     outs:
       - data/language/gaussian.pt
     metrics:
       - data/metrics/language/gaussian.json:
+          cache: false
+
+  finetune_language:  # the plan-free language policy fine-tuned by one PPO run over every skill in imagination
+    wdir: ..
+    cmd: python -m stages.finetune_language
+    meta: {cost_s: 400}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
+    deps:
+      - data/env.json  # the env module and its packages (env_info)
+      - data/language/policy.pt
+      - data/language/instructions.npz
+      - data/world_model.pt
+      - data/dynamics.pt
+      - data/reward
+      - data/latents
+      - data/demos
+      - src/diwa/nn.py
+      - src/diwa/imagination
+      - src/diwa/world_model
+      - src/diwa/rl
+      - src/diwa/policy
+      - src/diwa/reward
+      - src/diwa/language/flat.py
+      - stages/finetune_language.py
+      - stages/finetune.py
+      - stages/train_planner.py
+      - stages/common.py
+    params:
+      - seed
+      - device
+      - env.name
+      - imagination
+      - finetune
+      - language.finetune_envs
+    outs:
+      - data/language/finetuned.pt
+    metrics:
+      - data/metrics/language/finetune.json:
+          cache: false
+    plots:
+      - data/plots/language/finetune.png:
           cache: false
 
   evaluate_language:  # the planner in the real env from the evaluation starts, training and held-out phrasings
@@ -123,6 +167,7 @@ stages:
       - data/env.json  # the env module and its packages (env_info)
       - data/language/planner.pt
       - data/language/policy.pt
+      - data/language/finetuned.pt
       - data/language/gaussian.pt
       - data/language/instructions.npz
       - data/world_model.pt

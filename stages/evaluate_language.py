@@ -37,18 +37,31 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
             ) -> dict[str, tuple[Callable[..., Any], int, int, list[str]]]:
     """Each trained language model: (act builder from instruction rows, execute, obs horizon, skills). The
     planner samples with cfg's guidance, DDIM steps and execute (sampling settings, not the checkpoint's)."""
-    planner, skills = load_planner(root / paths.PLANNER, device, made_by="train_planner")
+    checkpoint = read_checkpoint(root / paths.PLANNER, made_by="train_planner")
+    planner, skills = load_planner(checkpoint, device, made_by="train_planner")
     if cfg.horizon != planner.horizon or cfg.execute > planner.horizon:
         raise DataError(f"{paths.PLANNER} plans {planner.horizon} steps, params say language.horizon "
                         f"{cfg.horizon} (execute {cfg.execute}): re-run train_planner")
-    models = {"planner": (lambda tab, pick: planner.bind(tab.tokens[pick].to(device), tab.mask[pick].to(device),
-                                                         guidance=cfg.guidance, ddim_steps=cfg.ddim_steps),
-                          cfg.execute, 1, skills)}
+    def bind(tab: Any, pick: list[int]) -> Callable[[np.ndarray], np.ndarray]:
+        tokens, mask = planner_text(checkpoint, tab, pick)
+        return planner.bind(tokens.to(device), mask.to(device), guidance=cfg.guidance, ddim_steps=cfg.ddim_steps)
+
+    models = {"planner": (bind, cfg.execute, 1, skills)}
     for name, path, made_by in (("policy", paths.LANGUAGE_POLICY, "train_language_policy"),
+                                ("finetuned", paths.LANGUAGE_FINETUNED, "finetune_language"),
                                 ("gaussian", paths.LANGUAGE_GAUSSIAN, "train_language_gaussian")):
         if (root / path).exists():
             models[name] = _instruction_policy(root, path, device, made_by)
     return models
+
+
+def planner_text(checkpoint: dict[str, Any], tab: Any, pick: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the planner reads for instruction rows `pick` of table `tab`: the encoder's tokens (B, L, E) and mask
+    (B, L), or, where its checkpoint holds a projection (language.instruction: projected), one token (B, 1, S-1)."""
+    if "instruction_projection" not in checkpoint:
+        return tab.tokens[list(pick)], tab.mask[list(pick)]
+    projected = InstructionProjection.from_state(checkpoint["instruction_projection"])(tab.pooled[list(pick)])
+    return torch.as_tensor(projected)[:, None], torch.ones(len(pick), 1, dtype=torch.bool)
 
 
 def _instruction_policy(root: Path, rel: str, device: torch.device, made_by: str

@@ -19,7 +19,8 @@ from stages.common import parse_args, read_metrics, repo_root, require_keys, run
 from stages.report import percent
 
 CHAINS_PLOT = paths.plot("report_language_chains")
-_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy", "gaussian": "Gaussian (MSE) policy"}
+_MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy",
+                "finetuned": "plan-free policy fine-tuned in imagination", "gaussian": "Gaussian (MSE) policy"}
 _SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
 
 

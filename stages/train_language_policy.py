@@ -16,7 +16,7 @@ import numpy as np
 from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
-from diwa.language.flat import fit_instruction_projection, with_instruction
+from diwa.language.flat import fit_on_rows, with_instruction
 from diwa.policy import build_policy, make_chunks, policy_checkpoint, train_policy
 from diwa.tracking import stage_run
 from stages.common import parse_args, progress, repo_root, run_main, save_torch, write_json
@@ -37,9 +37,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     device = resolve_device(params.device)
     table = load_instructions(root, skills, "train")
     rng = np.random.default_rng(params.seed)
-    train_rows = [r for rows in table.rows for r in rows]
-    labels = np.concatenate([np.full(len(rows), i) for i, rows in enumerate(table.rows)])
-    projection = fit_instruction_projection(table.pooled[train_rows], labels)
+    noise = lang.text_noise.gaussian if args.gaussian else lang.text_noise.policy
+    projection = fit_on_rows(table.pooled, table.rows)
     embedded = projection(table.pooled)  # (M, S-1)
     conds, acts = [], []
     for i, skill in enumerate(skills):
@@ -49,7 +48,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         cond, actions = make_chunks([d.obs["features"] for d in demos], [d.actions for d in demos],
                                     cfg.obs_horizon, cfg.chunk)  # (N, To, D), (N, Ta, A)
         rows = rng.choice(table.rows[i], size=len(cond))
-        conds.append(with_instruction(cond, embedded[rows]))  # (N, To, D + S-1)
+        embedding = embedded[rows]  # (N, S-1)
+        if noise > 0:  # one noisy copy per sample, fixed for the run (the dataset is static)
+            embedding = embedding + noise * rng.standard_normal(embedding.shape).astype(np.float32)
+        conds.append(with_instruction(cond, embedding))  # (N, To, D + S-1)
         acts.append(actions)
     cond, actions = np.concatenate(conds), np.concatenate(acts)
     policy = build_policy(cfg, cond.shape[2], actions.shape[2], seed=params.seed)

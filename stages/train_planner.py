@@ -16,6 +16,7 @@ from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.errors import DataError
+from diwa.language.flat import fit_on_rows
 from diwa.language.planner import LatentPlanner
 from diwa.language.train import InstructionSampler, plan_windows, planner_checkpoint, train_planner
 from diwa.tracking import stage_run
@@ -73,7 +74,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                            required_obs=["features"]) as reader:
             episodes += [(i, d.obs["features"], d.actions) for d in reader]
     windows = plan_windows(episodes, cfg.horizon)
-    tokens, mask, _, rows = load_instructions(root, skills, "train")
+    tokens, mask, pooled, rows = load_instructions(root, skills, "train")
+    projection = None
+    if cfg.instruction == "projected":  # one token: the pooled embedding through the baselines' LDA projection
+        projection = fit_on_rows(pooled, rows)
+        tokens = torch.as_tensor(projection(pooled))[:, None]  # (M, 1, S-1)
+        mask = torch.ones(len(tokens), 1, dtype=torch.bool)  # (M, 1)
     torch.manual_seed(params.seed)
     planner = LatentPlanner(cfg, windows.state.shape[1], windows.actions.shape[2], tokens.shape[2])
     section = {"seed": params.seed, "device": params.device, "language": cfg.model_dump()}
@@ -86,10 +92,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                 bar.advance(task)
                 run.log_metrics({"train/loss": loss}, step=epoch)
 
-            sampler = InstructionSampler(tokens.to(device), mask.to(device), rows)
+            sampler = InstructionSampler(tokens.to(device), mask.to(device), rows,
+                                         noise=cfg.text_noise.planner if projection is not None else 0.0)
             summary = train_planner(planner, windows, sampler, cfg, seed=params.seed, device=device,
                                     on_epoch=on_epoch)
-        save_torch(planner_checkpoint(planner, skills), root / paths.PLANNER)
+        save_torch(planner_checkpoint(planner, skills, None if projection is None else projection.state()), root / paths.PLANNER)
         metrics = {"final_loss": summary["final_loss"], "epochs": summary["epochs"], "steps": summary["steps"],
                    "windows": int(len(windows.state)), "demos": len(episodes), "skills": len(skills),
                    "parameters": sum(p.numel() for p in planner.parameters())}

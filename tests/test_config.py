@@ -295,6 +295,7 @@ DERIVED = {"env.options": {"frame_skip": 20},  # {} completed by PlayTableOption
 
 def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
     """params.yaml is the default run: every section model carries the same defaults, and no key is left out."""
+    from pydantic import BaseModel
     from pydantic_core import PydanticUndefined
 
     from diwa.config import SECTIONS, Params
@@ -310,6 +311,8 @@ def test_every_pydantic_default_is_the_value_in_params_yaml() -> None:
         if info.default is PydanticUndefined and info.default_factory is None:
             continue  # required: params.yaml alone says it
         default = info.default_factory() if info.default_factory is not None else info.default
+        if isinstance(default, BaseModel):  # a nested section (language.text_noise): compare its fields
+            default = default.model_dump()
         if key in DERIVED:  # a default completed on load: what it loads as is params.yaml's value
             default = DERIVED[key]
         if default != where[name]:

@@ -9,6 +9,9 @@ from diwa.config import LanguageConfig
 from diwa.guards import CheckpointError
 from diwa.language.instructions import HELDOUT, TRAIN, all_instructions, instructions
 from diwa.language.planner import LatentPlanner
+from diwa.imagination import DreamStep, ImaginedEnv
+from diwa.language.envs import InstructedEnvs
+from diwa.language.flat import fit_on_rows
 from diwa.language.train import InstructionSampler, load_planner, plan_windows, planner_checkpoint, train_planner
 
 SKILLS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right",
@@ -65,6 +68,9 @@ def test_instruction_sampler_draws_only_the_skills_phrasings():
     got, _ = sampler(skill, torch.Generator().manual_seed(0))
     rows = got[:, 0, 0].long()
     assert set(rows[:200].tolist()) == {0, 1} and set(rows[200:].tolist()) == {2, 3, 4}
+    noisy, _ = InstructionSampler(tokens, mask, [[0, 1], [2, 3, 4]], noise=2.0)(skill, torch.Generator().manual_seed(0))
+    offset = noisy - got  # the same rows are drawn first; the noise comes on top
+    assert abs(offset.mean().item()) < 0.1 and offset.std().item() == pytest.approx(2.0, rel=0.05)
 
 
 def _toy(seed: int = 0):
@@ -210,3 +216,51 @@ def test_the_report_puts_each_language_model_beside_the_skills_own_policy():
     assert "LAD planner, training phrasings" in lines[2] and "plan-free policy, held-out phrasings" in lines[2]
     assert lines[4] == "| open_drawer | 80% | 50% [30%, 70%] | 25% [30%, 70%] | 50% [30%, 70%] | 25% [30%, 70%] |"
     assert lines[-1] == "| **mean** | 80% | **50%** | **25%** | **50%** | **25%** |"
+
+
+class _CountingEnv:
+    """A fake env batch: obs are the env's row number, reward 1 where the chunk's first action is positive."""
+
+    def __init__(self, n: int, offset: float) -> None:
+        self.num_envs, self.max_episode_steps, self.device, self.offset = n, 8, torch.device("cpu"), offset
+
+    def _obs(self) -> torch.Tensor:
+        return (self.offset + torch.arange(self.num_envs, dtype=torch.float32))[:, None, None].expand(-1, 2, 3)
+
+    def reset(self, starts=None):
+        self.starts = starts
+        return self._obs()
+
+    def step(self, chunk):
+        won = chunk[:, 0, 0] > 0
+        return DreamStep(obs=self._obs(), final_obs=self._obs(), reward=won.float(), success_prob=won.float(),
+                         terminated=won, truncated=torch.zeros_like(won))
+
+
+def test_instructed_envs_put_each_skills_envs_side_by_side_with_their_instruction():
+    a, b = _CountingEnv(2, 0.0), _CountingEnv(3, 10.0)
+    env = InstructedEnvs([a, b], [torch.zeros(2, 1), torch.ones(3, 1)])
+    assert isinstance(env, ImaginedEnv) and env.num_envs == 5 and env.skill.tolist() == [0, 0, 1, 1, 1]
+    obs = env.reset(torch.arange(5))
+    assert obs.shape == (5, 2, 4) and a.starts.tolist() == [0, 1] and b.starts.tolist() == [2, 3, 4]
+    assert obs[:, 0, 0].tolist() == [0, 1, 10, 11, 12] and obs[:, :, 3].tolist() == [[0, 0]] * 2 + [[1, 1]] * 3
+    chunk = torch.tensor([1.0, -1.0, -1.0, 1.0, 1.0])[:, None, None].expand(5, 2, 2)
+    out = env.step(chunk)  # each batch got its own rows
+    assert out.reward.tolist() == [1, 0, 0, 1, 1] and out.final_obs.shape == (5, 2, 4)
+    with pytest.raises(ValueError, match="batch 1"):
+        InstructedEnvs([a, b], [torch.zeros(2, 1), torch.ones(2, 1)])
+
+
+def test_the_planner_reads_tokens_or_its_projected_instruction():
+    from stages.evaluate_language import planner_text
+    from stages.train_planner import Instructions
+
+    rng = np.random.default_rng(0)
+    pooled = rng.normal(size=(6, 5)).astype(np.float32)
+    tab = Instructions(torch.randn(6, 3, 5), torch.ones(6, 3, dtype=torch.bool), pooled, [[0, 1, 2], [3, 4, 5]])
+    tokens, mask = planner_text({}, tab, [4, 0])
+    assert torch.equal(tokens, tab.tokens[[4, 0]]) and mask.shape == (2, 3)
+    projection = fit_on_rows(pooled, tab.rows)
+    tokens, mask = planner_text({"instruction_projection": projection.state()}, tab, [4, 0])
+    assert tokens.shape == (2, 1, 1) and mask.all()  # 2 skills: one LDA direction, one token
+    assert np.allclose(tokens[:, 0].numpy(), projection(pooled[[4, 0]]), atol=1e-6)

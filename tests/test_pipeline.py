@@ -143,7 +143,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     instructions = np.load(work / "data/language/instructions.npz")
     assert set(instructions["skill"]) == set(TINY["demos"]["skills"]) and instructions["tokens"].shape[2] == 384
     language = json.loads((work / "data/metrics/language/eval.json").read_text())
-    assert set(language["models"]) == {"planner", "policy", "gaussian"}
+    assert set(language["models"]) == {"planner", "policy", "finetuned", "gaussian"}
+    tuned = json.loads((work / "data/metrics/language/finetune.json").read_text())
+    assert tuned["env_steps"] == 0 and tuned["envs_per_skill"] == 2 and len(tuned["history"]) == 2
     assert language["start_seeds"] == evaluation["start_seeds"]
     for block in language["models"].values():
         assert set(block["skills"]) == set(TINY["demos"]["skills"])
@@ -154,8 +156,9 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     assert (work / "data/plots/report_language_chains.png").stat().st_size > 1000
     ran = re.findall(r"Running stage '([^']+)'", done["language"].stdout)
     assert ran[0] == "env_info" and sorted(ran[1:]) == [  # nothing of the default pipeline but the fingerprint
-        f"language/dvc.yaml:{s}" for s in ("embed_instructions", "evaluate_language", "report_language",
-                                           "train_language_gaussian", "train_language_policy", "train_planner")], ran
+        f"language/dvc.yaml:{s}" for s in ("embed_instructions", "evaluate_language", "finetune_language",
+                                           "report_language", "train_language_gaussian", "train_language_policy",
+                                           "train_planner")], ran
 
     second = done["second"]
     # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing

@@ -13,4 +13,4 @@ online: {skills: [turn_on_led], iterations: 3, envs: 2}
 evaluate: {episodes: 3, num_envs: 2, max_steps: 12, render_episodes: 1}
 gate: {episodes: 3, repeats: 2, noise: [0.3]}
 language: {horizon: 4, execute: 2, plan_state_dim: 4, model_dim: 16, text_dim: 16, heads: 2, time_dim: 8,
-           denoising_steps: 4, ddim_steps: 2, epochs: 2, batch: 64, baseline_epochs: 2, chains: 2, chain_length: 2}
+           denoising_steps: 4, ddim_steps: 2, epochs: 2, batch: 64, baseline_epochs: 2, finetune_envs: 4, chains: 2, chain_length: 2}

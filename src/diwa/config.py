@@ -387,6 +387,15 @@ class GateConfig(_Section):
                              f"{evaluation.stop - 1}: tune on validation starts only (move gate.start_seed)")
 
 
+class TextNoise(_Section):
+    """Per language model, the std of Gaussian noise on its projected instruction in training (LDA units: the
+    training phrasings lie ~1 from their skill's mean, the held-out ones ~4.6, the skills' means ~26 apart)."""
+
+    planner: float = Field(1.0, ge=0.0, description="The planner's (language.instruction: projected only).")
+    policy: float = Field(0.0, ge=0.0, description="The plan-free diffusion policy's.")
+    gaussian: float = Field(2.0, ge=0.0, description="The Gaussian (MSE) policy's.")
+
+
 class LanguageConfig(_Section):
     """The language-conditioned planner (LAD): diffusion over latent plans from an instruction."""
 
@@ -400,6 +409,11 @@ class LanguageConfig(_Section):
     model_dim: int = Field(64, ge=8, description="Token width of the transformer denoiser.")
     layers: int = Field(2, ge=1, description="Decoder layers of the transformer denoiser.")
     unet_dims: Layers = Field([64, 128], description="Channels per level of the U-Net denoiser.")
+    instruction: Literal["projected", "tokens"] = Field("projected", description="What the planner cross-attends "
+                                                       "to: one token, the pooled embedding through the baselines' "
+                                                       "LDA projection, or LAD's way, the encoder's token sequence.")
+    text_noise: TextNoise = Field(default_factory=TextNoise, description="Per model, the std of "
+                                  "Gaussian noise added to the projected instruction in training.")
     text_dim: int = Field(128, ge=8, description="Width the instruction's token embeddings are projected to.")
     heads: int = Field(4, ge=1, description="Attention heads (cross-attention; self-attention in the transformer).")
     time_dim: int = Field(32, ge=2, multiple_of=2, description="Size of the sinusoidal timestep embedding.")
@@ -415,6 +429,8 @@ class LanguageConfig(_Section):
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
     baseline_epochs: int = Field(200, ge=1, description="Epochs of the plan-free baseline (the policy section's "
                                  "network with the instruction's embedding as extra conditioning).")
+    finetune_envs: int = Field(200, ge=1, description="Imagined envs of finetune_language, spread evenly over the "
+                               "skills (the `finetune` section gives the rest).")
     chains: int = Field(100, ge=0, description="CALVIN-style chains evaluate_language runs per model and phrasing "
                         "split (0: none).")
     chain_length: int = Field(5, ge=1, description="Instructions in a row per chain.")

@@ -13,6 +13,7 @@ DYNAMICS = "data/dynamics.pt"  # the state dynamics MLP that imagination steps w
 INSTRUCTIONS = "data/language/instructions.npz"  # every skill's phrasings through the frozen text encoder
 PLANNER = "data/language/planner.pt"  # the language-conditioned latent planner (train_planner)
 LANGUAGE_POLICY = "data/language/policy.pt"  # the plan-free language baseline (train_language_policy)
+LANGUAGE_FINETUNED = "data/language/finetuned.pt"  # the plan-free policy fine-tuned in imagination (finetune_language)
 LANGUAGE_GAUSSIAN = "data/language/gaussian.pt"  # the same with a Gaussian (MSE) head, MCIL-like (train_language_gaussian)
 REPORT_MD = "data/report/summary.md"
 REPORT_JSON = "data/report/summary.json"

@@ -10,7 +10,7 @@ dimensions on wording, which a policy trained on 10 phrasings per skill memorise
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -56,6 +56,13 @@ def fit_instruction_projection(pooled: np.ndarray, skill: np.ndarray, ridge: flo
     keep = np.argsort(b_val)[::-1][:len(labels) - 1]
     matrix = white @ b_vec[:, keep]  # (E, S-1): unit within-skill variance along each direction
     return InstructionProjection(x.mean(0), matrix)
+
+
+def fit_on_rows(pooled: np.ndarray, rows_per_skill: Sequence[Sequence[int]]) -> InstructionProjection:
+    """The LDA projection fit on pooled embeddings (M, E) of each skill's training rows (one list per skill)."""
+    rows = [r for skill_rows in rows_per_skill for r in skill_rows]
+    labels = np.concatenate([np.full(len(r), i) for i, r in enumerate(rows_per_skill)])
+    return fit_instruction_projection(np.asarray(pooled)[rows], labels)
 
 
 def with_instruction(cond: np.ndarray, embedding: np.ndarray) -> np.ndarray:

@@ -51,12 +51,14 @@ def plan_windows(episodes: Sequence[tuple[int, np.ndarray, np.ndarray]], horizon
 
 
 class InstructionSampler:
-    """Draws, per sample, one training phrasing of its skill: token rows from a cached embedding table."""
+    """Draws, per sample, one training phrasing of its skill: token rows from a cached embedding table, with
+    Gaussian noise of std `noise` added (0: none, and no random numbers drawn for it)."""
 
-    def __init__(self, tokens: torch.Tensor, mask: torch.Tensor, rows_per_skill: Sequence[Sequence[int]]) -> None:
+    def __init__(self, tokens: torch.Tensor, mask: torch.Tensor, rows_per_skill: Sequence[Sequence[int]],
+                 noise: float = 0.0) -> None:
         if any(len(rows) == 0 for rows in rows_per_skill):
             raise ValueError("every skill needs at least one training instruction")
-        self.tokens, self.mask = tokens, mask  # (M, L, E), (M, L)
+        self.tokens, self.mask, self.noise = tokens, mask, noise  # (M, L, E), (M, L)
         width = max(len(r) for r in rows_per_skill)
         table = torch.tensor([list(r) + [r[0]] * (width - len(r)) for r in rows_per_skill])  # (S, width)
         self.table, self.counts = table.to(tokens.device), torch.tensor([len(r) for r in rows_per_skill],
@@ -66,7 +68,10 @@ class InstructionSampler:
         """Tokens (B, L, E) and mask (B, L) of a random phrasing of each sample's skill (B,)."""
         pick = (torch.rand(skill.shape, generator=generator, device=skill.device) * self.counts[skill]).long()
         rows = self.table[skill, pick]
-        return self.tokens[rows], self.mask[rows]
+        tokens = self.tokens[rows]  # (B, L, E)
+        if self.noise > 0:
+            tokens = tokens + self.noise * torch.randn(tokens.shape, generator=generator, device=tokens.device)
+        return tokens, self.mask[rows]
 
 
 def train_planner(planner: LatentPlanner, windows: PlanWindows, sampler: InstructionSampler, cfg: LanguageConfig, *,
@@ -127,9 +132,12 @@ def _ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> N
         e.copy_(m)
 
 
-def planner_checkpoint(planner: LatentPlanner, skills: Sequence[str]) -> dict[str, Any]:
-    """Plain tensors and primitives: weights, config, dims and the skills it was trained on (in id order)."""
-    return {"format": CHECKPOINT_FORMAT, "config": planner.cfg.model_dump(mode="json"),
+def planner_checkpoint(planner: LatentPlanner, skills: Sequence[str],
+                       projection: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Plain tensors and primitives: weights, config, dims, the skills it was trained on (in id order) and, when
+    it reads projected instructions, the projection's state."""
+    extra = {} if projection is None else {"instruction_projection": projection}
+    return {**extra, "format": CHECKPOINT_FORMAT, "config": planner.cfg.model_dump(mode="json"),
             "feature_dim": planner.feature_dim, "action_dim": planner.action_dim, "token_dim": planner.token_dim,
             "skills": list(skills), "state_dict": {k: v.detach().cpu().clone() for k, v in planner.state_dict().items()}}
 
