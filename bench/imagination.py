@@ -14,7 +14,7 @@ filtered by the RSSM posterior, the classifier and the success support, then res
 2 x multiply-accumulates of the matmuls actually run, GRU cells included; a hand count from the
 Linear/GRUCell shapes is printed beside it as a check), the achieved FLOP/s, and that rate as a
 fraction of float32 torch.mm measured in the same run: a workload-sized (envs x 512) @ (512 x 256)
-and a 1024^3 one (peak). Not a test.
+and a 1024^3 one (peak: the best of one measurement before the rows and one after each). Not a test.
 """
 from __future__ import annotations
 
@@ -153,7 +153,7 @@ def main() -> None:
           f"{list(params.classifier.embed)}->{params.classifier.embed_dim}->{list(params.classifier.head)}; params "
           + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in n_params.items()))
 
-    peak = _mm_gflops(1024, 1024, 1024, device)
+    peaks = [_mm_gflops(1024, 1024, 1024, device)]  # measured again after every row: the best is the peak
     rows, checks = [], []
     for path, envs in [(p, e) for p in args.paths for e in args.envs]:
         if path == "rssm":
@@ -189,19 +189,22 @@ def main() -> None:
         mm = _mm_gflops(envs, 512, 256, device)
         rate = args.iters / elapsed
         achieved = flops * rate / 1e9
-        rows.append((path, envs, rate, rate * execute * envs, flops / 1e9, achieved, mm, peak))
+        rows.append((path, envs, rate, rate * execute * envs, flops / 1e9, achieved, mm))
+        peaks.append(_mm_gflops(1024, 1024, 1024, device))
+    peak = max(peaks)  # one early measurement varied 41-57 GFLOP/s at 1 thread between runs
 
     header = (f"{'path':>6}{'envs':>6}{'decisions/s':>13}{'env steps/s':>13}{'GFLOP/decision':>16}{'achieved GFLOP/s':>18}"
               f"{'mm(Bx512x256) GFLOP/s':>23}{'mm peak GFLOP/s':>17}{'vs peak':>9}{'vs mm(B)':>10}")
     print(header)
     print("-" * len(header))
-    for path, envs, rate, steps, gflop, achieved, mm, peak in rows:
+    for path, envs, rate, steps, gflop, achieved, mm in rows:
         print(f"{path:>6}{envs:>6}{rate:>13.2f}{steps:>13.0f}{gflop:>16.4f}{achieved:>18.2f}{mm:>23.2f}{peak:>17.2f}"
               f"{achieved / peak:>9.3f}{achieved / mm:>10.3f}")
     for path, envs, flops, hand_flops in checks:
         print(f"FLOPs per decision, {path} at {envs} envs: FlopCounterMode {flops / 1e6:.2f} M, hand count from "
               f"Linear/GRUCell shapes {hand_flops / 1e6:.2f} M ({flops / envs / 1e6:.3f} M per env)")
-    print(f"peak = float32 torch.mm 1024x1024x1024; total wall {time.perf_counter() - wall_start:.1f} s")
+    print(f"peak = float32 torch.mm 1024x1024x1024, the best of {len(peaks)} measurements "
+          f"({min(peaks):.1f}-{peak:.1f} GFLOP/s); total wall {time.perf_counter() - wall_start:.1f} s")
 
 
 if __name__ == "__main__":

@@ -76,7 +76,8 @@ def test_every_stage_that_builds_the_env_depends_on_env_json() -> None:
     readers = sorted(p.stem for p in (REPO / "stages").glob("*.py")
                      if re.search(r"\b(get_env_spec|skill_spec)\(", p.read_text()) and p.stem != "common")
     assert readers == ["collect_demos", "collect_play", "diagnose_imagination", "embed_instructions", "encode_play",
-                       "evaluate", "evaluate_language", "finetune", "finetune_online", "train_classifier"]
+                       "evaluate", "evaluate_language", "finetune", "finetune_language", "finetune_online",
+                       "train_classifier"]
     for stage in readers:
         body = dag[stage].get("do", dag[stage])
         assert "data/env.json" in body["deps"], stage
