@@ -30,6 +30,7 @@ stages:
       - data/latents
       - src/diwa/language/planner.py
       - src/diwa/language/train.py
+      - src/diwa/language/flat.py  # the instruction projection (language.instruction: projected)
       - src/diwa/policy/backbones.py
       - src/diwa/policy/normalizer.py
       - src/diwa/policy/schedule.py
@@ -140,6 +141,7 @@ stages:
       - src/diwa/reward
       - src/diwa/language/flat.py
       - stages/finetune_language.py
+      - stages/evaluate_language.py  # load_instruction_policy
       - stages/finetune.py
       - stages/train_planner.py
       - stages/common.py

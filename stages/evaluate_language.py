@@ -42,8 +42,11 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
     if cfg.horizon != planner.horizon or cfg.execute > planner.horizon:
         raise DataError(f"{paths.PLANNER} plans {planner.horizon} steps, params say language.horizon "
                         f"{cfg.horizon} (execute {cfg.execute}): re-run train_planner")
+    projection = checkpoint.get("instruction_projection")  # decoded once, not per bound batch
+    projection = None if projection is None else InstructionProjection.from_state(projection)
+
     def bind(tab: Any, pick: list[int]) -> Callable[[np.ndarray], np.ndarray]:
-        tokens, mask = planner_text(checkpoint, tab, pick)
+        tokens, mask = planner_text(projection, tab, pick)
         return planner.bind(tokens.to(device), mask.to(device), guidance=cfg.guidance, ddim_steps=cfg.ddim_steps)
 
     models = {"planner": (bind, cfg.execute, 1, skills)}
@@ -55,25 +58,32 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
     return models
 
 
-def planner_text(checkpoint: dict[str, Any], tab: Any, pick: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+def planner_text(projection: InstructionProjection | None, tab: Any, pick: Sequence[int]
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """What the planner reads for instruction rows `pick` of table `tab`: the encoder's tokens (B, L, E) and mask
-    (B, L), or, where its checkpoint holds a projection (language.instruction: projected), one token (B, 1, S-1)."""
-    if "instruction_projection" not in checkpoint:
+    (B, L), or, with the projection its checkpoint holds (language.instruction: projected), one token (B, 1, S-1)."""
+    if projection is None:
         return tab.tokens[list(pick)], tab.mask[list(pick)]
-    projected = InstructionProjection.from_state(checkpoint["instruction_projection"])(tab.pooled[list(pick)])
+    projected = projection(tab.pooled[list(pick)])
     return torch.as_tensor(projected)[:, None], torch.ones(len(pick), 1, dtype=torch.bool)
+
+
+def load_instruction_policy(root: Path, rel: str, device: torch.device, made_by: str
+                            ) -> tuple[Any, InstructionProjection, list[str]]:
+    """A plan-free language policy's checkpoint at root / rel: the policy, its instruction projection, its skills."""
+    checkpoint = read_checkpoint(root / rel, made_by=made_by)
+    if "instruction_projection" not in checkpoint:
+        raise DataError(f"{rel} has no instruction projection: re-run {made_by}")
+    return (load_policy(checkpoint, device, made_by=made_by),
+            InstructionProjection.from_state(checkpoint["instruction_projection"]), list(checkpoint["skills"]))
 
 
 def _instruction_policy(root: Path, rel: str, device: torch.device, made_by: str
                         ) -> tuple[Callable[..., Any], int, int, list[str]]:
     """A plan-free language baseline's entry of `_models`, from its checkpoint at root / rel."""
-    checkpoint = read_checkpoint(root / rel, made_by=made_by)
-    if "instruction_projection" not in checkpoint:
-        raise DataError(f"{rel} has no instruction projection: re-run {made_by}")
-    policy = load_policy(checkpoint, device, made_by=made_by)
-    project = InstructionProjection.from_state(checkpoint["instruction_projection"])
+    policy, project, skills = load_instruction_policy(root, rel, device, made_by)
     return (lambda tab, pick: instruction_act(policy, project(tab.pooled[pick])), policy.cfg.execute,
-            policy.cfg.obs_horizon, list(checkpoint["skills"]))
+            policy.cfg.obs_horizon, skills)
 
 
 def chain_picks(chains: Sequence[Chain], indices: Sequence[int], k: int, skills: Sequence[str],

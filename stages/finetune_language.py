@@ -19,17 +19,16 @@ import torch
 from diwa import paths
 from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.errors import DataError
-from diwa.guards import read_checkpoint
 from diwa.imagination import demo_starts
 from diwa.language.envs import InstructedEnvs
-from diwa.language.flat import InstructionProjection
-from diwa.policy import load_policy, policy_checkpoint
+from diwa.policy import policy_checkpoint
 from diwa.rl.finetune import finetune
 from diwa.rl.ppo import DiffusionPPO
 from diwa.tracking import stage_run
 from diwa.world_model.train import load_world_model
 from stages.common import (parse_args, progress, repo_root, run_main, save_figure, save_torch, skill_imagination,
                            skill_spec, write_json)
+from stages.evaluate_language import load_instruction_policy
 from stages.finetune import LOGGED, _curve_plot
 from stages.train_planner import load_instructions
 
@@ -41,15 +40,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg, root, lang = params.finetune, repo_root(), params.language
     device = resolve_device(params.device)
     torch.manual_seed(params.seed)
-    checkpoint = read_checkpoint(root / paths.LANGUAGE_POLICY, made_by="train_language_policy")
-    if "instruction_projection" not in checkpoint:
-        raise DataError(f"{paths.LANGUAGE_POLICY} has no instruction projection: re-run train_language_policy")
-    skills = list(checkpoint["skills"])
+    policy, project, skills = load_instruction_policy(root, paths.LANGUAGE_POLICY, device, "train_language_policy")
     if lang.finetune_envs < len(skills):
         raise DataError(f"language.finetune_envs ({lang.finetune_envs}) must give every one of the "
                         f"{len(skills)} skills at least one env")
-    policy = load_policy(checkpoint, device, made_by="train_language_policy")
-    project = InstructionProjection.from_state(checkpoint["instruction_projection"])
     world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     world_model.requires_grad_(False)
     table = load_instructions(root, skills, "train")
@@ -84,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         history = finetune(ppo, env, cfg, execute=policy.cfg.execute, seed=params.seed, on_iteration=on_iteration)
         tuned = ppo.policy.eval()
         out = policy_checkpoint(tuned, tuned.cfg, tuned.cond_dim, tuned.action_dim)
-        out["skills"], out["instruction_projection"] = skills, checkpoint["instruction_projection"]
+        out["skills"], out["instruction_projection"] = skills, project.state()
         save_torch(out, root / paths.LANGUAGE_FINETUNED)
         first, last = history[0], history[-1]
         metrics = {"iterations": cfg.iterations, "env_steps": 0, "envs_per_skill": per_skill, "skills": len(skills),

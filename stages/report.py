@@ -166,7 +166,7 @@ def percent(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
-def _interval(block: dict[str, Any]) -> str:
+def interval(block: dict[str, Any]) -> str:
     """'30% [18%, 45%]': a success rate and its 95% interval."""
     return f"{percent(block['success_rate'])} [{percent(block['ci_low'])}, {percent(block['ci_high'])}]"
 
@@ -185,7 +185,7 @@ def _skill_line(skill: str, r: dict[str, Any]) -> str:
     tuned, diff = "—", "—"
     if "finetuned" in r:
         d = r["difference"]
-        tuned = _interval(r["finetuned"])
+        tuned = interval(r["finetuned"])
         diff = f"{100 * d['value']:+.0f} pts [{100 * d['ci_low']:+.0f}, {100 * d['ci_high']:+.0f}]"
         if "seed_sd" in d:
             diff += f" (sd over seeds {100 * d['seed_sd']:.0f})"
@@ -195,7 +195,7 @@ def _skill_line(skill: str, r: dict[str, Any]) -> str:
     if "imagined_at_eval" in r:
         at_eval = " → ".join(percent(r["imagined_at_eval"][k]) for k in ("base", "finetuned")
                              if k in r["imagined_at_eval"])
-    return f"| {skill} | {_interval(r['base'])} | {tuned} | {diff} | {imagined} | {at_eval} | {_online_cell(r)} |"
+    return f"| {skill} | {interval(r['base'])} | {tuned} | {diff} | {imagined} | {at_eval} | {_online_cell(r)} |"
 
 
 def _mean_line(summary: dict[str, Any]) -> str:

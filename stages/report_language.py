@@ -16,7 +16,7 @@ from diwa.config import load_stage_params
 from diwa.errors import DataError
 from diwa.tracking import stage_run
 from stages.common import parse_args, read_metrics, repo_root, require_keys, run_main, save_figure, write_text
-from stages.report import percent
+from stages.report import interval, percent
 
 CHAINS_PLOT = paths.plot("report_language_chains")
 _MODEL_NAMES = {"planner": "LAD planner", "policy": "plan-free policy",
@@ -25,7 +25,7 @@ _SPLIT_NAMES = {"train": "training", "heldout": "held-out"}
 
 
 def _in_order(models: dict[str, Any]) -> dict[str, Any]:
-    """The models planner, policy, gaussian first (JSON sorts keys), any other after them."""
+    """The models in _MODEL_NAMES' order (JSON sorts keys), any other after them."""
     rank = {name: i for i, name in enumerate(_MODEL_NAMES)}
     return dict(sorted(models.items(), key=lambda item: rank.get(item[0], len(rank))))
 
@@ -47,8 +47,7 @@ def language_lines(summary: dict[str, Any]) -> list[str]:
              "| --- | --- |" + " --- |" * (2 * len(models))]
     for skill in next(iter(models.values()))["skills"]:
         own = summary["skills"].get(skill, {}).get("base")
-        cells = [f"{percent(r['success_rate'])} [{percent(r['ci_low'])}, {percent(r['ci_high'])}]"
-                 for m in models.values() for r in (m["skills"][skill]["train"], m["skills"][skill]["heldout"])]
+        cells = [interval(r) for m in models.values() for r in (m["skills"][skill]["train"], m["skills"][skill]["heldout"])]
         lines.append(f"| {skill} | {percent(own['success_rate']) if own else '—'} | " + " | ".join(cells) + " |")
     means = [f"**{percent(m[k])}**" for m in models.values() for k in ("mean_train", "mean_heldout")]
     lines.append(f"| **mean** | {percent(summary['mean_base'])} | " + " | ".join(means) + " |")
@@ -71,7 +70,7 @@ def chain_lines(summary: dict[str, Any]) -> list[str]:
     for name, splits in models.items():
         for split, r in sorted(splits.items(), key=lambda item: list(_SPLIT_NAMES).index(item[0])
                                if item[0] in _SPLIT_NAMES else len(_SPLIT_NAMES)):  # training first (JSON sorts keys)
-            cells = [f"{percent(p['success_rate'])} [{percent(p['ci_low'])}, {percent(p['ci_high'])}]" for p in r["positions"]]
+            cells = [interval(p) for p in r["positions"]]
             lines.append(f"| {_MODEL_NAMES.get(name, name)} | {_SPLIT_NAMES.get(split, split)} | "
                          f"**{r['average_length']:.2f}** | " + " | ".join(cells) + " |")
     return lines

@@ -258,9 +258,9 @@ def test_the_planner_reads_tokens_or_its_projected_instruction():
     rng = np.random.default_rng(0)
     pooled = rng.normal(size=(6, 5)).astype(np.float32)
     tab = Instructions(torch.randn(6, 3, 5), torch.ones(6, 3, dtype=torch.bool), pooled, [[0, 1, 2], [3, 4, 5]])
-    tokens, mask = planner_text({}, tab, [4, 0])
+    tokens, mask = planner_text(None, tab, [4, 0])
     assert torch.equal(tokens, tab.tokens[[4, 0]]) and mask.shape == (2, 3)
     projection = fit_on_rows(pooled, tab.rows)
-    tokens, mask = planner_text({"instruction_projection": projection.state()}, tab, [4, 0])
+    tokens, mask = planner_text(projection, tab, [4, 0])
     assert tokens.shape == (2, 1, 1) and mask.all()  # 2 skills: one LDA direction, one token
     assert np.allclose(tokens[:, 0].numpy(), projection(pooled[[4, 0]]), atol=1e-6)
