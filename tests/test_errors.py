@@ -27,6 +27,23 @@ def _one_error_line(proc: subprocess.CompletedProcess[str], *fragments: str) -> 
         assert fragment in lines[0]
 
 
+def _stage_error(module: str, args: list[str], capsys: pytest.CaptureFixture[str],
+                 monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *fragments: str) -> None:
+    """Stage `module`'s main run in-process through run_main, as `python -m stages.<module>` runs it (one subprocess
+    test keeps that path): exit code 2 and one 'error:' line with every fragment. MLflow, were it reached, in tmp."""
+    import importlib
+
+    from stages.common import run_main
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    main = importlib.import_module(f"stages.{module}").main
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stopped:
+        run_main(main, args)
+    err = capsys.readouterr().err
+    _one_error_line(subprocess.CompletedProcess(args, stopped.value.code, "", err), *fragments)
+
+
 def _params_with(tmp_path: Path, section: str, key: str, value: object) -> Path:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params[section][key] = value
@@ -35,23 +52,23 @@ def _params_with(tmp_path: Path, section: str, key: str, value: object) -> Path:
     return path
 
 
-def test_unknown_params_key(tmp_path: Path, run_env: dict[str, str]) -> None:
+def test_unknown_params_key(tmp_path: Path, run_env: dict[str, str]) -> None:  # the real `python -m stages.X` path
     bad = _params_with(tmp_path, "play", "episodez", 3)
     proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
     _one_error_line(proc, "play.episodez: unknown key", "allowed:", "episodes")
 
 
-def test_wrong_type(tmp_path: Path, run_env: dict[str, str]) -> None:
+def test_wrong_type(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     bad = _params_with(tmp_path, "play", "episodes", "many")
-    proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
-    _one_error_line(proc, "play.episodes", "integer", "'many'")
+    _stage_error("collect_play", ["--params", str(bad)], capsys, monkeypatch, tmp_path,
+                 "play.episodes", "integer", "'many'")
 
 
-def test_bad_override_and_unknown_skill(run_env: dict[str, str]) -> None:
-    proc = _run(["-m", "stages.collect_demos", "--skill", "open_drawer", "--set", "demos.nope=1"], run_env)
-    _one_error_line(proc, "demos.nope")
-    proc = _run(["-m", "stages.collect_demos", "--skill", "fly"], run_env)
-    _one_error_line(proc, "fly not in env 'playtable'")
+def test_bad_override_and_unknown_skill(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    _stage_error("collect_demos", ["--skill", "open_drawer", "--set", "demos.nope=1"], capsys, monkeypatch, tmp_path,
+                 "demos.nope")
+    _stage_error("collect_demos", ["--skill", "fly"], capsys, monkeypatch, tmp_path, "fly not in env 'playtable'")
 
 
 @pytest.fixture
@@ -106,20 +123,21 @@ def test_experts_json_last_line(run_env: dict[str, str]) -> None:
     assert all(v in (0.0, 0.5, 1.0) for v in rates.values()) and sum(rates.values()) > 0  # k/2, and experts work
 
 
-def test_misspelt_section_and_bad_agent_option(tmp_path: Path, run_env: dict[str, str]) -> None:
+def test_misspelt_section_and_bad_agent_option(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["dynamcs"] = params.pop("dynamics")  # not collect_play's section, yet a typo there must not go unnoticed
     bad = tmp_path / "params.yaml"
     bad.write_text(yaml.safe_dump(params))
-    proc = _run(["-m", "stages.collect_play", "--params", str(bad)], run_env)
-    _one_error_line(proc, "dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env,")
-    proc = _run(["-m", "stages.collect_play", "--set", "play.agent_options.fumble_prob=2"], run_env)
-    _one_error_line(proc, "play.agent_options.fumble_prob: must be <= 1.0, got 2")
+    _stage_error("collect_play", ["--params", str(bad)], capsys, monkeypatch, tmp_path,
+                 "dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env,")
+    _stage_error("collect_play", ["--set", "play.agent_options.fumble_prob=2"], capsys, monkeypatch, tmp_path,
+                 "play.agent_options.fumble_prob: must be <= 1.0, got 2")
 
 
-def test_negative_seed(run_env: dict[str, str]) -> None:
-    proc = _run(["-m", "stages.pretrain_policy", "--skill", "open_drawer", "--seed", "-1"], run_env)
-    _one_error_line(proc, "--seed: must be >= 0, got -1 (params seeds: [0])")
+def test_negative_seed(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    _stage_error("pretrain_policy", ["--skill", "open_drawer", "--seed", "-1"], capsys, monkeypatch, tmp_path,
+                 "--seed: must be >= 0, got -1 (params seeds: [0])")
 
 
 @pytest.mark.parametrize("args, fragment", [

@@ -353,6 +353,31 @@ def test_real_dag_has_every_collect_item_and_a_data_fingerprint() -> None:
     assert len(fp.digest) == 16 and fp == data_fingerprint(REPO)
 
 
+def test_dvc_reads_yaml_with_ruamels_c_loader() -> None:
+    from ruamel.yaml import YAML
+
+    assert YAML(typ="safe").Parser.__name__ == "CParser"  # pure Python reads the 175-stage dvc.lock 5x slower
+
+
+def test_two_seeds_fan_every_policy_stage_out_per_seed_with_its_own_outputs(tmp_path: Path) -> None:
+    import yaml
+
+    repo = make_repo(tmp_path / "r", (REPO / "dvc.yaml").read_text())
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["seeds"] = [0, 1]
+    (repo / "params.yaml").write_text(yaml.safe_dump(params))
+    dag = {s.name: s for s in load_dag(repo)}
+    for stage, out in (("pretrain_policy", "base.pt"), ("finetune", "finetuned.pt")):
+        for seed in (0, 1):
+            item = dag[f"{stage}@open_drawer-{seed}"]
+            assert item.cmd == f"python -m stages.{stage} --skill open_drawer --seed {seed}"
+            assert f"data/policy/open_drawer/seed{seed}/{out}" in item.outs
+    assert "pretrain_policy@open_drawer-1" in dag["finetune@open_drawer-1"].upstream
+    assert "finetune@open_drawer-0" not in dag["evaluate@open_drawer-1"].upstream  # each seed its own chain
+    assert {f"evaluate@{s}-{n}" for s in params["demos"]["skills"] for n in (0, 1)} <= set(dag["report"].upstream)
+    assert {"finetune_online@turn_on_led-1", "diagnose_imagination@turn_on_led-1"} <= set(dag)
+
+
 def test_params_set_validates_then_edits_in_place_keeping_comments(tmp_path: Path) -> None:
     from diwa.config import load_params
     from diwa.errors import ConfigError

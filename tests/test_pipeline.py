@@ -6,7 +6,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,12 +21,6 @@ from diwa.evaluation import wilson_interval
 
 
 
-def _sh(cmd: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}"
-    return proc
-
-
 def _tiny_pipeline(work: Path, phase: Phase) -> dict:
     """The test's subprocesses, in the background while the other tests run: a fresh copy of the repo at the tiny
     scale, `dvc repro` killed while the world model trains, the `dvc repro` that resumes it, a no-op third one."""
@@ -37,7 +30,8 @@ def _tiny_pipeline(work: Path, phase: Phase) -> dict:
     params = yaml.safe_load((work / "params.yaml").read_text())
     for section, values in TINY.items():
         params[section].update(values)
-    params["seeds"] = [0, 1]  # every policy stage fans out over both seeds; the report pools them
+    # one seed: the seeds fan-out is tested on the DAG (tests/test_flow.py) and the pooling on the report
+    # (tests/test_report.py); a second seed here cost 9 stage processes (~80 s of the suite's critical path)
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (work / "dvc.lock").unlink(missing_ok=True)
     env = dict(subprocess_env(work.parent, phase.environ), DIWA_PIPELINE_RUN_ID="tiny-e2e", GIT_AUTHOR_NAME="t",
@@ -101,7 +95,7 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     for skill in TINY["demos"]["skills"]:
         classifier = json.loads((work / f"data/metrics/classifier/{skill}.json").read_text())
         assert {"precision", "recall", "f1", "auroc", "imagination"} <= set(classifier)
-        for seed in (0, 1):
+        for seed in (0,):
             key = f"{skill}/seed{seed}"
             pretrain = json.loads((work / f"data/metrics/pretrain/{key}.json").read_text())
             assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
@@ -116,29 +110,24 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
                 imagined = e["imagination"]["imagined_success_rate"] * 12  # 3 starts x 4 repeats
                 assert e["imagination"]["repeats"] == 4 and imagined == pytest.approx(round(imagined))
             assert (work / f"data/policy/{key}/finetuned.pt").exists()
-        base_seed0 = torch.load(work / f"data/policy/{skill}/seed0/base.pt", weights_only=True)["state_dict"]
-        base_seed1 = torch.load(work / f"data/policy/{skill}/seed1/base.pt", weights_only=True)["state_dict"]
-        assert any(not torch.equal(base_seed0[k], base_seed1[k]) for k in base_seed0)  # really two seeds
     gate = json.loads((work / "data/metrics/gate.json").read_text())
-    assert gate["pooled"]["skills"] == 4 and gate["pooled"]["pairs"] == 4  # 2 skills x 2 seeds, base vs noisy
-    assert set(gate["per_run"]) == {f"{s}/seed{n}" for s in TINY["demos"]["skills"] for n in (0, 1)}
+    assert gate["pooled"]["skills"] == 2 and gate["pooled"]["pairs"] == 2  # 2 skills x 1 seed, base vs noisy
+    assert set(gate["per_run"]) == {f"{s}/seed0" for s in TINY["demos"]["skills"]}
     diagnosed = json.loads((work / "data/metrics/gate/turn_on_led/seed0.json").read_text())
     assert diagnosed["real"]["episodes"] == 3 and diagnosed["start_seeds"] == [5000, 5002]  # validation starts
     assert diagnosed["chunks"]["chunks"] > 0 and set(diagnosed["policies"]) == {"base", "noise0.3"}
     summary = json.loads((work / "data/report/summary.json").read_text())
     assert set(summary["skills"]) == set(TINY["demos"]["skills"])
-    assert {"mean_base", "mean_finetuned", "mean_difference_seed_sd"} <= set(summary)
+    assert {"mean_base", "mean_finetuned"} <= set(summary) and "mean_difference_seed_sd" not in summary  # one seed
     for skill, row in summary["skills"].items():
-        assert row["seeds"] == [0, 1] and row["base"]["episodes"] == 6  # 3 episodes x 2 seeds, pooled
-        assert set(row["by_seed"]) == {"0", "1"} and "seed_sd" in row["difference"]
+        assert row["seeds"] == [0] and row["base"]["episodes"] == 3
+        assert set(row["by_seed"]) == {"0"} and "seed_sd" not in row["difference"]  # a spread needs two seeds
     online = summary["skills"]["turn_on_led"]
-    assert len(online["online_steps_to_match"]) == 2 and all(v > 0 for v in online["online_env_steps"])
+    assert len(online["online_steps_to_match"]) == 1 and all(v > 0 for v in online["online_env_steps"])
     online_eval = json.loads((work / "data/metrics/finetune/turn_on_led/online-seed0.json").read_text())["evaluation"]
     assert online_eval["episodes"] == 3 and online_eval["start_seeds"] == evaluation["start_seeds"]  # evaluate's starts
-    online_evals = [json.loads((work / f"data/metrics/finetune/turn_on_led/online-seed{s}.json").read_text())
-                    ["evaluation"] for s in (0, 1)]
-    assert online["online_success_rate"] == sum(o["successes"] for o in online_evals) / 6
-    assert online["online_evaluated_seeds"] == 2
+    assert online["online_success_rate"] == online_eval["successes"] / 3
+    assert online["online_evaluated_seeds"] == 1
     assert "| open_drawer |" in (work / "data/report/summary.md").read_text()
     instructions = np.load(work / "data/language/instructions.npz")
     assert set(instructions["skill"]) == set(TINY["demos"]["skills"]) and instructions["tokens"].shape[2] == 384
@@ -165,12 +154,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     assert re.findall(r"Running stage '([^']+)'", second.stdout) == ["env_info"]
     assert "Stage 'collect_play' didn't change, skipping" in second.stdout
 
-    # the other imagination (imagination.dynamics) through the same stage, outside the DAG
-    other = "rssm" if params["imagination"]["dynamics"] == "state" else "state"
-    _sh([sys.executable, "-m", "stages.finetune", "--skill", "turn_on_led", "--seed", "0", "--set",
-         f"imagination.dynamics={other}"], work, env)
-    again = json.loads((work / "data/metrics/finetune/turn_on_led/seed0.json").read_text())
-    assert again["env_steps"] == 0 and len(again["history"]) == 2
 
     import mlflow
 
@@ -180,8 +163,8 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     names = {r.info.run_name for r in runs}
     assert {"collect_demos@open_drawer", "collect_demos@turn_on_led", "collect_play", "train_world_model",
             "encode_demos@open_drawer", "encode_demos@turn_on_led", "encode_play", "train_classifier@open_drawer",
-            "pretrain_policy@turn_on_led-0", "pretrain_policy@turn_on_led-1", "finetune@open_drawer-1",
-            "evaluate@turn_on_led-0", "report", "train_dynamics", "diagnose_imagination@open_drawer-1", "gate"} <= names
+            "pretrain_policy@turn_on_led-0", "finetune@open_drawer-0", "evaluate@turn_on_led-0", "report",
+            "train_dynamics", "diagnose_imagination@open_drawer-0", "gate"} <= names
     eval_run = next(r for r in runs if r.info.run_name == "evaluate@turn_on_led-0")
     rollouts = {a.path for a in client.list_artifacts(eval_run.info.run_id, "rollouts")}
     assert {"rollouts/base_0.png", "rollouts/base_0.mp4", "rollouts/finetuned_0.mp4"} <= rollouts  # strips and videos

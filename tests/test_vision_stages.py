@@ -33,8 +33,18 @@ STAGES = (["collect_play"], ["collect_demos", "--skill", SKILL], ["train_world_m
           ["diagnose_imagination", *SEEDED], ["finetune", *SEEDED], ["evaluate", *SEEDED])
 
 
+RUN_STAGES = """import importlib, json, sys
+from stages.common import run_main
+for stage in json.loads(sys.argv[1]):
+    print("stage:", stage[0], flush=True)
+    run_main(importlib.import_module(f"stages.{stage[0]}").main, stage[1:])
+"""
+
+
 def _vision_stages(tmp_path: Path, phase: Phase) -> dict[str, str]:
-    """The stages of one skill, one process each, in the background while the other tests run."""
+    """The stages of one skill, in the background while the other tests run: each stage's main through run_main, as
+    `python -m stages.X` calls it, one after another in one process (the tiny DAG tests the command line; ten
+    more interpreters, each importing torch, MLflow and MuJoCo, cost ~80 s of the suite's CPU)."""
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     for section in ("dynamics", "classifier", "policy", "finetune", "evaluate", "gate"):
         params[section].update(TINY[section])
@@ -44,11 +54,13 @@ def _vision_stages(tmp_path: Path, phase: Phase) -> dict[str, str]:
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
     env = dict(subprocess_env(tmp_path, phase.environ), DVC_ROOT=str(tmp_path))
-    for stage in STAGES:
-        proc = phase.popen([sys.executable, "-m", f"stages.{stage[0]}", *stage[1:], "--params", str(path)],
-                           cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        _, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, f"{stage}: {err[-2000:]}"
+    stages = [[*stage, "--params", str(path)] for stage in STAGES]
+    proc = phase.popen([sys.executable, "-c", RUN_STAGES, json.dumps(stages)], cwd=REPO, env=env,
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = proc.communicate(timeout=600)
+    ran = [line.split()[1] for line in out.splitlines() if line.startswith("stage: ")]
+    assert proc.returncode == 0, f"{ran[-1:]}: {err[-2000:]}"  # the stage that failed, its error
+    assert ran == [stage[0] for stage in STAGES]
     return env
 
 
