@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import REPO, Phase, subprocess_env
 from diwa.envs import mujoco_pin
 from diwa.envs.provenance import env_fingerprint, module_sources
 from diwa.errors import ConfigError
@@ -102,29 +102,35 @@ stages:
 '''
 
 
-@pytest.mark.slow
-def test_editing_the_external_env_module_reruns_what_builds_the_env(tmp_path: Path, run_env: dict[str, str]) -> None:
-    from dvc.repo import Repo
-
+def _edit_the_env_module(tmp_path: Path, phase: Phase) -> list[list[str]]:
+    """Three `dvc repro`s of ENV_DAG around an edit of its env module outside the repo, in the background while the
+    other tests run: the stages each one ran."""
     repo, module = tmp_path / "r", tmp_path / "pkg" / "moved_env.py"
     repo.mkdir()
     module.parent.mkdir()
     module.write_text((REPO / "tests" / "external_env.py").read_text())
-    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
-    Repo.init(str(repo)).close()
+    base = subprocess_env(tmp_path, phase.environ)
+    env = dict(base, PYTHONPATH=f"{module.parent}{':'}{base['PYTHONPATH']}")
+    phase.run(["git", "init", "-q"], repo, env)
+    phase.run(["dvc", "init", "-q"], repo, env)
     (repo / "dvc.yaml").write_text(ENV_DAG)
     (repo / "params.yaml").write_text("env: {name: 'moved_env:register', obs_keys: [proprio, scene]}\n")
-    env = dict(run_env, PYTHONPATH=f"{module.parent}{':'}{run_env['PYTHONPATH']}")
 
     def repro() -> list[str]:
-        proc = subprocess.run(["dvc", "repro"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stdout + proc.stderr
-        return re.findall(r"Running stage '([^']+)'", proc.stdout)
+        return re.findall(r"Running stage '([^']+)'", phase.run(["dvc", "repro"], repo, env, timeout=300).stdout)
 
-    assert repro() == ["env_info", "uses_env"]
-    assert repro() == ["env_info"]  # the fingerprint is taken again, the same: nothing that builds the env re-runs
+    ran = [repro(), repro()]
     module.write_text(module.read_text().replace("0.05 * np.clip", "0.04 * np.clip"))
-    assert repro() == ["env_info", "uses_env"]  # the module outside the repo changed: its users re-run
+    return [*ran, repro()]
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_edit_the_env_module)
+def test_editing_the_external_env_module_reruns_what_builds_the_env(background: Phase) -> None:
+    first, second, edited = background.result()
+    assert first == ["env_info", "uses_env"]
+    assert second == ["env_info"]  # the fingerprint is taken again, the same: nothing that builds the env re-runs
+    assert edited == ["env_info", "uses_env"]  # the module outside the repo changed: its users re-run
 
 
 def test_the_gate_names_untracked_scene_dims_as_mlflow_accepts() -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from dvc.repo import Repo  # DVC sets up its log handler on import: on the real stderr, not on a test's capsys one
 
-from conftest import REPO
+from conftest import REPO, Phase
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
@@ -97,22 +97,23 @@ def test_python_m_pipelines_schedule_runs_in_a_checkout_without_pythonpath(tmp_p
     assert done.stderr.startswith("error: --cron '0 3 * *': ") and len(done.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.slow
-def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server(tmp_path: Path) -> None:
+def _serve(tmp_path: Path, phase: Phase) -> dict:
+    """`python -m pipelines.schedule` until both deployments are registered, then SIGTERM, in the background while
+    the other tests run: its output, exit code, deployments and whether its server outlived it."""
     from prefect.client.orchestration import SyncPrefectClient
 
     repo = hello_repo(tmp_path / "repo")
     port = _free_port()
     url = f"http://127.0.0.1:{port}/api"
     # as a user runs it: no PYTHONPATH, `pipelines` is the checkout's, found from the working directory
-    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PYTHONPATH")}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'm.db'}")
+    env = {k: v for k, v in phase.environ.items() if k not in ("PREFECT_API_URL", "PYTHONPATH")}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect-home"), MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'm.db'}",
+               PREFECT_SERVER_ANALYTICS_ENABLED="false")
     cmd = [sys.executable, "-m", "pipelines.schedule", "--repo", str(repo), "--port", str(port),
            "--cron", "30 4 * * 1-5", "--timezone", "Europe/Berlin", "--poll-interval", "3600",
            "--server-timeout", "150"]
     started = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = phase.popen(cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deployments: dict = {}
     try:
         deadline = time.monotonic() + 240
@@ -130,10 +131,20 @@ def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server
             out, _ = proc.communicate(timeout=90)
         finally:
             pid_file = repo / SERVER_PID
-            if pid_file.exists():  # the server outlived pipelines.schedule: clean up, the assertions below fail
+            left = pid_file.exists()
+            if left:  # the server outlived pipelines.schedule: clean up, the test's assertions fail
                 with contextlib.suppress(ProcessLookupError, ValueError):
                     os.killpg(int(pid_file.read_text()), signal.SIGKILL)
-    print(f"\npython -m pipelines.schedule: server started and deployments registered in {ready:.1f} s")
+    return {"repo": repo, "url": url, "out": out, "returncode": proc.returncode, "deployments": deployments,
+            "ready": ready, "port_open": _port_open(port), "pid_file_left": left}
+
+
+@pytest.mark.slow
+@pytest.mark.background.with_args(_serve)
+def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server(background: Phase) -> None:
+    done = background.result()
+    repo, url, out, deployments = done["repo"], done["url"], done["out"], done["deployments"]
+    print(f"\npython -m pipelines.schedule: server started and deployments registered in {done['ready']:.1f} s")
     assert set(deployments) == {"scheduled", "new-data"}, out
     cron, poll = deployments["scheduled"], deployments["new-data"]
     assert [(s.schedule.cron, s.schedule.timezone, s.active) for s in cron.schedules] == \
@@ -142,5 +153,5 @@ def test_schedule_serves_cron_and_new_data_deployments_on_a_local_prefect_server
     assert cron.parameters["repo"] == str(repo) and "only_if_new_data" not in cron.parameters
     assert poll.parameters["only_if_new_data"] is True
     assert f"serving diwa-pipeline on {url}: cron '30 4 * * 1-5', new-data check every 3600 s" in out
-    assert proc.returncode == 0, out
-    assert not _port_open(port) and not (repo / SERVER_PID).exists(), "the Prefect server was left running"
+    assert done["returncode"] == 0, out
+    assert not done["port_open"] and not done["pid_file_left"], "the Prefect server was left running"

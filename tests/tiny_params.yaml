@@ -2,7 +2,7 @@
 # Each section here updates params.yaml's section of the same name.
 play: {episodes: 3, steps_per_episode: 60}
 demos: {skills: [open_drawer, turn_on_led], episodes: 3}
-world_model: {deter: 32, stoch: 4, classes: 4, hidden: 32, batch: 4, seq_len: 16, steps: 200, val_every: 100,
+world_model: {deter: 32, stoch: 4, classes: 4, hidden: 32, batch: 4, seq_len: 16, steps: 100, val_every: 50,
               checkpoint_every: 25, eval_context: 4, eval_horizons: [1, 2, 4, 8], eval_windows: 8}
 dynamics: {hidden: 32, layers: 2, steps: 20, batch: 64, eval_chunks: 2, members: 2}
 classifier: {embed: [32], head: [32], embed_dim: 16, steps: 30, batch: 32}
