@@ -1,6 +1,7 @@
 """Benchmark: imagined env steps per second with the whole denoising chain, against the machine's matmul rate.
 
     python -m bench.imagination [--params params.yaml] [--envs 50 1024] [--paths state rssm] [--iters N] [--threads N]
+                                [--profile N]
 
 Untrained models at the params' sizes (world model on proprio + scene, action dim 7; diffusion
 policy conditioned on the world model's features; success classifier), normalisers fitted on
@@ -97,6 +98,9 @@ def main() -> None:
                         help="imagination paths timed: state (the default, StateDreamEnv) and rssm (the prior)")
     parser.add_argument("--iters", type=int, default=10, help="timed decisions per env count")
     parser.add_argument("--warmup", type=int, default=2, help="untimed decisions first")
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="after the rows, the N torch ops with the most self CPU time per row (torch.profiler "
+                             "over two more decisions; 0: none)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (0: torch's choice); 1 by default, as intra-op threads on a shared, "
                              "loaded CPU wait on each other at every small op")
@@ -154,7 +158,7 @@ def main() -> None:
           + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in n_params.items()))
 
     peaks = [_mm_gflops(1024, 1024, 1024, device)]  # measured again after every row: the best is the peak
-    rows, checks = [], []
+    rows, checks, profiles = [], [], []
     for path, envs in [(p, e) for p in args.paths for e in args.envs]:
         if path == "rssm":
             env = DreamEnv(model, reward_fn, feats, num_envs=envs,
@@ -184,6 +188,12 @@ def main() -> None:
             with FlopCounterMode(display=False) as counter:
                 obs = decide(obs)
             hand.remove()
+            if args.profile:
+                with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+                    for _ in range(2):
+                        obs = decide(obs)
+                profiles.append((path, envs, prof.key_averages().table(sort_by="self_cpu_time_total",
+                                                                       row_limit=args.profile)))
         flops = counter.get_total_flops()
         checks.append((path, envs, flops, hand.flops))
         mm = _mm_gflops(envs, 512, 256, device)
@@ -203,6 +213,8 @@ def main() -> None:
     for path, envs, flops, hand_flops in checks:
         print(f"FLOPs per decision, {path} at {envs} envs: FlopCounterMode {flops / 1e6:.2f} M, hand count from "
               f"Linear/GRUCell shapes {hand_flops / 1e6:.2f} M ({flops / envs / 1e6:.3f} M per env)")
+    for path, envs, table in profiles:
+        print(f"\ntorch ops by self CPU time, {path} at {envs} envs (two decisions):\n{table}")
     print(f"peak = float32 torch.mm 1024x1024x1024, the best of {len(peaks)} measurements "
           f"({min(peaks):.1f}-{peak:.1f} GFLOP/s); total wall {time.perf_counter() - wall_start:.1f} s")
 
