@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -18,30 +19,40 @@ def _run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[st
     return subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
 
 
-def _one_error_line(proc: subprocess.CompletedProcess[str], *fragments: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("error: ") and "Traceback" not in proc.stderr
+def _error_line(code: int | str | None, stderr: str, *fragments: str) -> None:
+    """Exit code 2 and one 'error:' line holding every fragment, no traceback."""
+    assert code == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in stderr
     for fragment in fragments:
         assert fragment in lines[0]
 
 
-def _stage_error(module: str, args: list[str], capsys: pytest.CaptureFixture[str],
-                 monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *fragments: str) -> None:
-    """Stage `module`'s main run in-process through run_main, as `python -m stages.<module>` runs it (one subprocess
-    test keeps that path): exit code 2 and one 'error:' line with every fragment. MLflow, were it reached, in tmp."""
+def _one_error_line(proc: subprocess.CompletedProcess[str], *fragments: str) -> None:
+    _error_line(proc.returncode, proc.stderr, *fragments)
+
+
+@pytest.fixture
+def stage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                monkeypatch: pytest.MonkeyPatch) -> Callable[..., None]:
+    """stage_error(module, args, *fragments): stage `module`'s main run in-process through run_main, as `python -m
+    stages.<module>` runs it (one subprocess test keeps that path), must give _error_line. MLflow, were it reached,
+    in tmp."""
     import importlib
 
     from stages.common import run_main
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
-    main = importlib.import_module(f"stages.{module}").main
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as stopped:
-        run_main(main, args)
-    err = capsys.readouterr().err
-    _one_error_line(subprocess.CompletedProcess(args, stopped.value.code, "", err), *fragments)
+
+    def check(module: str, args: list[str], *fragments: str) -> None:
+        main = importlib.import_module(f"stages.{module}").main
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as stopped:
+            run_main(main, args)
+        _error_line(stopped.value.code, capsys.readouterr().err, *fragments)
+
+    return check
 
 
 def _params_with(tmp_path: Path, section: str, key: str, value: object) -> Path:
@@ -58,17 +69,14 @@ def test_unknown_params_key(tmp_path: Path, run_env: dict[str, str]) -> None:  #
     _one_error_line(proc, "play.episodez: unknown key", "allowed:", "episodes")
 
 
-def test_wrong_type(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_wrong_type(tmp_path: Path, stage_error: Callable[..., None]) -> None:
     bad = _params_with(tmp_path, "play", "episodes", "many")
-    _stage_error("collect_play", ["--params", str(bad)], capsys, monkeypatch, tmp_path,
-                 "play.episodes", "integer", "'many'")
+    stage_error("collect_play", ["--params", str(bad)], "play.episodes", "integer", "'many'")
 
 
-def test_bad_override_and_unknown_skill(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    _stage_error("collect_demos", ["--skill", "open_drawer", "--set", "demos.nope=1"], capsys, monkeypatch, tmp_path,
-                 "demos.nope")
-    _stage_error("collect_demos", ["--skill", "fly"], capsys, monkeypatch, tmp_path, "fly not in env 'playtable'")
+def test_bad_override_and_unknown_skill(stage_error: Callable[..., None]) -> None:
+    stage_error("collect_demos", ["--skill", "open_drawer", "--set", "demos.nope=1"], "demos.nope")
+    stage_error("collect_demos", ["--skill", "fly"], "fly not in env 'playtable'")
 
 
 @pytest.fixture
@@ -123,21 +131,20 @@ def test_experts_json_last_line(run_env: dict[str, str]) -> None:
     assert all(v in (0.0, 0.5, 1.0) for v in rates.values()) and sum(rates.values()) > 0  # k/2, and experts work
 
 
-def test_misspelt_section_and_bad_agent_option(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                               monkeypatch: pytest.MonkeyPatch) -> None:
+def test_misspelt_section_and_bad_agent_option(tmp_path: Path, stage_error: Callable[..., None]) -> None:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["dynamcs"] = params.pop("dynamics")  # not collect_play's section, yet a typo there must not go unnoticed
     bad = tmp_path / "params.yaml"
     bad.write_text(yaml.safe_dump(params))
-    _stage_error("collect_play", ["--params", str(bad)], capsys, monkeypatch, tmp_path,
-                 "dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env,")
-    _stage_error("collect_play", ["--set", "play.agent_options.fumble_prob=2"], capsys, monkeypatch, tmp_path,
-                 "play.agent_options.fumble_prob: must be <= 1.0, got 2")
+    stage_error("collect_play", ["--params", str(bad)],
+                "dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env,")
+    stage_error("collect_play", ["--set", "play.agent_options.fumble_prob=2"],
+                "play.agent_options.fumble_prob: must be <= 1.0, got 2")
 
 
-def test_negative_seed(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    _stage_error("pretrain_policy", ["--skill", "open_drawer", "--seed", "-1"], capsys, monkeypatch, tmp_path,
-                 "--seed: must be >= 0, got -1 (params seeds: [0])")
+def test_negative_seed(stage_error: Callable[..., None]) -> None:
+    stage_error("pretrain_policy", ["--skill", "open_drawer", "--seed", "-1"],
+                "--seed: must be >= 0, got -1 (params seeds: [0])")
 
 
 @pytest.mark.parametrize("args, fragment", [

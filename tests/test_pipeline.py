@@ -95,21 +95,20 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     for skill in TINY["demos"]["skills"]:
         classifier = json.loads((work / f"data/metrics/classifier/{skill}.json").read_text())
         assert {"precision", "recall", "f1", "auroc", "imagination"} <= set(classifier)
-        for seed in (0,):
-            key = f"{skill}/seed{seed}"
-            pretrain = json.loads((work / f"data/metrics/pretrain/{key}.json").read_text())
-            assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
-            finetune = json.loads((work / f"data/metrics/finetune/{key}.json").read_text())
-            assert finetune["env_steps"] == 0 and finetune["iterations"] == 2
-            assert {"first", "last"} <= set(finetune["imagined_success_rate"])
-            evaluation = json.loads((work / f"data/metrics/eval/{key}.json").read_text())
-            for name in ("base", "finetuned"):
-                e = evaluation[name]
-                assert e["episodes"] == 3 and e["success_rate"] == sum(e["per_episode_success"]) / 3
-                assert (e["ci_low"], e["ci_high"]) == pytest.approx(wilson_interval(e["successes"], 3))
-                imagined = e["imagination"]["imagined_success_rate"] * 12  # 3 starts x 4 repeats
-                assert e["imagination"]["repeats"] == 4 and imagined == pytest.approx(round(imagined))
-            assert (work / f"data/policy/{key}/finetuned.pt").exists()
+        key = f"{skill}/seed0"
+        pretrain = json.loads((work / f"data/metrics/pretrain/{key}.json").read_text())
+        assert pretrain["epochs"] == 3 and np.isfinite(pretrain["final_loss"])
+        finetune = json.loads((work / f"data/metrics/finetune/{key}.json").read_text())
+        assert finetune["env_steps"] == 0 and finetune["iterations"] == 2
+        assert {"first", "last"} <= set(finetune["imagined_success_rate"])
+        evaluation = json.loads((work / f"data/metrics/eval/{key}.json").read_text())
+        for name in ("base", "finetuned"):
+            e = evaluation[name]
+            assert e["episodes"] == 3 and e["success_rate"] == sum(e["per_episode_success"]) / 3
+            assert (e["ci_low"], e["ci_high"]) == pytest.approx(wilson_interval(e["successes"], 3))
+            imagined = e["imagination"]["imagined_success_rate"] * 12  # 3 starts x 4 repeats
+            assert e["imagination"]["repeats"] == 4 and imagined == pytest.approx(round(imagined))
+        assert (work / f"data/policy/{key}/finetuned.pt").exists()
     gate = json.loads((work / "data/metrics/gate.json").read_text())
     assert gate["pooled"]["skills"] == 2 and gate["pooled"]["pairs"] == 2  # 2 skills x 1 seed, base vs noisy
     assert set(gate["per_run"]) == {f"{s}/seed0" for s in TINY["demos"]["skills"]}
@@ -153,7 +152,6 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     # env_info fingerprints the env every time (always_changed); its unchanged data/env.json re-runs nothing
     assert re.findall(r"Running stage '([^']+)'", second.stdout) == ["env_info"]
     assert "Stage 'collect_play' didn't change, skipping" in second.stdout
-
 
     import mlflow
 
