@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parents[1]
 MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imagination",
            "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
            "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity",
-           "bench.probes.policy_matrix", "bench.probes.contact", "bench.probes.completion", "bench.dag_profile"]
+           "bench.probes.policy_matrix", "bench.probes.contact", "bench.probes.completion",
+           "bench.probes.language_outcomes", "bench.dag_profile"]
 
 
 @pytest.mark.parametrize("module", MODULES)

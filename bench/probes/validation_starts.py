@@ -43,6 +43,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
+    if args.repeats < 1 or args.episodes < 1:
+        parser.error("--repeats and --episodes must be >= 1")
     probe = open_probe(args, args.episodes)
     params, root, seed, cfg, featurizer, env_cfg = (probe.params, probe.root, probe.seed, probe.cfg, probe.featurizer,
                                                     probe.env_cfg)
