@@ -58,7 +58,7 @@ language:              # LAD: one diffusion planner over latent plans for every 
   lr_final: 1.0e-5     # cosine decay target
   weight_decay: 1.0e-6 # AdamW weight decay
   batch: 256           # samples per batch
-  epochs: 600          # epochs over the pooled demos (300 -> 600: 60% -> 66% seen, 56% -> 65% held out, validation)
+  epochs: 1200         # epochs over the pooled demos (600 -> 1200: 66% -> 79% seen, 65% -> 73% held out, validation)
   ema_decay: 0.995     # EMA of the weights (warmed up)
   baseline_epochs: 200 # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
   finetune_envs: 200   # imagined envs of finetune_language, spread over the skills (finetune section: the rest)

@@ -1,6 +1,7 @@
 """Probe: are the real failures that imagination calls successes near-completions or misses?
 
-    python -m bench.probes.completion [--skills move_slider_left ...] [--start-seed 5000] [--episodes 100]
+    python -m bench.probes.completion [--skills move_slider_left ...] [--dynamics PATH] [--start-seed 5000]
+                                      [--episodes 100]
 
 For the skills whose oracle is a move of one scene variable by a threshold (drawers, sliders), the base policy
 runs `--episodes` real episodes from the validation starts; each real failure's actions are replayed open loop in
@@ -52,6 +53,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--params", default=str(repo_root() / "params.yaml"))
     parser.add_argument("--skills", nargs="*", default=list(MOVES), choices=list(MOVES))
+    parser.add_argument("--dynamics", default=None, help="default: data/dynamics.pt (e.g. a gate_screen candidate's)")
     parser.add_argument("--start-seed", type=int, default=5000)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--threads", type=int, default=1)
@@ -62,7 +64,7 @@ def main() -> None:
     starts = validation_seeds(params.evaluate, args.start_seed, args.episodes)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), "cpu", made_by="train_world_model")
     featurizer = Featurizer(model, "cpu")
-    dynamics, keys = load_dynamics(str(root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
+    dynamics, keys = load_dynamics(args.dynamics or str(root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
     scene = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)["scene"]
     for skill in args.skills:
         variable, delta = MOVES[skill]

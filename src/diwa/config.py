@@ -425,7 +425,7 @@ class LanguageConfig(_Section):
     lr_final: float = Field(1e-5, ge=0.0, description="Learning rate at the end of the cosine schedule.")
     weight_decay: float = Field(1e-6, ge=0.0, description="AdamW weight decay.")
     batch: int = Field(256, ge=1, description="Samples per batch.")
-    epochs: int = Field(600, ge=1, description="Training epochs over the pooled demos.")
+    epochs: int = Field(1200, ge=1, description="Training epochs over the pooled demos.")
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
     baseline_epochs: int = Field(200, ge=1, description="Epochs of the plan-free baseline (the policy section's "
                                  "network with the instruction's embedding as extra conditioning).")
