@@ -1,6 +1,7 @@
 """What the probes share: validation starts that never touch the evaluation ones, policy paths, number cells."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,16 +48,20 @@ class Probe:
     env_cfg: Any
 
 
-def open_probe(args: Any, starts: int) -> Probe:
-    """A Probe from the common flags (--params, --seed, --start-seed, --episodes, --repeats, --threads), with
-    `starts` validation seeds checked against the evaluation starts."""
+def open_probe(args: Any, starts: int, sections: Sequence[str] = ()) -> Probe:
+    """A Probe from the common flags (--params, --start-seed, --episodes, --threads; --seed and --repeats where the
+    probe has them), with `starts` validation seeds checked against the evaluation starts; `sections`: params
+    sections to load beside env, demos, evaluate and imagination."""
     if args.threads:
         torch.set_num_threads(args.threads)
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination"])
-    root, seed = repo_root(), params.seeds[0] if args.seed is None else args.seed
+    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination", *sections])
+    seed = getattr(args, "seed", None)
+    root, seed = repo_root(), params.seeds[0] if seed is None else seed
     seeds = validation_seeds(params.evaluate, args.start_seed, starts)
-    cfg = params.evaluate.model_copy(update={"episodes": args.episodes, "start_seed": args.start_seed,
-                                             "imagined_repeats": args.repeats})
+    update = {"episodes": args.episodes, "start_seed": args.start_seed}
+    if getattr(args, "repeats", None) is not None:
+        update["imagined_repeats"] = args.repeats
+    cfg = params.evaluate.model_copy(update=update)
     device = resolve_device(params.device)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})

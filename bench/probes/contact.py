@@ -61,9 +61,11 @@ def shrinkage(dynamics, states: torch.Tensor, actions: torch.Tensor, after: torc
 
 
 def replay_outcome(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success, scene: slice,
-                   position: slice, support: SuccessSupport, anchored: bool) -> tuple[bool, bool]:
+                   position: slice | None = None, support: SuccessSupport | None = None,
+                   anchored: bool = False) -> tuple[bool, bool]:
     """One real episode's actions (L, A) replayed from its first state (real (L+1, S)): (oracle success in
-    imagination at some chunk's end, that success inside the support)."""
+    imagination at some chunk's end, that success inside the support; without a support, the success again).
+    `anchored` puts the end effector (`position`) back to its real place at every chunk's start."""
     steps = len(actions)
     padded = torch.from_numpy(np.concatenate([actions, np.zeros(((-steps) % execute, actions.shape[1]), np.float32)]))
     start_scene = real[0, scene].double().numpy()
@@ -74,7 +76,7 @@ def replay_outcome(dynamics, real: torch.Tensor, actions: np.ndarray, execute: i
         with torch.no_grad():
             state = dynamics(state[None], padded[None, lo: lo + execute])[0, -1]
         if success(start_scene, state[scene].double().numpy()):
-            return True, bool(support(state[None])[0])
+            return True, True if support is None else bool(support(state[None])[0])
     return False, False
 
 

@@ -14,14 +14,10 @@ import collections
 
 import torch
 
-from bench.probes.common import validation_seeds
-from diwa import paths
-from diwa.config import load_stage_params, resolve_device
-from diwa.envs.skills import SKILLS
+from bench.probes.common import open_probe
+from diwa.envs import get_env_spec
 from diwa.evaluation.rollout import evaluate_policy
-from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import make_env, repo_root, skill_spec
+from stages.common import make_env, repo_root
 from stages.evaluate_language import SPLITS, _models
 from stages.train_planner import load_instructions
 
@@ -36,35 +32,31 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    root = repo_root()
-    params = load_stage_params(args.params, ["env", "demos", "language", "evaluate"])
-    device = resolve_device(params.device)
-    models = _models(root, params.language, device)
+    probe = open_probe(args, args.episodes, sections=["language"])
+    params, featurizer = probe.params, probe.featurizer
+    models = _models(probe.root, params.language, featurizer.device)
     if args.model not in models:
         raise SystemExit(f"--model: {args.model!r} is not trained here (have {', '.join(models)})")
     bind, execute, obs_horizon, skills = models[args.model]
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
-    featurizer = Featurizer(model, device)
-    env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
-    table = load_instructions(root, skills, args.split)
-    seeds = validation_seeds(params.evaluate, args.start_seed, args.episodes)
+    spec = get_env_spec(params.env.name)
+    oracles = {s: spec.skills[s].success for s in skills}  # each skill's success (start scene, scene now)
+    table = load_instructions(probe.root, skills, args.split)
     totals: collections.Counter = collections.Counter()
     for skill in skills:
-        envs = [make_env(skill_spec(params.env.name, skill), env_cfg, skill=skill)
-                for _ in range(min(params.evaluate.num_envs, len(seeds)))]
+        envs = [make_env(spec, probe.env_cfg, skill=skill)
+                for _ in range(min(params.evaluate.num_envs, len(probe.seeds)))]
         phrasings = table.rows[skills.index(skill)]
         torch.manual_seed(params.seed)
         outcomes: collections.Counter = collections.Counter()
-        for lo in range(0, len(seeds), len(envs)):
-            batch = seeds[lo: lo + len(envs)]
+        for lo in range(0, len(probe.seeds), len(envs)):
+            batch = probe.seeds[lo: lo + len(envs)]
             pick = [phrasings[(lo + i) % len(phrasings)] for i in range(len(batch))]
             result = evaluate_policy(envs, bind(table, pick), featurizer, skill=skill, start_seeds=batch,
                                      max_steps=params.evaluate.max_steps, execute=execute, obs_horizon=obs_horizon)
             for obs, ok in zip(result.observations, result.successes):
                 scene = obs["scene"]  # (L+1, K)
-                others = [s for s in skills if s != skill and s in SKILLS
-                          and any(SKILLS[s].success(scene[0], frame) for frame in scene[1:])]
+                others = [s for s in skills
+                          if s != skill and any(oracles[s](scene[0], frame) for frame in scene[1:])]
                 outcomes["ok" if ok else "wrong: " + "+".join(others) if others else "nothing"] += 1
         for env in envs:
             env.close()
