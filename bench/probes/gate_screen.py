@@ -52,7 +52,14 @@ def main() -> None:
     path = args.dynamics
     metrics: dict = {}
     if path is None:
-        model, metrics = fit_dynamics(params, root, play=[Path(p) for p in args.play])
+        every = max(1, params.dynamics.steps // 10)
+
+        def on_step(member: int, step: int, loss: float) -> None:  # progress when the output is a log, not a terminal
+            if step % every == 0:
+                print(f"{args.name}: dynamics member {member} step {step}/{params.dynamics.steps} loss {loss:.4f} "
+                      f"({time.perf_counter() - clock:.0f} s)", flush=True)
+
+        model, metrics = fit_dynamics(params, root, on_step=on_step, play=[Path(p) for p in args.play])
         path = str(Path(tempfile.mkdtemp(prefix="gate-screen-")) / "dynamics.pt")
         torch.save(dynamics_checkpoint(model, params.dynamics.keys), path)
         print(f"{args.name}: trained in {metrics['seconds']:.0f} s -> {path}", flush=True)
