@@ -93,6 +93,7 @@ stages:
       - stages/train_dynamics.py
     params:
       - seed
+      - device
       - dynamics
       - policy.execute
       - world_model.val_fraction

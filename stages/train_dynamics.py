@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from diwa import paths
-from diwa.config import load_stage_params, params_hash
+from diwa.config import load_stage_params, params_hash, resolve_device
 from diwa.data.hdf5 import EpisodeReader
 from diwa.data.sequences import split_episodes
 from diwa.errors import ConfigError
@@ -35,7 +35,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if missing:
         raise ConfigError(f"dynamics.keys: {', '.join(missing)} not recorded (env.obs_keys: "
                           f"{', '.join(params.env.obs_keys)})")
-    section = {"seed": params.seed, "dynamics": cfg.model_dump(), "chunk": chunk}
+    section = {"seed": params.seed, "device": params.device, "dynamics": cfg.model_dump(), "chunk": chunk}
     with stage_run("train_dynamics", repo_root=root, cfg=params.tracking, params=section,
                    params_hash=params_hash(params, ["dynamics"])) as run, progress() as bar:
         task = bar.add_task("dynamics", total=cfg.steps * cfg.members)
@@ -66,7 +66,7 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     """Train the dynamics params ask for on play's training episodes (the world model's split; `play`: other play
     files, their episodes appended and split with them): the model and its metrics (held-out forecast errors
     beside copy-last); `on_step(member, step, loss)` after every step."""
-    cfg, chunk = params.dynamics, params.policy.execute
+    cfg, chunk, device = params.dynamics, params.policy.execute, resolve_device(params.device)
     episodes = []
     for path in [root / paths.PLAY, *play]:
         with EpisodeReader(path, kind="play", required_obs=cfg.keys) as reader:
@@ -86,7 +86,7 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     members = [train_chunk_dynamics([states[i] for i in train_ids], [actions[i] for i in train_ids], chunk,
                                     steps=cfg.steps, batch=cfg.batch, lr=cfg.lr, hidden=cfg.hidden,
                                     layers=cfg.layers, seed=params.seed + m, periods=cfg.fourier_periods,
-                                    position=position,
+                                    position=position, device=device,
                                     on_step=None if on_step is None else lambda step, loss, m=m: on_step(m, step, loss))
                for m in range(cfg.members)]
     model = members[0] if cfg.members == 1 else DynamicsEnsemble(members)

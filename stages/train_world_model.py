@@ -64,7 +64,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if state is not None:
         trainer.load_state_dict(state)
         rng.bit_generator.state = state["sampler_rng"]
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())  # map_location put it on `device`; the CPU RNG takes it back
+        if device.type == "cuda" and "cuda_rng" in state:  # the RSSM's latent samples on a GPU draw from its RNG
+            torch.cuda.set_rng_state(state["cuda_rng"].cpu(), device)
         print(f"resuming from {paths.WORLD_MODEL_RESUME} at step {trainer.step}")
     section = {"seed": params.seed, "device": params.device, "world_model": cfg.model_dump(),
                "recorded_obs_keys": list(params.env.obs_keys)}
@@ -83,9 +85,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                     run.log_metrics({f"val/{k}": v for k, v in val.items()}, step=trainer.step)
                 if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
                     check_finite_params("world model", model, LR_HINT)
+                    cuda_rng = {"cuda_rng": torch.cuda.get_rng_state(device)} if device.type == "cuda" else {}
                     save_torch({**trainer.state_dict(), "resume_key": resume_key,
-                                "sampler_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()},
-                               checkpoint)
+                                "sampler_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                                **cuda_rng}, checkpoint)
         train_seconds = time.perf_counter() - start
         val = trainer.validate(val_sampler, cfg.val_batches, cfg.batch)
         open_loop = open_loop_errors(model, val_eps, context=cfg.eval_context, horizons=cfg.eval_horizons,

@@ -156,6 +156,15 @@ def rebuilding(path: str | Path, what: str, made_by: str | None = None) -> Itera
         raise CheckpointError(f"{path}: not a {what} checkpoint ({said}){rerun_hint(made_by)}") from None
 
 
+def cpu_state_dict(module: nn.Module) -> dict[str, torch.Tensor]:
+    """`module.state_dict()` with every tensor on the CPU, so that a checkpoint saved from a GPU loads on a machine
+    without one; a CPU module's is its own state dict, unchanged (the same tensors, order and metadata)."""
+    state = module.state_dict()
+    for key, value in list(state.items()):
+        state[key] = value.cpu()
+    return state
+
+
 def check_finite_checkpoint(path: str | Path, module: nn.Module, made_by: str | None = None) -> None:
     """Refuse a loaded model whose weights are NaN/Inf: a CheckpointError naming the file and the weight."""
     found = find_nonfinite(module)

@@ -3,7 +3,8 @@
 The same PPO loop (`diwa.rl.finetune.finetune`) runs against this batch of simulators instead of
 the world model: the policy still sees the world model's filtered features of the real
 observations (as in evaluation), the reward is the oracle's success, and every env step is
-counted. Starts come from their own seed stream, never from the evaluation starts.
+counted. Starts come from their own seed stream, never from the evaluation starts. The simulators
+run on the CPU; what a step returns is on the world model's device, where the PPO's tensors are.
 """
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ class RealEnvBatch:
         self.env_steps = 0
         self.elapsed = np.zeros(self.num_envs, dtype=int)
         self.state = featurizer.initial(self.num_envs)
-        self.history = torch.zeros(self.num_envs, obs_horizon, featurizer.feat_dim)  # (B, To, D)
-        self.device = self.history.device
+        self.device = featurizer.device  # the condition and every DreamStep tensor: where the PPO runs
+        self.history = torch.zeros(self.num_envs, obs_horizon, featurizer.feat_dim, device=self.device)  # (B, To, D)
         self._obs: list[dict[str, np.ndarray]] = [{} for _ in self.envs]
 
     def _new_seed(self) -> int:
@@ -41,7 +42,7 @@ class RealEnvBatch:
         """Filter every env's latest frame after `actions` (B, A); returns features (B, D)."""
         obs = {k: np.stack([o[k] for o in self._obs]) for k in self.keys}
         self.state, feats = self.featurizer.step(self.state, obs, actions, np.zeros(self.num_envs, dtype=bool))
-        return torch.from_numpy(feats)
+        return torch.from_numpy(feats).to(self.device)
 
     def _start_episodes(self, which: np.ndarray) -> None:
         """Reset envs `which` (B,) bool to fresh seeded starts and filter their first frames; the others keep
@@ -58,7 +59,7 @@ class RealEnvBatch:
         h, z = self.state.h.clone(), self.state.z.clone()
         h[rows], z[rows] = post.h, post.z
         self.state = State(h, z)
-        self.history[torch.from_numpy(idx)] = torch.from_numpy(feats)[:, None].repeat(1, self.obs_horizon, 1)
+        self.history[rows] = torch.from_numpy(feats).to(self.device)[:, None].repeat(1, self.obs_horizon, 1)
 
     def reset(self, starts: torch.Tensor | None = None) -> torch.Tensor:
         """Reset every env to a fresh seeded start; returns the policy's condition (B, To, D)."""
@@ -92,6 +93,7 @@ class RealEnvBatch:
         ends = success | truncated
         if ends.any():
             self._start_episodes(ends)
-        return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=torch.from_numpy(success).float(),
-                         success_prob=torch.from_numpy(success).float(), terminated=torch.from_numpy(success),
-                         truncated=torch.from_numpy(truncated))
+        succeeded = torch.from_numpy(success).to(self.device)
+        return DreamStep(obs=self.history.clone(), final_obs=final_obs, reward=succeeded.float(),
+                         success_prob=succeeded.float(), terminated=succeeded,
+                         truncated=torch.from_numpy(truncated).to(self.device))

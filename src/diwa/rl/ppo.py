@@ -109,8 +109,8 @@ class DiffusionPPO:
         policy = policy or self.policy
         ts = torch.tensor(self.ft_timesteps, device=self.device)
         if steps is not None:
-            x_t = chain[torch.arange(len(chain)), steps]
-            x_prev = chain[torch.arange(len(chain)), steps + 1]
+            rows = torch.arange(len(chain), device=chain.device)
+            x_t, x_prev = chain[rows, steps], chain[rows, steps + 1]
             mean, std = policy.step_distribution(x_t, ts[steps], cond_n, self.cfg.min_std)
             return _gaussian_log_prob(x_prev, mean, std), std.mean((1, 2))
         outs = [policy.step_distribution(chain[:, i], t, cond_n, self.cfg.min_std) for i, t in enumerate(self.ft_timesteps)]

@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from diwa.guards import check_finite_checkpoint, check_finite_loss, check_finite_params, read_checkpoint, rebuilding
+from diwa.guards import (check_finite_checkpoint, check_finite_loss, check_finite_params, cpu_state_dict,
+                         read_checkpoint, rebuilding)
 from diwa.nn import mlp
 
 
@@ -184,21 +185,26 @@ def chunk_windows(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], c
 
 def train_chunk_dynamics(states: Sequence[np.ndarray], actions: Sequence[np.ndarray], chunk: int, *, steps: int,
                          batch: int = 1024, lr: float = 1e-3, hidden: int = 512, layers: int = 3, seed: int = 0,
-                         periods: Sequence[float] = (), position: int = 0, on_step: Any = None) -> ChunkDynamics:
-    """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100); `on_step(step, loss)` after every step.
+                         periods: Sequence[float] = (), position: int = 0, on_step: Any = None,
+                         device: torch.device | str = "cpu") -> ChunkDynamics:
+    """Fit ChunkDynamics on episodes (Adam, cosine LR to lr/100) on `device`; `on_step(step, loss)` after every step.
 
-    A NaN/Inf loss or final weight is a NonFiniteError.
+    The normalisers are fit on the CPU and the batches drawn by a CPU generator, so every device sees the same
+    batches. A NaN/Inf loss or final weight is a NonFiniteError.
     """
     torch.manual_seed(seed)
     start, acts, frames = chunk_windows(states, actions, chunk)
     model = ChunkDynamics(start.shape[1], chunk, acts.shape[2], hidden=hidden, layers=layers, periods=periods,
                           position=position)
     model.fit_normalisers(start, acts, frames)
+    device = torch.device(device)
+    model.to(device)
+    start, acts, frames = start.to(device), acts.to(device), frames.to(device)  # the windows move once
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps, eta_min=lr / 100)
     generator = torch.Generator().manual_seed(seed)
     for step in range(steps):
-        idx = torch.randint(0, len(start), (batch,), generator=generator)
+        idx = torch.randint(0, len(start), (batch,), generator=generator).to(device)
         loss = model.loss(start[idx], acts[idx], frames[idx])
         value = float(loss.detach())
         check_finite_loss(f"dynamics (seed {seed})", step + 1, {"mse": value}, "lower dynamics.lr?")
@@ -218,7 +224,8 @@ def forecast_errors(model: ChunkDynamics | DynamicsEnsemble, states: Sequence[np
                     chunks: int) -> dict[str, dict[str, list[float]]]:
     """Held-out episodes: per key, MSE (per-dim std units) of chained chunk forecasts and of copy-last, 1..chunks ahead.
 
-    Every window of chunks * model.chunk actions is predicted chunk by chunk from its first real state.
+    Every window of chunks * model.chunk actions is predicted chunk by chunk from its first real state (on the
+    model's device; the errors are computed on the CPU).
     """
     horizon = chunks * model.chunk
     starts, acts, frames = chunk_windows(states, actions, horizon)  # (N, S), (N, H, A), (N, H, S)
@@ -227,19 +234,21 @@ def forecast_errors(model: ChunkDynamics | DynamicsEnsemble, states: Sequence[np
     scale = torch.as_tensor(std, dtype=torch.float32)
     after_chunk = slice(model.chunk - 1, None, model.chunk)  # the state after each chunk
     real = frames[:, after_chunk]  # (N, chunks, S)
-    guess = {"model_error": model.rollout(starts, acts)[:, after_chunk],
+    device = next(model.parameters()).device
+    guess = {"model_error": model.rollout(starts.to(device), acts.to(device))[:, after_chunk].cpu(),
              "copy_last_error": starts[:, None].expand_as(real)}
     return {key: {name: (((g[..., sl] - real[..., sl]) / scale[sl]) ** 2).mean((0, 2)).tolist()
                   for name, g in guess.items()} for key, sl in key_slices.items()}
 
 
 def dynamics_checkpoint(model: ChunkDynamics | DynamicsEnsemble, keys: Sequence[str]) -> dict:
-    """What torch.save writes: the architecture, the state keys, and the weights (each member's, for an ensemble)."""
+    """What torch.save writes: the architecture, the state keys, and the weights on the CPU (each member's, for an
+    ensemble)."""
     if isinstance(model, DynamicsEnsemble):
         return {"keys": list(keys), "members": [dynamics_checkpoint(m, keys) for m in model.members]}
     return {"state_dim": model.state_dim, "chunk": model.chunk, "action_dim": model.action_dim,
             "hidden": model.hidden, "layers": model.layers, "periods": model.periods, "position": model.position,
-            "keys": list(keys), "state_dict": model.state_dict()}
+            "keys": list(keys), "state_dict": cpu_state_dict(model)}
 
 
 def load_dynamics(path: str, device: torch.device | str = "cpu",

@@ -9,7 +9,8 @@ import torch
 from diwa.config import WorldModelConfig
 from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceBatch, SequenceSampler
-from diwa.guards import NonFiniteError, check_finite_checkpoint, check_finite_loss, read_checkpoint, rebuilding
+from diwa.guards import (NonFiniteError, check_finite_checkpoint, check_finite_loss, cpu_state_dict, read_checkpoint,
+                         rebuilding)
 from diwa.world_model.rssm import WorldModel
 
 LR_HINT = "lower world_model.lr?"
@@ -97,8 +98,8 @@ class WorldModelTrainer:
 
 
 def model_checkpoint(model: WorldModel, cfg: WorldModelConfig, action_dim: int, extra: Mapping[str, Any] = ()) -> dict[str, Any]:
-    """What a world-model file holds: weights plus what is needed to rebuild the network."""
-    return {"state_dict": model.state_dict(), "config": cfg.model_dump(mode="json"),
+    """What a world-model file holds: weights (on the CPU) plus what is needed to rebuild the network."""
+    return {"state_dict": cpu_state_dict(model), "config": cfg.model_dump(mode="json"),
             "obs_shapes": {k: list(v) for k, v in model.obs_shapes.items()}, "action_dim": action_dim, **dict(extra)}
 
 
