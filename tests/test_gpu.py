@@ -28,8 +28,9 @@ from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
                                     model_checkpoint)
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here (torch.cuda.is_available() "
-                                "is False): the GPU path runs where one exists")
+if not torch.cuda.is_available():  # one skip line for the module, not one per test
+    pytest.skip("no CUDA device here (torch.cuda.is_available() is False): the GPU path runs where one exists",
+                allow_module_level=True)
 
 DEVICE = torch.device("cuda")
 TINY_WM = WorldModelConfig(deter=16, stoch=4, classes=4, hidden=16, batch=4, seq_len=8, steps=10)
