@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -25,7 +26,7 @@ MODULES = ["bench.collect", "bench.world_model", "bench.policy", "bench.imaginat
            "bench.probes.validation_starts", "bench.probes.selection", "bench.probes.dynamics_probe",
            "bench.probes.dynamics_replay", "bench.probes.imagination_fidelity",
            "bench.probes.policy_matrix", "bench.probes.contact", "bench.probes.completion",
-           "bench.probes.language_outcomes", "bench.dag_profile"]
+           "bench.probes.language_outcomes", "bench.probes.imagined_outcome", "bench.dag_profile"]
 
 
 @pytest.mark.parametrize("module", MODULES)
@@ -151,3 +152,23 @@ def test_a_profiled_stage_is_named_by_its_module_and_skill(tmp_path: Path) -> No
                    cwd=tmp_path)
     assert sorted(p.name for p in (tmp_path / "prof").iterdir()) == ["toy_stage@open_drawer.json",
                                                                    "toy_stage@open_drawer.prof"]
+
+
+def test_imagined_outcome_keeps_the_first_imagined_success_and_scores_separable_labels() -> None:
+    """The probe's replay stops at the first chunk whose imagined scene passes the oracle; its AUC reads labels
+    that depend on the features and not labels that do not."""
+    from bench.probes.imagined_outcome import imagined_success_state, separability
+
+    def dynamics(state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:  # (1, S), (1, T, A) -> (1, T, S)
+        return state[:, None] + torch.cumsum(actions[..., :2], 1)
+
+    real = torch.zeros(9, 2)  # (L+1, S): dim 1 is the scene
+    actions = np.tile(np.array([[0.0, 0.2]], np.float32), (8, 1))  # the scene moves 0.2 a step
+    row = imagined_success_state(dynamics, real, actions, 2, lambda start, now: now[0] - start[0] > 0.5, slice(1, 2))
+    np.testing.assert_allclose(row, [0.0, 0.8, 0.0, 0.4, 0.0, 0.0], atol=1e-6)  # 2 chunks: state, change, start
+    assert imagined_success_state(dynamics, real, 0 * actions, 2, lambda a, b: bool(b[0] > 0.5), slice(1, 2)) is None
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 3))
+    ok = X[:, 0] + 0.3 * rng.normal(size=200) > -0.5
+    assert all(auc > 0.9 for auc, _ in separability(X, ok).values())
+    assert all(abs(auc - 0.5) < 0.15 for auc, _ in separability(X, rng.random(200) < 0.7).values())
