@@ -23,6 +23,7 @@ the oracle sees the success. Not a test; it reads data/world_model.pt (for the f
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -60,21 +61,30 @@ def shrinkage(dynamics, states: torch.Tensor, actions: torch.Tensor, after: torc
     return rows
 
 
-def replay_outcome(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success, scene: slice,
-                   position: slice | None = None, support: SuccessSupport | None = None,
-                   anchored: bool = False) -> tuple[bool, bool]:
-    """One real episode's actions (L, A) replayed from its first state (real (L+1, S)): (oracle success in
-    imagination at some chunk's end, that success inside the support; without a support, the success again).
-    `anchored` puts the end effector (`position`) back to its real place at every chunk's start."""
+def replayed_chunks(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, position: slice | None = None,
+                    anchored: bool = False) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """One real episode's actions (L, A), padded to whole chunks of `execute`, replayed open loop from its first
+    state (real (L+1, S)): (state before, imagined state after) per chunk, (S,) each. `anchored` puts the end
+    effector (`position`) back to its real place at every chunk's start."""
     steps = len(actions)
     padded = torch.from_numpy(np.concatenate([actions, np.zeros(((-steps) % execute, actions.shape[1]), np.float32)]))
-    start_scene = real[0, scene].double().numpy()
     state = real[0].clone()
     for lo in range(0, len(padded), execute):
         if anchored:
             state[position] = real[min(lo, steps), position]
+        before = state
         with torch.no_grad():
             state = dynamics(state[None], padded[None, lo: lo + execute])[0, -1]
+        yield before, state
+
+
+def replay_outcome(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success, scene: slice,
+                   position: slice | None = None, support: SuccessSupport | None = None,
+                   anchored: bool = False) -> tuple[bool, bool]:
+    """replayed_chunks of one real episode: (oracle success in imagination at some chunk's end, that success inside
+    the support; without a support, the success again)."""
+    start_scene = real[0, scene].double().numpy()
+    for _, state in replayed_chunks(dynamics, real, actions, execute, position, anchored):
         if success(start_scene, state[scene].double().numpy()):
             return True, True if support is None else bool(support(state[None])[0])
     return False, False

@@ -26,6 +26,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from bench.probes.common import validation_seeds
+from bench.probes.contact import replayed_chunks
 from diwa import paths
 from diwa.config import load_stage_params, resolve_device
 from diwa.evaluation.rollout import evaluate_policy, numpy_act
@@ -38,16 +39,11 @@ from stages.common import make_env, repo_root, skill_spec
 
 def imagined_success_state(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success,
                            scene: slice) -> np.ndarray | None:
-    """Replay actions (L, A) from real[0] (real: (L+1, S)); at the first chunk end where the oracle fires on the
-    imagined state: [that state, its change over the chunk, the real start] (3S,), else None."""
-    steps = len(actions)
-    padded = torch.from_numpy(np.concatenate([actions, np.zeros(((-steps) % execute, actions.shape[1]), np.float32)]))
+    """Replay actions (L, A) from real[0] (real: (L+1, S), bench.probes.contact.replayed_chunks); at the first
+    chunk end where the oracle fires on the imagined state: [that state, its change over the chunk, the real
+    start] (3S,), else None."""
     start_scene = real[0, scene].double().numpy()
-    state = real[0].clone()
-    for lo in range(0, len(padded), execute):
-        before = state
-        with torch.no_grad():
-            state = dynamics(state[None], padded[None, lo: lo + execute])[0, -1]  # (S,)
+    for before, state in replayed_chunks(dynamics, real, actions, execute):
         if success(start_scene, state[scene].double().numpy()):
             return np.concatenate([state.numpy(), (state - before).numpy(), real[0].numpy()])
     return None
