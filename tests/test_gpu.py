@@ -11,7 +11,6 @@ import torch
 
 from diwa.config import (ClassifierConfig, FinetuneConfig, ImaginationConfig, LanguageConfig, PolicyConfig,
                          WorldModelConfig)
-from diwa.data.hdf5 import Episode
 from diwa.data.sequences import SequenceSampler
 from diwa.imagination import build_imagination
 from diwa.language.planner import LatentPlanner
@@ -27,6 +26,7 @@ from diwa.world_model.evaluate import filtering_errors, open_loop_errors
 from diwa.world_model.featurizer import Featurizer
 from diwa.world_model.train import (WorldModelTrainer, build_world_model, fit_normalizers, load_world_model,
                                     model_checkpoint)
+from test_world_model import _episodes  # episodes of a point moved by its actions
 
 if not torch.cuda.is_available():  # one skip line for the module, not one per test
     pytest.skip("no CUDA device here (torch.cuda.is_available() is False): the GPU path runs where one exists",
@@ -51,18 +51,6 @@ def _on_cpu(checkpoint: object) -> bool:
         return checkpoint.device.type == "cpu"
     values = checkpoint.values() if isinstance(checkpoint, dict) else checkpoint if isinstance(checkpoint, list) else []
     return all(_on_cpu(v) for v in values)
-
-
-def _episodes(n: int = 4, length: int = 30) -> list[Episode]:
-    """Episodes of a point moved by its actions; 'scene' holds the episode id."""
-    rng = np.random.default_rng(0)
-    out = []
-    for i in range(n):
-        actions = rng.uniform(-1, 1, (length, 2)).astype(np.float32)
-        pos = np.cumsum(np.vstack([np.zeros((1, 2)), 0.1 * actions[:-1]]), 0).astype(np.float32)
-        out.append(Episode(obs={"proprio": pos, "scene": np.full((length, 3), i, np.float32)}, actions=actions,
-                           states=np.zeros((length, 1))))
-    return out
 
 
 def _policy(backbone: str, cond_dim: int, action_dim: int, obs_horizon: int = 1):
