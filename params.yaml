@@ -39,7 +39,7 @@ language:              # LAD: one diffusion planner over latent plans for every 
   execute: 4           # planned actions executed before re-planning
   plan_state_dim: 2    # principal components of the features a plan's states keep (32 -> 8 -> 2: each doubled success)
   backbone: transformer  # transformer | unet (LAD's U-Net with cross-attention; learned slower, experiments.md)
-  model_dim: 64        # transformer token width
+  model_dim: 128       # transformer token width (64 -> 128 at 600 epochs: +3.1 seen, +2.0 held out, validation)
   layers: 2            # transformer decoder layers
   unet_dims: [64, 128] # U-Net channels per level
   instruction: projected  # planner reads: projected (one token, the LDA-projected pooled embedding) | tokens (LAD's)
@@ -58,7 +58,7 @@ language:              # LAD: one diffusion planner over latent plans for every 
   lr_final: 1.0e-5     # cosine decay target
   weight_decay: 1.0e-6 # AdamW weight decay
   batch: 256           # samples per batch
-  epochs: 1200         # epochs over the pooled demos (600 -> 1200: 66% -> 79% seen, 65% -> 73% held out, validation)
+  epochs: 600          # epochs over the pooled demos (width 64: 600 -> 1200 took 66% -> 79% seen, validation)
   ema_decay: 0.995     # EMA of the weights (warmed up)
   baseline_epochs: 200 # epochs of the plan-free baseline (the policy section's network + the instruction embedding)
   finetune_envs: 200   # imagined envs of finetune_language, spread over the skills (finetune section: the rest)

@@ -22,6 +22,7 @@ from diwa.evaluation.stats import success_summary
 from diwa.guards import read_checkpoint
 from diwa.language.chains import BindFn, Chain, chain_summary, rollout_chains, sample_chains
 from diwa.language.flat import InstructionProjection, instruction_act
+from diwa.language.instruct import planner_text as instruction_text
 from diwa.language.train import load_planner
 from diwa.policy import load_policy
 from diwa.tracking import stage_run
@@ -60,12 +61,9 @@ def _models(root: Path, cfg: LanguageConfig, device: torch.device
 
 def planner_text(projection: InstructionProjection | None, tab: Any, pick: Sequence[int]
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """What the planner reads for instruction rows `pick` of table `tab`: the encoder's tokens (B, L, E) and mask
-    (B, L), or, with the projection its checkpoint holds (language.instruction: projected), one token (B, 1, S-1)."""
-    if projection is None:
-        return tab.tokens[list(pick)], tab.mask[list(pick)]
-    projected = projection(tab.pooled[list(pick)])
-    return torch.as_tensor(projected)[:, None], torch.ones(len(pick), 1, dtype=torch.bool)
+    """What the planner reads for instruction rows `pick` of table `tab` (diwa.language.instruct.planner_text)."""
+    pick = list(pick)
+    return instruction_text(projection, tab.tokens[pick], tab.mask[pick], tab.pooled[pick])
 
 
 def load_instruction_policy(root: Path, rel: str, device: torch.device, made_by: str

@@ -264,3 +264,56 @@ def test_the_planner_reads_tokens_or_its_projected_instruction():
     tokens, mask = planner_text(projection, tab, [4, 0])
     assert tokens.shape == (2, 1, 1) and mask.all()  # 2 skills: one LDA direction, one token
     assert np.allclose(tokens[:, 0].numpy(), projection(pooled[[4, 0]]), atol=1e-6)
+
+
+def test_the_encoder_loads_with_the_network_off_and_embeds_the_same_twice(monkeypatch):
+    import socket
+
+    from diwa.language.encoder import embed, load_encoder
+
+    def refuse(*args, **kwargs):
+        raise OSError("the test has no network")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    encoder = load_encoder()  # the weights come from the installed package's folder
+    texts = ["open the drawer", "could you please turn off the led"]
+    first, second = embed(encoder, texts), embed(encoder, texts)
+    assert first.pooled.shape == (2, 384) and first.tokens.shape[::2] == (2, 384)
+    assert np.allclose(np.linalg.norm(first.pooled, axis=1), 1.0, atol=1e-5)
+    assert first.mask.sum(1)[0] < first.mask.sum(1)[1]  # the shorter instruction is padded
+    for a, b in ((first.pooled, second.pooled), (first.tokens, second.tokens), (first.mask, second.mask)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_missing_encoder_package_is_a_config_error():
+    from diwa.errors import ConfigError
+    from diwa.language.encoder import load_encoder
+
+    with pytest.raises(ConfigError, match="'no_such_encoder' cannot be imported.*pip install no-such-encoder"):
+        load_encoder("no_such_encoder")
+
+
+def test_a_users_instruction_is_read_matched_to_a_skill_or_refused():
+    from diwa.errors import ConfigError
+    from diwa.language.instruct import KnownPhrasings, match_skill, read_instruction
+
+    assert read_instruction("  open   the\tdrawer ") == "open the drawer"
+    for empty in ("", "   \n"):
+        with pytest.raises(ConfigError, match="the instruction is empty"):
+            read_instruction(empty)
+    rng = np.random.default_rng(0)
+    centre = np.eye(8)[:2] * 3  # two skills' phrasings around two directions, unit vectors
+    pooled = np.concatenate([centre[[0] * 5], centre[[1] * 5]]) + rng.normal(0, 0.3, (10, 8))
+    pooled /= np.linalg.norm(pooled, axis=1, keepdims=True)
+    skill = np.array(["open_drawer"] * 5 + ["turn_on_led"] * 5)
+    known = KnownPhrasings(pooled.astype(np.float32), skill, np.array([f"phrasing {i}" for i in range(10)]))
+    projection = fit_on_rows(pooled, [list(range(5)), list(range(5, 10))])
+    near = pooled[7] + rng.normal(0, 0.05, 8)
+    for proj in (None, projection):
+        match = match_skill(near / np.linalg.norm(near), known, proj, ["open_drawer", "turn_on_led"])
+        assert match.skill == "turn_on_led" and match.closest == "phrasing 7" and match.similarity > 0.9
+    with pytest.raises(ConfigError, match="matches none of the planner's skills.*cosine"):
+        match_skill(np.eye(8)[5], known, projection, ["open_drawer", "turn_on_led"])  # far from every phrasing
+    only = match_skill(pooled[2], known, None, ["open_drawer"])  # a planner of one skill reads only its phrasings
+    assert only.skill == "open_drawer"

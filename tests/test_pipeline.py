@@ -67,7 +67,7 @@ def _tiny_pipeline(work: Path, phase: Phase) -> dict:
 
 @pytest.mark.slow
 @pytest.mark.background.with_args(_tiny_pipeline, lane="pipeline")  # the longest: a lane of its own
-def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
+def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase, capsys: pytest.CaptureFixture[str]) -> None:
     done = background.result()
     work, env, params = done["work"], done["env"], done["params"]
     print(f"\ntiny pipeline's dvc repro runs (in the background): {background.seconds:.0f} s")
@@ -168,3 +168,18 @@ def test_dvc_repro_tiny_pipeline_then_up_to_date(background: Phase) -> None:
     assert {"rollouts/base_0.png", "rollouts/base_0.mp4", "rollouts/finetuned_0.mp4"} <= rollouts  # strips and videos
     play_run = next(r for r in runs if r.info.run_name == "collect_play")
     assert play_run.data.metrics["frames"] == 180 and play_run.data.params["play.episodes"] == "3"
+
+    # a user's instruction to the tiny planner (`diwa instruct`, in-process): the skill it asks for and its episode,
+    # or for a request the planner never learnt one error line
+    from diwa.cli import main as diwa
+
+    capsys.readouterr()
+    diwa(["instruct", "please open up that drawer", "--episodes", "1", "--start-seed", "5000",
+          "--params", str(work / "params.yaml")])
+    out = capsys.readouterr().out
+    assert "'please open up that drawer' -> open_drawer (closest known instruction" in out, out
+    assert re.search(r"seed 5000: (success|failure) in \d+ steps", out) and re.search(r"success [01]/1 = ", out), out
+    with pytest.raises(SystemExit) as refused:
+        diwa(["instruct", "what is the weather today", "--params", str(work / "params.yaml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert refused.value.code == 2 and len(err) == 1 and "matches none of the planner's skills" in err[0], err

@@ -6,6 +6,7 @@
   diwa compare [--sort METRIC]         table of pipeline runs from MLflow (--json, --csv)
   diwa rollout --policy PATH --skill S
                [--video OUT.gif]       watch a policy in the simulator: success per episode, a two-camera video
+  diwa instruct "open the drawer"      the language planner on an instruction: its skill, success, a video
 
 Running the pipeline is the checkout's `pipelines` package, from the repository root:
 `python -m pipelines.flow` runs it once, `python -m pipelines.schedule` serves it on a schedule.
@@ -160,6 +161,18 @@ def cmd_inspect(args: argparse.Namespace) -> None:
             print(f"  obs/{key}: {value.shape[1:]} {value.dtype}")
 
 
+def _check_watch_arguments(args: argparse.Namespace) -> None:
+    """A ConfigError for a negative --start-seed or --record, a --scale below 1 or a --fps not above 0."""
+    from diwa.errors import ConfigError
+
+    for flag, value, low in (("--start-seed", args.start_seed, 0), ("--record", args.record, 0),
+                             ("--scale", args.scale, 1)):
+        if value is not None and value < low:
+            raise ConfigError(f"{flag}: must be >= {low}, got {value}")
+    if args.fps <= 0:
+        raise ConfigError(f"--fps: must be positive, got {args.fps}")
+
+
 def cmd_rollout(args: argparse.Namespace) -> None:
     """Run a policy in the real simulator: success per episode, its Wilson interval, a video of both cameras."""
     import secrets
@@ -173,12 +186,7 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     from diwa.policy import load_policy
     from diwa.tracking import log_rollout, tracking_uri
 
-    for flag, value, low in (("--start-seed", args.start_seed, 0), ("--record", args.record, 0),
-                             ("--scale", args.scale, 1)):
-        if value is not None and value < low:
-            raise ConfigError(f"{flag}: must be >= {low}, got {value}")
-    if args.fps <= 0:
-        raise ConfigError(f"--fps: must be positive, got {args.fps}")
+    _check_watch_arguments(args)
     video = check_video_path(args.video) if args.video else None
     if args.model:
         watch.parse_model_ref(args.model)  # a malformed reference fails before anything loads
@@ -235,6 +243,97 @@ def cmd_rollout(args: argparse.Namespace) -> None:
             print(f"MLflow run {run_id} (rollout@{args.skill}, experiment {params.tracking.experiment!r})")
 
 
+def cmd_instruct(args: argparse.Namespace) -> None:
+    """Give the language planner an instruction: the skill it asks for, success per episode, optionally a video."""
+    import secrets
+
+    import numpy as np
+    import torch
+
+    from diwa import paths
+    from diwa.config import load_stage_params, resolve_device
+    from diwa.errors import ConfigError
+    from diwa.evaluation import watch
+    from diwa.evaluation.rollout import evaluate_policy
+    from diwa.evaluation.stats import success_summary
+    from diwa.evaluation.video import check_video_path, write_video
+    from diwa.guards import read_checkpoint
+    from diwa.language.encoder import embed, load_encoder
+    from diwa.language.flat import InstructionProjection
+    from diwa.language.instruct import MIN_SIMILARITY, KnownPhrasings, match_skill, planner_text, read_instruction
+    from diwa.language.train import load_planner
+
+    text = read_instruction(args.instruction)
+    _check_watch_arguments(args)
+    floor = MIN_SIMILARITY if args.min_similarity is None else args.min_similarity
+    if not 0.0 <= floor <= 1.0:
+        raise ConfigError(f"--min-similarity: a cosine in [0, 1], got {floor}")
+    video = check_video_path(args.video) if args.video else None
+    if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
+        torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
+    params = load_stage_params(args.params, ["env", "evaluate", "language"], args.overrides)
+    root, cfg, device = Path(args.params).resolve().parent, params.language, resolve_device(params.device)
+    planner_path = Path(args.planner) if args.planner else root / paths.PLANNER
+    checkpoint = read_checkpoint(planner_path, made_by="train_planner")
+    planner, skills = load_planner(checkpoint, device, made_by="train_planner")
+    projection = checkpoint.get("instruction_projection")
+    projection = None if projection is None else InstructionProjection.from_state(projection)
+    emb = embed(load_encoder(cfg.encoder), [text])  # tokens (1, L, E), pooled (1, E)
+    known = KnownPhrasings.load(root / paths.INSTRUCTIONS)
+    match = match_skill(emb.pooled[0], known, projection, skills, floor)
+    skill = args.skill or match.skill
+    if skill not in skills:
+        raise ConfigError(f"--skill: the planner knows {', '.join(skills)}, not {skill!r}")
+    print(f"{text!r} -> {match.skill} (closest known instruction {match.closest!r}, cosine {match.similarity:.2f})"
+          + (f"; run on {skill} (--skill)" if args.skill else ""), flush=True)
+    render = video is not None
+    spec = watch.skill_env_spec(params.env, skill, render, key="--skill")
+    cameras = args.cameras or list(spec.cameras)
+    if render:
+        watch.check_cameras(spec.cameras, cameras, key="--cameras")
+    featurizer = watch.load_featurizer(args.world_model or root / paths.WORLD_MODEL, device)
+    envs = watch.make_envs(spec, params.env, skill, list(featurizer.model.obs_shapes),
+                           min(params.evaluate.num_envs, args.episodes))
+    start = args.start_seed if args.start_seed is not None else secrets.randbelow(1_000_000)
+    record = min(RECORD_AT_MOST if args.record is None else args.record, args.episodes) if render else 0
+    n = len(envs)
+    tokens, mask = planner_text(projection, torch.as_tensor(emb.tokens).repeat(n, 1, 1),
+                                torch.as_tensor(emb.mask).repeat(n, 1), np.repeat(emb.pooled, n, 0))
+    act = planner.bind(tokens.to(device), mask.to(device), guidance=cfg.guidance, ddim_steps=cfg.ddim_steps)
+    print(f"{planner_path} on {skill}: {args.episodes} episode(s) from start seed {start} (--start-seed {start} "
+          f"repeats them), at most {params.evaluate.max_steps} steps each", flush=True)
+    torch.manual_seed(start)
+    result = evaluate_policy(envs, act, featurizer, skill=skill, start_seeds=[start + i for i in range(args.episodes)],
+                             max_steps=params.evaluate.max_steps, execute=cfg.execute, render_episodes=record,
+                             camera=cameras if render else ())
+    for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
+        print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
+    summary = success_summary(result.successes, result.lengths)
+    print(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f}, "
+          f"95% CI [{summary['ci_low']:.2f}, {summary['ci_high']:.2f}]")
+    if video is not None:
+        frames = watch.episodes_video(result, scale=args.scale, pause=max(1, round(args.fps / 2)))  # (T, H, W, 3)
+        write_video(frames, video, args.fps)
+        print(f"video: {video} ({record} episode(s), {len(frames)} frames, {' | '.join(cameras)})")
+
+
+def _add_watch_arguments(p: argparse.ArgumentParser) -> None:
+    """The episode, video and world-model flags `rollout` and `instruct` share (checked by _check_watch_arguments)."""
+    p.add_argument("--episodes", type=int, default=5, metavar="N", help="episodes to run (default 5)")
+    p.add_argument("--start-seed", type=int, metavar="K", help="seed of the first episode, episode i uses K+i "
+                   "(default: random, printed)")
+    p.add_argument("--video", metavar="OUT", help="write the episodes as a video, OUT.gif or OUT.mp4")
+    p.add_argument("--record", type=int, metavar="N", help=f"episodes in the video, the first N (default: all, at most "
+                   f"{RECORD_AT_MOST}: a frame at scale 4 is 0.4 MB in memory)")
+    p.add_argument("--cameras", nargs="+", metavar="CAMERA", help="cameras side by side in the video, left to right "
+                   "(default: every camera the env declares; PlayTable: static_cam gripper_cam)")
+    p.add_argument("--scale", type=int, default=4, metavar="N", help="upscale each rendered pixel to NxN in the "
+                   "video (default 4)")
+    p.add_argument("--fps", type=float, default=25.0, help="video frames per second (default 25, real time)")
+    p.add_argument("--world-model", metavar="PATH", help="the world model (default: data/world_model.pt beside "
+                   "the params file)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `diwa` and its subcommands."""
     parser = argparse.ArgumentParser(prog="diwa", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -274,25 +373,27 @@ def build_parser() -> argparse.ArgumentParser:
                        "finetuned.pt")
     which.add_argument("--model", metavar="NAME@ALIAS", help="a registered policy, e.g. diwa-open_drawer@champion")
     p.add_argument("--skill", required=True, help="the skill whose starts and success the episodes use")
-    p.add_argument("--episodes", type=int, default=5, metavar="N", help="episodes to run (default 5)")
-    p.add_argument("--start-seed", type=int, metavar="K", help="seed of the first episode, episode i uses K+i "
-                   "(default: random, printed)")
-    p.add_argument("--video", metavar="OUT", help="write the episodes as a video, OUT.gif or OUT.mp4")
-    p.add_argument("--record", type=int, metavar="N", help=f"episodes in the video, the first N (default: all, at most "
-                   f"{RECORD_AT_MOST}: a frame at scale 4 is 0.4 MB in memory)")
-    p.add_argument("--cameras", nargs="+", metavar="CAMERA", help="cameras side by side in the video, left to right "
-                   "(default: every camera the env declares; PlayTable: static_cam gripper_cam)")
-    p.add_argument("--scale", type=int, default=4, metavar="N", help="upscale each rendered pixel to NxN in the "
-                   "video (default 4)")
-    p.add_argument("--fps", type=float, default=25.0, help="video frames per second (default 25, real time)")
+    _add_watch_arguments(p)
     p.add_argument("--mlflow", action="store_true", help="log the outcome and the video to a new MLflow run")
-    p.add_argument("--world-model", metavar="PATH", help="the world model (default: data/world_model.pt beside "
-                   "the params file)")
     p.add_argument("--params", default="params.yaml", help="params file for env, evaluate.max_steps, "
                    "evaluate.num_envs, tracking and device (default params.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a param, e.g. --set evaluate.max_steps=40 (repeatable)")
     p.set_defaults(func=cmd_rollout)
+    p = sub.add_parser("instruct", help=cmd_instruct.__doc__, description=cmd_instruct.__doc__)
+    p.add_argument("instruction", help='what the robot should do, e.g. "open the drawer"')
+    p.add_argument("--skill", help="run on this skill's starts and success (default: the skill the instruction asks "
+                   "for)")
+    _add_watch_arguments(p)
+    p.add_argument("--min-similarity", type=float, metavar="COS", help="refuse an instruction farther than this "
+                   "cosine from every known phrasing (default: diwa.language.instruct.MIN_SIMILARITY)")
+    p.add_argument("--planner", metavar="PATH", help="the planner (default: data/language/planner.pt beside the params "
+                   "file)")
+    p.add_argument("--params", default="params.yaml", help="params file for env, evaluate, language and device "
+                   "(default params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a param, e.g. --set language.guidance=2 (repeatable)")
+    p.set_defaults(func=cmd_instruct)
     from diwa.cli_orchestration import add_subcommands
 
     add_subcommands(sub)

@@ -406,7 +406,7 @@ class LanguageConfig(_Section):
     plan_state_dim: int = Field(2, ge=1, description="Principal components of the features a plan's states keep.")
     backbone: Literal["transformer", "unet"] = Field("transformer", description="Plan denoiser: a transformer "
                                                      "decoder, or LAD's temporal U-Net with cross-attention.")
-    model_dim: int = Field(64, ge=8, description="Token width of the transformer denoiser.")
+    model_dim: int = Field(128, ge=8, description="Token width of the transformer denoiser.")
     layers: int = Field(2, ge=1, description="Decoder layers of the transformer denoiser.")
     unet_dims: Layers = Field([64, 128], description="Channels per level of the U-Net denoiser.")
     instruction: Literal["projected", "tokens"] = Field("projected", description="What the planner cross-attends "
@@ -425,7 +425,7 @@ class LanguageConfig(_Section):
     lr_final: float = Field(1e-5, ge=0.0, description="Learning rate at the end of the cosine schedule.")
     weight_decay: float = Field(1e-6, ge=0.0, description="AdamW weight decay.")
     batch: int = Field(256, ge=1, description="Samples per batch.")
-    epochs: int = Field(1200, ge=1, description="Training epochs over the pooled demos.")
+    epochs: int = Field(600, ge=1, description="Training epochs over the pooled demos.")
     ema_decay: float = Field(0.995, ge=0.0, lt=1.0, description="EMA decay of the weights.")
     baseline_epochs: int = Field(200, ge=1, description="Epochs of the plan-free baseline (the policy section's "
                                  "network with the instruction's embedding as extra conditioning).")
