@@ -230,7 +230,7 @@ stages:
     cmd: python -m stages.gate
     deps:
       - data/metrics/gate
-      - src/diwa/evaluation/fidelity.py
+      - src/diwa/evaluation/gate.py
       - stages/gate.py
     params:
       - demos.skills

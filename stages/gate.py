@@ -11,7 +11,7 @@ from typing import Any, Sequence
 from diwa import paths
 from diwa.config import load_stage_params
 from diwa.errors import DataError
-from diwa.evaluation.fidelity import pooled
+from diwa.evaluation.gate import pooled
 from diwa.tracking import stage_run
 from stages.common import parse_args, read_metrics, repo_root, run_main, write_json
 

@@ -6,7 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from diwa.evaluation.fidelity import chunk_fidelity, ordering, pooled, prior_chunk_fidelity
+from diwa.evaluation.fidelity import chunk_fidelity, ordering, prior_chunk_fidelity
+from diwa.evaluation.gate import pooled
 from diwa.world_model.dynamics import chunk_windows
 
 CHUNK = 2

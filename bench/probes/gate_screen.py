@@ -20,7 +20,7 @@ import torch
 
 from bench.probes.common import cell
 from diwa.config import load_stage_params
-from diwa.evaluation.fidelity import pooled
+from diwa.evaluation.gate import pooled
 from diwa.world_model.dynamics import dynamics_checkpoint
 from stages.common import repo_root
 from stages.diagnose_imagination import SECTIONS, diagnose_skill
