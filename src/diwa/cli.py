@@ -176,15 +176,13 @@ def _check_watch_arguments(args: argparse.Namespace) -> None:
 def cmd_rollout(args: argparse.Namespace) -> None:
     """Run a policy in the real simulator: success per episode, its Wilson interval, a video of both cameras."""
     import secrets
-    import tempfile
 
     from diwa import paths
     from diwa.config import load_stage_params, resolve_device
-    from diwa.errors import ConfigError
     from diwa.evaluation import watch
-    from diwa.evaluation.video import check_video_path, write_video
+    from diwa.evaluation.video import check_video_path
     from diwa.policy import load_policy
-    from diwa.tracking import log_rollout, tracking_uri
+    from diwa.tracking import tracking_uri
 
     _check_watch_arguments(args)
     video = check_video_path(args.video) if args.video else None
@@ -221,27 +219,9 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     result = watch.watch_policy(envs, policy, featurizer, skill=args.skill, start_seed=start, episodes=args.episodes,
                                 max_steps=params.evaluate.max_steps, cameras=cameras, record=record,
                                 known_cameras=spec.cameras)
-    for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
-        print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
-    summary = result.summary()
-    print(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f}, "
-          f"95% CI [{summary['ci_low']:.2f}, {summary['ci_high']:.2f}]")
-    with tempfile.TemporaryDirectory() as tmp:
-        out = video or Path(tmp) / "rollout.gif"  # --mlflow without --video logs a GIF
-        if render:
-            frames = watch.episodes_video(result, scale=args.scale, pause=max(1, round(args.fps / 2)))  # (T, H, W, 3)
-            write_video(frames, out, args.fps)
-            if video is not None:
-                print(f"video: {video} ({record} episode(s), {len(frames)} frames of {frames.shape[2]}x"
-                      f"{frames.shape[1]}, {' | '.join(cameras)})")
-        if args.mlflow:
-            run_params = {"policy": source, "skill": args.skill, "start_seed": start, "episodes": args.episodes,
-                          "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
-            episodes = {"seeds": result.seeds, "successes": result.successes, "lengths": result.lengths}
-            run_id = log_rollout(root, params.tracking, skill=args.skill, params=run_params, metrics=summary,
-                                 episodes=episodes, files=[out])
-            print(f"MLflow run {run_id} (rollout@{args.skill}, experiment {params.tracking.experiment!r})")
-
+    run_params = {"policy": source, "skill": args.skill, "start_seed": start, "episodes": args.episodes,
+                  "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
+    _report_episodes(args, result, root, params.tracking, args.skill, run_params, cameras, record)
 
 def cmd_instruct(args: argparse.Namespace) -> None:
     """Give the language planner an instruction: the skill it asks for, success per episode, optionally a video."""
@@ -255,8 +235,7 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     from diwa.errors import ConfigError
     from diwa.evaluation import watch
     from diwa.evaluation.rollout import evaluate_policy
-    from diwa.evaluation.stats import success_summary
-    from diwa.evaluation.video import check_video_path, write_video
+    from diwa.evaluation.video import check_video_path
     from diwa.guards import read_checkpoint
     from diwa.language.encoder import embed, load_encoder
     from diwa.language.flat import InstructionProjection
@@ -271,7 +250,7 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     video = check_video_path(args.video) if args.video else None
     if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
         torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
-    params = load_stage_params(args.params, ["env", "evaluate", "language"], args.overrides)
+    params = load_stage_params(args.params, ["env", "evaluate", "language", "tracking"], args.overrides)
     root, cfg, device = Path(args.params).resolve().parent, params.language, resolve_device(params.device)
     planner_path = Path(args.planner) if args.planner else root / paths.PLANNER
     checkpoint = read_checkpoint(planner_path, made_by="train_planner")
@@ -286,7 +265,7 @@ def cmd_instruct(args: argparse.Namespace) -> None:
         raise ConfigError(f"--skill: the planner knows {', '.join(skills)}, not {skill!r}")
     print(f"{text!r} -> {match.skill} (closest known instruction {match.closest!r}, cosine {match.similarity:.2f})"
           + (f"; run on {skill} (--skill)" if args.skill else ""), flush=True)
-    render = video is not None
+    render = video is not None or args.mlflow
     spec = watch.skill_env_spec(params.env, skill, render, key="--skill")
     cameras = args.cameras or list(spec.cameras)
     if render:
@@ -306,15 +285,39 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     result = evaluate_policy(envs, act, featurizer, skill=skill, start_seeds=[start + i for i in range(args.episodes)],
                              max_steps=params.evaluate.max_steps, execute=cfg.execute, render_episodes=record,
                              camera=cameras if render else ())
+    run_params = {"instruction": text, "planner": str(planner_path), "skill": skill, "start_seed": start,
+                  "episodes": args.episodes, "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
+    _report_episodes(args, result, root, params.tracking, skill, run_params, cameras, record)
+
+def _report_episodes(args: argparse.Namespace, result, root: Path, tracking, skill: str, run_params: dict,
+                     cameras: list[str], record: int) -> None:
+    """Print each episode and the success rate with its Wilson interval; write --video; with --mlflow log a run
+    (its video, a GIF when --video is not given)."""
+    import tempfile
+
+    from diwa.evaluation import watch
+    from diwa.evaluation.video import write_video
+    from diwa.tracking import log_rollout
+
     for seed, ok, length in zip(result.seeds, result.successes, result.lengths):
         print(f"  seed {seed}: {'success' if ok else 'failure'} in {length} steps")
-    summary = success_summary(result.successes, result.lengths)
+    summary = result.summary()
     print(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f}, "
           f"95% CI [{summary['ci_low']:.2f}, {summary['ci_high']:.2f}]")
-    if video is not None:
-        frames = watch.episodes_video(result, scale=args.scale, pause=max(1, round(args.fps / 2)))  # (T, H, W, 3)
-        write_video(frames, video, args.fps)
-        print(f"video: {video} ({record} episode(s), {len(frames)} frames, {' | '.join(cameras)})")
+    video = Path(args.video) if args.video else None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = video or Path(tmp) / "rollout.gif"  # --mlflow without --video logs a GIF
+        if record:
+            frames = watch.episodes_video(result, scale=args.scale, pause=max(1, round(args.fps / 2)))  # (T, H, W, 3)
+            write_video(frames, out, args.fps)
+            if video is not None:
+                print(f"video: {video} ({record} episode(s), {len(frames)} frames of {frames.shape[2]}x"
+                      f"{frames.shape[1]}, {' | '.join(cameras)})")
+        if args.mlflow:
+            episodes = {"seeds": result.seeds, "successes": result.successes, "lengths": result.lengths}
+            run_id = log_rollout(root, tracking, skill=skill, params=run_params, metrics=summary, episodes=episodes,
+                                 files=[out] if record else [])
+            print(f"MLflow run {run_id} (rollout@{skill}, experiment {tracking.experiment!r})")
 
 
 def _add_watch_arguments(p: argparse.ArgumentParser) -> None:
@@ -393,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default params.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a param, e.g. --set language.guidance=2 (repeatable)")
+    p.add_argument("--mlflow", action="store_true", help="log the outcome and the video to a new MLflow run")
     p.set_defaults(func=cmd_instruct)
     from diwa.cli_orchestration import add_subcommands
 
