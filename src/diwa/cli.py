@@ -271,6 +271,9 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     if render:
         watch.check_cameras(spec.cameras, cameras, key="--cameras")
     featurizer = watch.load_featurizer(args.world_model or root / paths.WORLD_MODEL, device)
+    if checkpoint["feature_dim"] != featurizer.feat_dim:
+        raise ConfigError(f"{planner_path} reads features of size {checkpoint['feature_dim']} but the world model "
+                          f"gives {featurizer.feat_dim}: a planner of another world model")
     envs = watch.make_envs(spec, params.env, skill, list(featurizer.model.obs_shapes),
                            min(params.evaluate.num_envs, args.episodes))
     start = args.start_seed if args.start_seed is not None else secrets.randbelow(1_000_000)
@@ -288,6 +291,7 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     run_params = {"instruction": text, "planner": str(planner_path), "skill": skill, "start_seed": start,
                   "episodes": args.episodes, "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
     _report_episodes(args, result, root, params.tracking, skill, run_params, cameras, record)
+
 
 def _report_episodes(args: argparse.Namespace, result, root: Path, tracking, skill: str, run_params: dict,
                      cameras: list[str], record: int) -> None:
