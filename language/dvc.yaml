@@ -24,7 +24,7 @@ stages:
   train_planner:  # LAD: one language-conditioned latent planner for every skill, on all skills' encoded demos
     wdir: ..
     cmd: python -m stages.train_planner
-    meta: {cost_s: 5200}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
+    meta: {cost_s: 8200}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/language/instructions.npz
       - data/latents
