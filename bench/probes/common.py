@@ -1,4 +1,5 @@
-"""What the probes share: validation starts that never touch the evaluation ones, policy paths, number cells."""
+"""What the probes share: validation starts that never touch the evaluation ones, policy paths, number cells, the
+base policy's real episodes."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -66,3 +67,21 @@ def open_probe(args: Any, starts: int, sections: Sequence[str] = ()) -> Probe:
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     return Probe(params, root, seed, seeds, cfg, Featurizer(model, device), env_cfg)
+
+
+def base_episodes(probe: Probe, skill: str) -> tuple[Any, Any, Any]:
+    """The probe seed's base policy of `skill` for real from every validation start, torch seeded by the probe's
+    seed (as the gate runs it): (the env spec, the policy, its EvalResult)."""
+    from diwa.evaluation.rollout import evaluate_policy, numpy_act
+    from diwa.policy import load_policy
+    from stages.common import make_env, skill_spec
+
+    params, featurizer = probe.params, probe.featurizer
+    spec = skill_spec(params.env.name, skill)
+    envs = [make_env(spec, probe.env_cfg, skill=skill) for _ in range(params.evaluate.num_envs)]
+    policy = load_policy(str(probe.root / paths.policy(skill, probe.seed, "base")), featurizer.device,
+                         made_by="pretrain_policy")
+    torch.manual_seed(probe.seed)
+    result = evaluate_policy(envs, numpy_act(policy.act_batch, featurizer.device), featurizer, skill=skill,
+                             start_seeds=probe.seeds, max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
+    return spec, policy, result

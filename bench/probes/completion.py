@@ -18,15 +18,13 @@ import argparse
 import numpy as np
 import torch
 
-from bench.probes.common import open_probe
+from bench.probes.common import base_episodes, open_probe
 from bench.probes.contact import replay_outcome
 from diwa import paths
 from diwa.envs.layout import SCENE_INDEX
 from diwa.envs.skills import DRAWER_DELTA, SLIDER_DELTA
-from diwa.evaluation.rollout import evaluate_policy, numpy_act
-from diwa.policy import load_policy
 from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
-from stages.common import make_env, repo_root, skill_spec
+from stages.common import repo_root
 
 MOVES = {"open_drawer": ("drawer", DRAWER_DELTA), "close_drawer": ("drawer", DRAWER_DELTA),
          "move_slider_left": ("slider", SLIDER_DELTA), "move_slider_right": ("slider", SLIDER_DELTA)}
@@ -48,14 +46,7 @@ def main() -> None:
     scene = state_slices({k: featurizer.model.obs_shapes[k][0] for k in keys}, keys)["scene"]
     for skill in args.skills:
         variable, delta = MOVES[skill]
-        spec = skill_spec(params.env.name, skill)
-        envs = [make_env(spec, probe.env_cfg, skill=skill) for _ in range(params.evaluate.num_envs)]
-        policy = load_policy(str(probe.root / paths.policy(skill, probe.seed, "base")), featurizer.device,
-                             made_by="pretrain_policy")
-        torch.manual_seed(probe.seed)
-        result = evaluate_policy(envs, numpy_act(policy.act_batch, featurizer.device), featurizer, skill=skill,
-                                 start_seeds=probe.seeds, max_steps=params.evaluate.max_steps,
-                                 execute=policy.cfg.execute)
+        spec, policy, result = base_episodes(probe, skill)
         progress, claims = [], []
         for obs, actions, ok in zip(result.observations, result.actions, result.successes):
             if ok:

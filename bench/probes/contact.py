@@ -28,17 +28,12 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from bench.probes.common import validation_seeds
+from bench.probes.common import base_episodes, open_probe
 from diwa import paths
-from diwa.config import load_stage_params, resolve_device
 from diwa.envs import oracle_keys
-from diwa.evaluation.rollout import evaluate_policy, numpy_act
 from diwa.imagination.support import SuccessSupport
-from diwa.policy import load_policy
 from diwa.world_model.dynamics import chunk_windows, load_dynamics, stack_state, state_slices
-from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import demo_success_positions, make_env, repo_root, skill_spec
+from stages.common import demo_success_positions, repo_root, skill_spec
 
 
 def shrinkage(dynamics, states: torch.Tensor, actions: torch.Tensor, after: torch.Tensor, scene: slice,
@@ -101,14 +96,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    root = repo_root()
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination", "gate"])
-    seed = params.seeds[0] if args.seed is None else args.seed
-    starts = validation_seeds(params.evaluate, args.start_seed, args.episodes)
-    device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
-    featurizer = Featurizer(model, device)
+    probe = open_probe(args, args.episodes, sections=["gate"])
+    params, root, model = probe.params, probe.root, probe.featurizer.model
     dynamics, keys = load_dynamics(args.dynamics or str(root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
     slices = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)
     scene = slices["scene"]
@@ -117,15 +106,10 @@ def main() -> None:
     event_size = params.gate.event_fraction * (first.high - first.low)[scene]  # (K,) as diagnose_imagination's
     means: dict[str, list[np.ndarray]] = {"open": [], "anchored": []}
     for skill in args.skills or params.demos.skills:
-        spec = skill_spec(params.env.name, skill)
-        if oracle_keys(spec) != ("scene",):
-            raise SystemExit(f"{skill}: the probe reads the oracle's scene from the state; it reads {oracle_keys(spec)}")
-        env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
-        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(params.evaluate.num_envs)]
-        policy = load_policy(str(root / paths.policy(skill, seed, "base")), device, made_by="pretrain_policy")
-        torch.manual_seed(seed)
-        result = evaluate_policy(envs, numpy_act(policy.act_batch, device), featurizer, skill=skill, start_seeds=starts,
-                                 max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
+        if oracle_keys(skill_spec(params.env.name, skill)) != ("scene",):
+            raise SystemExit(f"{skill}: the probe reads the oracle's scene from the state; it reads "
+                             f"{oracle_keys(skill_spec(params.env.name, skill))}")
+        spec, policy, result = base_episodes(probe, skill)
         execute = policy.cfg.execute
         states = [stack_state(o, keys) for o in result.observations]  # (L+1, S) each
         first_states, chunks, frames = chunk_windows(states, result.actions, execute, stride=execute)  # executed chunks

@@ -25,17 +25,11 @@ from sklearn.model_selection import StratifiedKFold, cross_val_predict
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from bench.probes.common import validation_seeds
+from bench.probes.common import base_episodes, open_probe
 from bench.probes.contact import replayed_chunks
 from diwa import paths
-from diwa.config import load_stage_params, resolve_device
-from diwa.evaluation.rollout import evaluate_policy, numpy_act
-from diwa.policy import load_policy
 from diwa.world_model.dynamics import load_dynamics, stack_state, state_slices
-from diwa.world_model.featurizer import Featurizer
-from diwa.world_model.train import load_world_model
-from stages.common import make_env, repo_root, skill_spec
-
+from stages.common import repo_root
 
 def imagined_success_state(dynamics, real: torch.Tensor, actions: np.ndarray, execute: int, success,
                            scene: slice) -> np.ndarray | None:
@@ -70,24 +64,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    root = repo_root()
-    params = load_stage_params(args.params, ["env", "demos", "evaluate", "imagination", "gate"])
-    starts = validation_seeds(params.evaluate, args.start_seed, args.episodes)
-    device = resolve_device(params.device)
-    model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
-    featurizer = Featurizer(model, device)
-    dynamics, keys = load_dynamics(args.dynamics or str(root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
+    probe = open_probe(args, args.episodes)
+    params, model = probe.params, probe.featurizer.model
+    dynamics, keys = load_dynamics(args.dynamics or str(probe.root / paths.DYNAMICS), "cpu", made_by="train_dynamics")
     scene = state_slices({k: model.obs_shapes[k][0] for k in keys}, keys)["scene"]
     rows, labels, skill_ids = [], [], []
     for i, skill in enumerate(params.demos.skills):
-        spec = skill_spec(params.env.name, skill)
-        env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
-        envs = [make_env(spec, env_cfg, skill=skill) for _ in range(params.evaluate.num_envs)]
-        policy = load_policy(str(root / paths.policy(skill, params.seeds[0], "base")), device, made_by="pretrain_policy")
-        torch.manual_seed(params.seeds[0])
-        result = evaluate_policy(envs, numpy_act(policy.act_batch, device), featurizer, skill=skill, start_seeds=starts,
-                                 max_steps=params.evaluate.max_steps, execute=policy.cfg.execute)
+        spec, policy, result = base_episodes(probe, skill)
         kept = 0
         for obs, actions, ok in zip(result.observations, result.actions, result.successes):
             row = imagined_success_state(dynamics, torch.from_numpy(stack_state(obs, keys)), actions,

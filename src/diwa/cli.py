@@ -221,7 +221,7 @@ def cmd_rollout(args: argparse.Namespace) -> None:
                                 known_cameras=spec.cameras)
     run_params = {"policy": source, "skill": args.skill, "start_seed": start, "episodes": args.episodes,
                   "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
-    _report_episodes(args, result, root, params.tracking, args.skill, run_params, cameras, record)
+    _report_episodes(args, result, root, params.tracking, args.skill, run_params, cameras, record, video)
 
 def cmd_instruct(args: argparse.Namespace) -> None:
     """Give the language planner an instruction: the skill it asks for, success per episode, optionally a video."""
@@ -290,11 +290,11 @@ def cmd_instruct(args: argparse.Namespace) -> None:
                              camera=cameras if render else ())
     run_params = {"instruction": text, "planner": str(planner_path), "skill": skill, "start_seed": start,
                   "episodes": args.episodes, "max_steps": params.evaluate.max_steps, "cameras": ",".join(cameras)}
-    _report_episodes(args, result, root, params.tracking, skill, run_params, cameras, record)
+    _report_episodes(args, result, root, params.tracking, skill, run_params, cameras, record, video)
 
 
 def _report_episodes(args: argparse.Namespace, result, root: Path, tracking, skill: str, run_params: dict,
-                     cameras: list[str], record: int) -> None:
+                     cameras: list[str], record: int, video: Path | None) -> None:
     """Print each episode and the success rate with its Wilson interval; write --video; with --mlflow log a run
     (its video, a GIF when --video is not given)."""
     import tempfile
@@ -308,7 +308,6 @@ def _report_episodes(args: argparse.Namespace, result, root: Path, tracking, ski
     summary = result.summary()
     print(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f}, "
           f"95% CI [{summary['ci_low']:.2f}, {summary['ci_high']:.2f}]")
-    video = Path(args.video) if args.video else None
     with tempfile.TemporaryDirectory() as tmp:
         out = video or Path(tmp) / "rollout.gif"  # --mlflow without --video logs a GIF
         if record:
