@@ -16,9 +16,8 @@ filtered by the RSSM posterior, the classifier and the success support, then res
 Linear/GRUCell shapes is printed beside it as a check), the achieved FLOP/s, and that rate as a
 fraction of float32 torch.mm measured in the same run: a workload-sized (envs x 512) @ (512 x 256)
 and a 1024^3 one (peak: the best of one measurement before the rows and one after each).
-`--mish rational` times the same loop with every nn.Mish computed as x*n/(n+2), n = e^x(e^x+2): one exp
-instead of exp, log1p and tanh, within 1e-6 of torch's but not bit-identical (a what-if: the DAG keeps
-torch's). Not a test.
+`--mish torch` times the same loop with torch's F.mish in place of diwa.nn.mish (the DAG's: x*n/(n+2),
+n = e^x(e^x+2), one exp instead of torch's exp, log1p and tanh): the before of that change. Not a test.
 """
 from __future__ import annotations
 
@@ -27,6 +26,7 @@ import time
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -34,6 +34,7 @@ from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
 from diwa.imagination import DreamEnv, StateDreamEnv
 from diwa.imagination.support import SuccessSupport
+from diwa.nn import Mish
 from diwa.policy import build_policy
 from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
 from diwa.rl.ppo import DiffusionPPO
@@ -41,13 +42,6 @@ from diwa.world_model.dynamics import ChunkDynamics
 from diwa.world_model.train import build_world_model
 
 ACTION_DIM = 7
-
-
-def rational_mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish, x * tanh(softplus(x)), as x * n / (n + 2) with n = e^x (e^x + 2); above 20 it is x."""
-    e = torch.exp(x.clamp(max=20.0))
-    n = e * (e + 2.0)  # (1 + e^x)^2 - 1
-    return x * n / (n + 2.0)
 
 
 def _sync(device: torch.device) -> None:
@@ -114,11 +108,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (0: torch's choice); 1 by default, as intra-op threads on a shared, "
                              "loaded CPU wait on each other at every small op")
-    parser.add_argument("--mish", choices=["torch", "rational"], default="torch",
-                        help="torch's Mish (what the DAG runs) or rational_mish in every nn.Mish (a what-if)")
+    parser.add_argument("--mish", choices=["diwa", "torch"], default="diwa",
+                        help="diwa.nn.mish (what the DAG runs) or torch's F.mish in every diwa Mish (the before)")
     args = parser.parse_args()
-    if args.mish == "rational":
-        nn.Mish.forward = lambda self, x: rational_mish(x)  # this process only
+    if args.mish == "torch":
+        Mish.forward = lambda self, x: F.mish(x)  # this process only
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     params = load_stage_params(args.params, ["world_model", "policy", "classifier", "imagination", "finetune",

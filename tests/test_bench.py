@@ -172,11 +172,3 @@ def test_imagined_outcome_keeps_the_first_imagined_success_and_scores_separable_
     ok = X[:, 0] + 0.3 * rng.normal(size=200) > -0.5
     assert all(auc > 0.9 for auc, _ in separability(X, ok).values())
     assert all(abs(auc - 0.5) < 0.15 for auc, _ in separability(X, rng.random(200) < 0.7).values())
-
-
-def test_the_rational_mish_matches_torchs_to_float_noise() -> None:
-    from bench.imagination import rational_mish
-
-    x = torch.cat([torch.linspace(-30, 30, 4001), torch.randn(4000) * 3])
-    torch.testing.assert_close(rational_mish(x), torch.nn.functional.mish(x), rtol=1e-5, atol=2e-6)
-    assert torch.equal(rational_mish(torch.tensor([25.0, 100.0])), torch.tensor([25.0, 100.0]))  # x above 20

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from diwa.nn import Mish
 from diwa.policy.backbones import ConvBlock, FiLMResBlock, TimeEmbedding, _groups
 from diwa.policy.normalizer import MinMaxNormalizer, StandardNormalizer
 from diwa.policy.schedule import NoiseSchedule, ddim_timesteps
@@ -52,7 +53,7 @@ class PlanUNet(nn.Module):
                  time_dim: int) -> None:
         super().__init__()
         self.time = TimeEmbedding(time_dim)
-        self.state = nn.Sequential(nn.Linear(state_dim, 128), nn.Mish(), nn.Linear(128, 128))
+        self.state = nn.Sequential(nn.Linear(state_dim, 128), Mish(), nn.Linear(128, 128))
         film = time_dim + 128 + text_dim
         dims = list(dims)
         self.down, self.down_attn, self.downsample = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()

@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from diwa.nn import Mish
+
 if TYPE_CHECKING:
     from diwa.config import PolicyConfig
 
@@ -35,7 +37,7 @@ class TimeEmbedding(nn.Module):
         if dim % 2:
             raise ValueError(f"time embedding size must be even, got {dim}")
         self.dim = dim
-        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), Mish(), nn.Linear(2 * dim, dim))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         return self.mlp(sinusoidal_embedding(t, self.dim))
@@ -49,7 +51,7 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int) -> None:
         super().__init__()
-        self.body = nn.Sequential(nn.Mish(), nn.Linear(in_dim, out_dim), nn.Mish(), nn.Linear(out_dim, out_dim))
+        self.body = nn.Sequential(Mish(), nn.Linear(in_dim, out_dim), Mish(), nn.Linear(out_dim, out_dim))
         self.skip = nn.Identity() if in_dim == out_dim else nn.Linear(in_dim, out_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -63,7 +65,7 @@ class ResidualMLP(nn.Module):
         super().__init__()
         self.inp = nn.Linear(in_dim, hidden[0])
         self.blocks = nn.Sequential(*[ResidualBlock(a, b) for a, b in pairwise(hidden)])
-        self.out = nn.Sequential(nn.Mish(), nn.Linear(hidden[-1], out_dim))
+        self.out = nn.Sequential(Mish(), nn.Linear(hidden[-1], out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(self.blocks(self.inp(x)))
@@ -95,7 +97,7 @@ class ConvBlock(nn.Sequential):
 
     def __init__(self, in_ch: int, out_ch: int, kernel: int = 3) -> None:
         super().__init__(nn.Conv1d(in_ch, out_ch, kernel, padding=kernel // 2), nn.GroupNorm(_groups(out_ch), out_ch),
-                         nn.Mish())
+                         Mish())
 
 
 class FiLMResBlock(nn.Module):
@@ -104,7 +106,7 @@ class FiLMResBlock(nn.Module):
     def __init__(self, in_ch: int, out_ch: int, film_dim: int, kernel: int = 3) -> None:
         super().__init__()
         self.block1, self.block2 = ConvBlock(in_ch, out_ch, kernel), ConvBlock(out_ch, out_ch, kernel)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(film_dim, 2 * out_ch))
+        self.film = nn.Sequential(Mish(), nn.Linear(film_dim, 2 * out_ch))
         self.skip = nn.Conv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,7 @@ from torch import nn
 
 from diwa.config import FinetuneConfig
 from diwa.guards import check_finite_loss
-from diwa.nn import mlp
+from diwa.nn import Mish, mlp
 from diwa.policy.diffusion import DiffusionPolicy
 
 NAME = "fine-tuning"  # how a NaN/Inf loss names this training
@@ -39,7 +39,7 @@ class Critic(nn.Module):
 
     def __init__(self, in_dim: int, hidden: list[int]) -> None:
         super().__init__()
-        self.net = mlp(in_dim, hidden, 1, act=nn.Mish)
+        self.net = mlp(in_dim, hidden, 1, act=Mish)
 
     def forward(self, cond_n: torch.Tensor) -> torch.Tensor:
         """Values (B,) of normalised conditions (B, To*D)."""
