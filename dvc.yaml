@@ -64,7 +64,7 @@ stages:
     cmd: python -m stages.train_world_model
     meta: {cost_s: 630}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
       - src/diwa/world_model
       - src/diwa/data/sequences.py
@@ -86,7 +86,7 @@ stages:
     cmd: python -m stages.train_dynamics
     meta: {cost_s: 280}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/play.hdf5
       - src/diwa/world_model/dynamics.py
       - src/diwa/data/sequences.py
@@ -111,7 +111,7 @@ stages:
     do:
       cmd: python -m stages.encode_demos --skill ${item}
       deps:
-        - src/diwa/nn.py  # the MLP builder and the Mish of every network
+        - src/diwa/nn.py  # the MLP builder of every network
         - data/world_model.pt
         - data/demos/${item}.hdf5
         - src/diwa/world_model
@@ -128,7 +128,7 @@ stages:
     cmd: python -m stages.encode_play
     deps:
       - data/env.json  # the env module and its packages (env_info)
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/play.hdf5
       - src/diwa/world_model
@@ -149,7 +149,7 @@ stages:
       meta: {cost_s: 45}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
       deps:
         - data/env.json  # the env module and its packages (env_info)
-        - src/diwa/nn.py  # the MLP builder and the Mish of every network
+        - src/diwa/nn.py  # the MLP builder of every network
         - data/world_model.pt
         - data/demos/${item}.hdf5
         - data/latents/${item}.hdf5
@@ -176,7 +176,6 @@ stages:
     meta: {cost_s: 45}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/latents/${item.skill}.hdf5
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
       - src/diwa/policy
       - stages/pretrain_policy.py
     params:
@@ -199,7 +198,7 @@ stages:
     meta: {cost_s: 50}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/dynamics.pt
       - data/reward/${item.skill}.pt
@@ -248,7 +247,7 @@ stages:
     meta: {cost_s: 290}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/dynamics.pt
       - data/reward/${item.skill}.pt
@@ -282,7 +281,7 @@ stages:
     cmd: python -m stages.evaluate --skill ${item.skill} --seed ${item.seed}
     deps:
       - data/env.json  # the env module and its packages (env_info)
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/policy/${item.skill}/seed${item.seed}/finetuned.pt
@@ -315,7 +314,7 @@ stages:
     meta: {cost_s: 100}  # expected seconds (DVC ignores meta): the flow starts the longest chain first
     deps:
       - data/env.json  # the env module and its packages (env_info)
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
+      - src/diwa/nn.py  # the MLP builder of every network
       - data/world_model.pt
       - data/policy/${item.skill}/seed${item.seed}/base.pt
       - data/metrics/eval/${item.skill}/seed${item.seed}.json

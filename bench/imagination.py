@@ -16,7 +16,7 @@ filtered by the RSSM posterior, the classifier and the success support, then res
 Linear/GRUCell shapes is printed beside it as a check), the achieved FLOP/s, and that rate as a
 fraction of float32 torch.mm measured in the same run: a workload-sized (envs x 512) @ (512 x 256)
 and a 1024^3 one (peak: the best of one measurement before the rows and one after each).
-`--mish torch` times the same loop with torch's F.mish in place of diwa.nn.mish (the DAG's: x*n/(n+2),
+`--mish torch` times the same loop with torch's F.mish in place of diwa's mish (diwa.policy.backbones, the DAG's: x*n/(n+2),
 n = e^x(e^x+2), one exp instead of torch's exp, log1p and tanh): the before of that change. Not a test.
 """
 from __future__ import annotations
@@ -34,8 +34,8 @@ from diwa.config import load_stage_params, resolve_device
 from diwa.envs.playtable import PROPRIO_DIM, SCENE_DIM
 from diwa.imagination import DreamEnv, StateDreamEnv
 from diwa.imagination.support import SuccessSupport
-from diwa.nn import Mish
 from diwa.policy import build_policy
+from diwa.policy.backbones import Mish
 from diwa.reward.classifier import build_classifier, classifier_reward, decoded_view
 from diwa.rl.ppo import DiffusionPPO
 from diwa.world_model.dynamics import ChunkDynamics
@@ -109,7 +109,7 @@ def main() -> None:
                         help="torch CPU threads (0: torch's choice); 1 by default, as intra-op threads on a shared, "
                              "loaded CPU wait on each other at every small op")
     parser.add_argument("--mish", choices=["diwa", "torch"], default="diwa",
-                        help="diwa.nn.mish (what the DAG runs) or torch's F.mish in every diwa Mish (the before)")
+                        help="diwa's mish (what the DAG runs) or torch's F.mish in every diwa Mish (the before)")
     args = parser.parse_args()
     if args.mish == "torch":
         Mish.forward = lambda self, x: F.mish(x)  # this process only

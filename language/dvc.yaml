@@ -28,7 +28,6 @@ stages:
     deps:
       - data/language/instructions.npz
       - data/latents
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
       - src/diwa/language/planner.py
       - src/diwa/language/train.py
       - src/diwa/language/flat.py  # the instruction projection (language.instruction: projected)
@@ -177,7 +176,6 @@ stages:
       - src/diwa/envs
       - src/diwa/evaluation
       - src/diwa/language
-      - src/diwa/nn.py  # the MLP builder and the Mish of every network
       - src/diwa/policy
       - src/diwa/world_model
       - stages/evaluate_language.py

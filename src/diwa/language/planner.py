@@ -19,8 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from diwa.nn import Mish
-from diwa.policy.backbones import ConvBlock, FiLMResBlock, TimeEmbedding, _groups
+from diwa.policy.backbones import ConvBlock, FiLMResBlock, Mish, TimeEmbedding, _groups
 from diwa.policy.normalizer import MinMaxNormalizer, StandardNormalizer
 from diwa.policy.schedule import NoiseSchedule, ddim_timesteps
 

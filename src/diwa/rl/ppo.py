@@ -19,7 +19,8 @@ from torch import nn
 
 from diwa.config import FinetuneConfig
 from diwa.guards import check_finite_loss
-from diwa.nn import Mish, mlp
+from diwa.nn import mlp
+from diwa.policy.backbones import Mish
 from diwa.policy.diffusion import DiffusionPolicy
 
 NAME = "fine-tuning"  # how a NaN/Inf loss names this training
