@@ -72,6 +72,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - world_model
     outs:
       - data/world_model.pt
@@ -94,6 +95,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - dynamics
       - policy.execute
       - world_model.val_fraction
@@ -118,6 +120,7 @@ stages:
         - stages/encode_demos.py
       params:
         - device
+        - matmul_precision
       outs:
         - data/latents/${item}.hdf5
       metrics:
@@ -135,6 +138,7 @@ stages:
       - stages/encode_play.py
     params:
       - device
+      - matmul_precision
       - env.name  # which observations the env's oracles read, kept beside the features
     outs:
       - data/latents/play.hdf5
@@ -160,6 +164,7 @@ stages:
       params:
         - seed
         - device
+        - matmul_precision
         - demos.max_steps
         - classifier
       outs:
@@ -180,6 +185,7 @@ stages:
       - stages/pretrain_policy.py
     params:
       - device
+      - matmul_precision
       - policy
     outs:
       - data/policy/${item.skill}/seed${item.seed}/base.pt
@@ -215,6 +221,7 @@ stages:
       - stages/common.py
     params:
       - device
+      - matmul_precision
       - env
       - imagination
       - evaluate.max_steps
@@ -263,6 +270,7 @@ stages:
       - stages/common.py
     params:
       - device
+      - matmul_precision
       - imagination
       - finetune
     outs:
@@ -299,6 +307,7 @@ stages:
       - stages/common.py
     params:
       - device
+      - matmul_precision
       - env
       - imagination
       - evaluate
@@ -326,6 +335,7 @@ stages:
       - stages/finetune_online.py
     params:
       - device
+      - matmul_precision
       - env
       - finetune  # the PPO's settings
       - online

@@ -4,6 +4,7 @@
 seed: 0                # data, world model, classifiers
 seeds: [0]             # policy stages (pretrain, finetune, evaluate) run once per seed and skill
 device: cpu            # cpu | cuda | cuda:N | mps | auto
+matmul_precision: medium  # float32 matmuls: medium where its error stays float32's (checked at start), else highest
 
 env:
   name: playtable      # a registered name, or "package.module:register" to load another env

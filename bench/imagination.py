@@ -110,6 +110,9 @@ def main() -> None:
                              "loaded CPU wait on each other at every small op")
     parser.add_argument("--mish", choices=["diwa", "torch"], default="diwa",
                         help="diwa's mish (what the DAG runs) or torch's F.mish in every diwa Mish (the before)")
+    parser.add_argument("--matmul-precision", choices=["params", "highest", "medium"], default="params",
+                        help="float32 matmuls, for the peak and the imagination alike: params.yaml's "
+                             "matmul_precision (what the DAG runs), or highest (torch's default: the before)")
     args = parser.parse_args()
     if args.mish == "torch":
         Mish.forward = lambda self, x: F.mish(x)  # this process only
@@ -118,7 +121,8 @@ def main() -> None:
     params = load_stage_params(args.params, ["world_model", "policy", "classifier", "imagination", "finetune",
                                              "dynamics"])
     wm_cfg, pol_cfg, ft_cfg = params.world_model, params.policy, params.finetune
-    device = resolve_device(params.device)
+    precision = params.matmul_precision if args.matmul_precision == "params" else args.matmul_precision
+    device = resolve_device(params.device, precision)
     torch.manual_seed(params.seed)
     wall_start = time.perf_counter()
 
@@ -158,7 +162,8 @@ def main() -> None:
                 "policy": sum(p.numel() for p in policy.parameters()),
                 "classifier": sum(p.numel() for p in classifier.parameters()),
                 "dynamics": sum(p.numel() for p in dynamics.parameters())}
-    print(f"device {device}, torch threads {torch.get_num_threads()}, features D {feat_dim} "
+    print(f"device {device}, torch threads {torch.get_num_threads()}, float32 matmul precision "
+          f"{torch.get_float32_matmul_precision()} (asked: {precision}), features D {feat_dim} "
           f"(deter {wm_cfg.deter} + {wm_cfg.stoch}x{wm_cfg.classes}), hidden {wm_cfg.hidden}")
     print(f"policy {pol_cfg.backbone} {list(pol_cfg.hidden)}, chunk {pol_cfg.chunk}x{ACTION_DIM}, execute {execute}, "
           f"K {policy.steps} (base {policy.steps - ppo.ft_steps} + tuned {ppo.ft_steps}); classifier "

@@ -82,7 +82,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     params = load_stage_params(args.params, ["policy", "finetune"])
-    cfg, device, minibatch = params.policy, resolve_device(params.device), params.finetune.minibatch
+    cfg, device, minibatch = params.policy, resolve_device(params.device, params.matmul_precision), params.finetune.minibatch
     steps = cfg.denoising_steps
     ddim = min(args.ddim, steps)
     print(f"device {device}, torch threads {torch.get_num_threads()}, cond {cfg.obs_horizon}x{args.cond_dim}, "

@@ -42,7 +42,7 @@ def main() -> None:
     parser.add_argument("--images", action="store_true", help="add two RGB cameras (vision variant)")
     args = parser.parse_args()
     params = load_stage_params(args.params, ["env", "world_model"])
-    cfg, device = params.world_model, resolve_device(params.device)
+    cfg, device = params.world_model, resolve_device(params.device, params.matmul_precision)
     episodes = _fake_episodes(args.images, params.env.image_size)
     model = build_world_model({k: v.shape[1:] for k, v in episodes[0].obs.items()}, 7, cfg)
     trainer = WorldModelTrainer(model, cfg, device)

@@ -38,6 +38,7 @@ stages:
     params:  # what training reads (sampling's guidance, ddim_steps and execute, and the chains, are evaluate_language's)
       - seed
       - device
+      - matmul_precision
       - demos.skills
       - language.skills
       - language.horizon
@@ -83,6 +84,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - demos.skills
       - policy
       - language.skills
@@ -109,6 +111,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - demos.skills
       - policy
       - language.skills
@@ -148,6 +151,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - env.name
       - imagination
       - finetune
@@ -184,6 +188,7 @@ stages:
     params:
       - seed
       - device
+      - matmul_precision
       - env
       - language
       - evaluate.episodes

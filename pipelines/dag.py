@@ -164,6 +164,40 @@ def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:
         repo.close()
 
 
+def lockfile_of(dvcfile: str) -> str:
+    """The lock file DVC keeps beside a pipeline file (`language/dvc.yaml` -> `language/dvc.lock`)."""
+    return str(Path(dvcfile).with_suffix(".lock"))
+
+
+def prune_lockfiles(root: str | Path, dag: Sequence[DagStage]) -> dict[str, list[str]]:
+    """Drop the dvc.lock entries of stages the pipeline files no longer define; return lock file -> names dropped.
+
+    DVC keeps such an entry (a foreach item gone with its param, e.g. a seed; treeverse/dvc#5293), and every
+    `dvc repro` parses and rewrites the whole lock file, so each one costs every stage run (175 entries for 71
+    stages: ~2 s of DVC's ~3 s per stage). DVC's run-cache still restores a dropped stage's outputs if it comes back.
+    """
+    from dvc.repo import Repo, lock_repo
+    from dvc.utils.serialize import load_yaml, modify_yaml
+
+    defined: dict[str, set[str]] = {}
+    for stage in dag:
+        defined.setdefault(lockfile_of(stage.dvcfile), set()).add(stage.name.rsplit(":", 1)[-1])
+    dropped: dict[str, list[str]] = {}
+    with Repo(str(root)) as repo, lock_repo(repo):
+        for lock, names in defined.items():
+            path = Path(root) / lock
+            if not path.exists():
+                continue
+            gone = [name for name in (load_yaml(str(path)) or {}).get("stages", {}) if name not in names]
+            if not gone:
+                continue  # not rewritten
+            with modify_yaml(str(path)) as data:  # DVC's own round trip: the file stays as DVC writes it
+                for name in gone:
+                    del data["stages"][name]
+            dropped[lock] = gone
+    return dropped
+
+
 def select_stages(dag: Sequence[DagStage], names: Iterable[str] | None) -> list[DagStage]:
     """The named stages (see `DagStage.matches`) plus everything upstream; no names: the default pipeline
     (dvc.yaml's stages, what plain `dvc repro` runs)."""

@@ -33,7 +33,7 @@ from diwa.atomic_files import sweep_stale_temporaries
 from diwa.config import TrackingConfig
 from diwa.errors import DiwaError
 from pipelines.dag import (DagStage, changed_stages, critical_path_s, data_fingerprint, find_root, load_dag,
-                           select_stages)
+                           prune_lockfiles, select_stages)
 from pipelines.lifeline import start_ephemeral_api
 from pipelines.params import apply_params_set
 from pipelines.runs import finish_parent_run, last_fingerprint, start_parent_run, tracking_config
@@ -249,6 +249,9 @@ def pipeline(repo: str | None = None, stages: list[str] | None = None, params_se
             logger.warning("--params-set wrote %s into %s (kept after the run, like `dvc exp run -S`)",
                            " ".join(params_set), root / "params.yaml")
         dag = load_dag(root)
+        for lock, gone in prune_lockfiles(root, dag).items():
+            logger.info("%s: dropped %d entries of stages no pipeline file defines now (%s)", lock, len(gone),
+                        ", ".join(gone[:3]) + (", ..." if len(gone) > 3 else ""))
         selected = select_stages(dag, stages)
         logger.info("%d stage(s): %s", len(selected), ", ".join(s.name for s in selected))
         outcomes, errors = _run_tracked(root, cfg, dag, selected, params_set or [], retries, retry_delay_s)

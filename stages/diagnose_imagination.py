@@ -65,7 +65,7 @@ def diagnose_skill(params: Any, root: Path, skill: str, dynamics_path: str) -> d
         params.gate.check_apart_from(params.evaluate)
     except ValueError as err:
         raise ConfigError(f"gate: {err}") from None
-    gate, device = params.gate, resolve_device(params.device)
+    gate, device = params.gate, resolve_device(params.device, params.matmul_precision)
     spec = skill_spec(params.env.name, skill)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)

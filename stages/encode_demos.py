@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv, skill_argument("skill whose demos to encode"))
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     model, ckpt = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     source = root / paths.demos(args.skill)

@@ -25,7 +25,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
     params = load_stage_params(args.params, ["env", "tracking"], args.overrides)
     root = repo_root()
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     keys = list(model.obs_shapes)

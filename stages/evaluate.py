@@ -69,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if cfg.render_episodes > 0 and not spec.cameras:
         raise ConfigError(f"evaluate.render_episodes: env {spec.name!r} declares no cameras to render (set it to 0)")
     camera = spec.cameras[0] if spec.cameras else ()  # the env's first declared camera renders the strips
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)
     obs_keys = list(model.obs_shapes)

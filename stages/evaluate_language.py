@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(__doc__.splitlines()[0], argv)
     params = load_stage_params(args.params, ["env", "demos", "language", "evaluate", "tracking"], args.overrides)
     cfg, ev, root = params.language, params.evaluate, repo_root()
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     models = _models(root, cfg, device)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)

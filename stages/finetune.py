@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg, root, skill = params.finetune, repo_root(), args.skill
     key = paths.run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     torch.manual_seed(params.seed)
     world_model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     world_model.requires_grad_(False)

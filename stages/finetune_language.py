@@ -38,7 +38,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "demos", "imagination", "finetune", "language", "tracking"],
                                args.overrides)
     cfg, root, lang = params.finetune, repo_root(), params.language
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     torch.manual_seed(params.seed)
     policy, project, skills = load_instruction_policy(root, paths.LANGUAGE_POLICY, device, "train_language_policy")
     if lang.finetune_envs < len(skills):

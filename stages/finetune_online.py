@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg, online, root, skill = params.finetune, params.online, repo_root(), args.skill
     key = paths.run_key(skill, params.seed)
     spec = skill_spec(params.env.name, skill)
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     torch.manual_seed(params.seed)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device, made_by="train_world_model")
     featurizer = Featurizer(model, device)

@@ -109,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["env", "demos", "classifier", "tracking"], args.overrides)
     cfg, root, skill = params.classifier, repo_root(), args.skill
     spec = skill_spec(params.env.name, skill)
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)
     keys = oracle_keys(spec)  # what the oracle reads ("scene" of PlayTable): its "scenes" are these concatenated

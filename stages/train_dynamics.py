@@ -66,7 +66,7 @@ def fit_dynamics(params: Any, root: Path, on_step: Callable[[int, int, float], N
     """Train the dynamics params ask for on play's training episodes (the world model's split; `play`: other play
     files, their episodes appended and split with them): the model and its metrics (held-out forecast errors
     beside copy-last); `on_step(member, step, loss)` after every step."""
-    cfg, chunk, device = params.dynamics, params.policy.execute, resolve_device(params.device)
+    cfg, chunk, device = params.dynamics, params.policy.execute, resolve_device(params.device, params.matmul_precision)
     episodes = []
     for path in [root / paths.PLAY, *play]:
         with EpisodeReader(path, kind="play", required_obs=cfg.keys) as reader:

@@ -34,7 +34,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                                                   lang.baseline_epochs - 1),
                                            **({"backbone": "gaussian"} if args.gaussian else {})})
     skills = lang.skills or params.demos.skills
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     table = load_instructions(root, skills, "train")
     rng = np.random.default_rng(params.seed)
     noise = lang.text_noise.gaussian if args.gaussian else lang.text_noise.policy

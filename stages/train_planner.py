@@ -67,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = load_stage_params(args.params, ["demos", "language", "tracking"], args.overrides)
     cfg, root = params.language, repo_root()
     skills = cfg.skills or params.demos.skills
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     episodes = []
     for i, skill in enumerate(skills):
         with EpisodeReader(root / paths.latents(skill), kind="latents", skill=skill,

@@ -36,7 +36,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if missing:
         raise ConfigError(f"world_model.obs_keys: {', '.join(missing)} not recorded (env.obs_keys: "
                           f"{', '.join(params.env.obs_keys)})")
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     with EpisodeReader(root / paths.PLAY, kind="play", required_obs=cfg.obs_keys) as reader:
         episodes = list(reader)
     for ep in episodes:  # keep only the modalities the world model sees

@@ -260,6 +260,44 @@ def test_resolve_device() -> None:
         resolve_device("tpu")
 
 
+@pytest.fixture
+def exact_matmuls():
+    """Put torch's float32 matmul precision back to its default after the test."""
+    import torch
+
+    yield
+    torch.set_float32_matmul_precision("highest")
+
+
+def test_medium_matmul_precision_is_kept_only_where_it_keeps_float32s_error(exact_matmuls: None,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    import diwa.config as config
+
+    cpu = torch.device("cpu")
+    assert config.set_matmul_precision("highest", cpu) == "highest" == torch.get_float32_matmul_precision()
+    exact = config.matmul_error(cpu)
+    assert exact < 1e-6  # float32's rounding, against float64
+    kept = resolve_device("cpu", "medium") and torch.get_float32_matmul_precision()
+    assert kept in ("medium", "highest")
+    assert config.matmul_error(cpu) <= config.MATMUL_ERROR_BOUND * exact  # whatever was kept, float32's error
+    # where "medium" really rounds to bfloat16 (~1e-3), the check keeps "highest"
+    monkeypatch.setattr(config, "matmul_error",
+                        lambda device: 2e-3 if torch.get_float32_matmul_precision() == "medium" else 2e-7)
+    assert config.set_matmul_precision("medium", cpu) == "highest" == torch.get_float32_matmul_precision()
+
+
+def test_matmul_precision_is_a_top_level_param_every_stage_sees(tmp_path: Path) -> None:
+    from diwa.config import load_stage_params
+
+    assert load_stage_params(REPO_PARAMS, ["finetune"]).matmul_precision == "medium"
+    data = yaml.safe_load(REPO_PARAMS.read_text())
+    data["matmul_precision"] = "bf16"
+    with pytest.raises(ConfigError, match="matmul_precision"):
+        load_params(_write(tmp_path, text=yaml.safe_dump(data)))
+
+
 def test_stage_params_validate_only_their_sections(tmp_path: Path) -> None:
     from diwa.config import load_stage_params
 
@@ -334,7 +372,7 @@ def test_stage_params_reject_an_unknown_top_level_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as e:
         load_stage_params(path, ["env", "play"])
     assert str(e.value) == (f"{path}: dynamcs: unknown key (allowed: classifier, demos, device, dynamics, env, "
-                            "evaluate, finetune, gate, imagination, language, online, play, policy, seed, seeds, tracking, "
+                            "evaluate, finetune, gate, imagination, language, matmul_precision, online, play, policy, seed, seeds, tracking, "
                             "world_model)")
     data["dynamics"] = data.pop("dynamcs")
     path.write_text(yaml.safe_dump(data))

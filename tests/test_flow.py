@@ -22,7 +22,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 import pipelines.flow  # noqa: E402,F401  (Prefect sets up its log handlers now, on the real stderr, not a capsys one)
-from pipelines.dag import DagError, data_fingerprint, load_dag, select_stages  # noqa: E402
+from pipelines.dag import DagError, data_fingerprint, load_dag, prune_lockfiles, select_stages  # noqa: E402
 from pipelines.params import apply_params_set  # noqa: E402
 
 # A synthetic stage: count its attempts, sleep, fail the first --fail-times attempts, else write out/NAME.txt.
@@ -376,6 +376,41 @@ def test_two_seeds_fan_every_policy_stage_out_per_seed_with_its_own_outputs(tmp_
     assert "finetune@open_drawer-0" not in dag["evaluate@open_drawer-1"].upstream  # each seed its own chain
     assert {f"evaluate@{s}-{n}" for s in params["demos"]["skills"] for n in (0, 1)} <= set(dag["report"].upstream)
     assert {"finetune_online@turn_on_led-1", "diagnose_imagination@turn_on_led-1"} <= set(dag)
+
+
+# one stage per item of params.yaml's `items` (like the policy stages per seed)
+ITEMS_DAG = '''\
+stages:
+  step:
+    foreach: ${items}
+    do:
+      cmd: python step.py step-${item}
+      deps:
+        - step.py  # DVC's run-cache keeps only stages with a dependency
+      outs:
+        - out/step-${item}.txt
+'''
+
+
+def test_lock_entries_of_stages_no_longer_defined_are_dropped_and_come_back_from_the_run_cache(tmp_path: Path) -> None:
+    import yaml
+
+    repo = make_repo(tmp_path / "r", ITEMS_DAG)
+    (repo / "params.yaml").write_text("items: [a, b]\n")
+    subprocess.run([sys.executable, "-m", "dvc", "repro", "-q"], cwd=repo, check=True, env=_git_env())
+    lock = repo / "dvc.lock"
+    assert set(yaml.safe_load(lock.read_text())["stages"]) == {"step@a", "step@b"}
+    (repo / "params.yaml").write_text("items: [a]\n")  # step@b is no longer defined: DVC keeps its entry
+    assert prune_lockfiles(repo, load_dag(repo)) == {"dvc.lock": ["step@b"]}
+    kept = yaml.safe_load(lock.read_text())
+    assert set(kept["stages"]) == {"step@a"} and kept["schema"] == "2.0"
+    before = lock.stat().st_mtime_ns
+    assert prune_lockfiles(repo, load_dag(repo)) == {} and lock.stat().st_mtime_ns == before  # not rewritten
+    (repo / "params.yaml").write_text("items: [a, b]\n")
+    out = subprocess.run([sys.executable, "-m", "dvc", "repro"], cwd=repo, check=True, env=_git_env(),
+                         capture_output=True, text=True).stdout
+    assert "Stage 'step@b' is cached - skipping run" in out and attempts(repo, "step-b") == 1  # restored, not re-run
+    assert set(yaml.safe_load(lock.read_text())["stages"]) == {"step@a", "step@b"}
 
 
 def test_params_set_validates_then_edits_in_place_keeping_comments(tmp_path: Path) -> None:

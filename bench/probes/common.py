@@ -63,7 +63,7 @@ def open_probe(args: Any, starts: int, sections: Sequence[str] = ()) -> Probe:
     if getattr(args, "repeats", None) is not None:
         update["imagined_repeats"] = args.repeats
     cfg = params.evaluate.model_copy(update=update)
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     model, _ = load_world_model(str(root / paths.WORLD_MODEL), device)
     env_cfg = params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})
     return Probe(params, root, seed, seeds, cfg, Featurizer(model, device), env_cfg)

@@ -147,7 +147,7 @@ class Matrix:
             update={"epochs": args.epochs or self.params.policy.epochs, "ddim_steps": None})
         self.eval_cfg = self.params.evaluate.model_copy(update={
             "episodes": args.episodes or self.params.evaluate.episodes, "imagined_repeats": 0, "render_episodes": 0})
-        self.device = resolve_device(self.params.device)
+        self.device = resolve_device(self.params.device, self.params.matmul_precision)
         model, _ = load_world_model(str(self.root / paths.WORLD_MODEL), self.device, made_by="train_world_model")
         self.featurizer = Featurizer(model, self.device)
         self.env_cfg = self.params.env.model_copy(update={"obs_keys": list(model.obs_shapes)})

@@ -197,7 +197,7 @@ def cmd_rollout(args: argparse.Namespace) -> None:
     render = video is not None or args.mlflow
     spec = watch.skill_env_spec(params.env, args.skill, render, key="--skill")
     cameras = args.cameras or list(spec.cameras)  # default: every camera the env declares, left to right
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, params.matmul_precision)
     if args.model:
         uri = tracking_uri(root, params.tracking.tracking_uri)
         policy, version = watch.load_registered_policy(uri, args.model, device)
@@ -252,7 +252,7 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
         torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
     params = load_stage_params(args.params, ["env", "evaluate", "language", "tracking"], args.overrides)
-    root, cfg, device = Path(args.params).resolve().parent, params.language, resolve_device(params.device)
+    root, cfg, device = Path(args.params).resolve().parent, params.language, resolve_device(params.device, params.matmul_precision)
     planner_path = Path(args.planner) if args.planner else root / paths.PLANNER
     checkpoint = read_checkpoint(planner_path, made_by="train_planner")
     planner, skills = load_planner(checkpoint, device, made_by="train_planner")

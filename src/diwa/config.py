@@ -460,6 +460,9 @@ class Params(_Section):
     seeds: SeedList = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
                              "evaluate, finetune_online) fans out over, per skill; the report averages over them.")
     device: str = Field("cpu", description="Torch device: cpu, auto, cuda, cuda:N or mps.")
+    matmul_precision: Literal["highest", "medium"] = Field(
+        "medium", description="float32 matmuls: medium lets torch use faster kernels where their error stays "
+                              "float32's (checked at start, else highest); highest: torch's default.")
     env: EnvConfig = Field(description="Environment.")
     play: PlayConfig = Field(description="Play data collection.")
     demos: DemosConfig = Field(description="Expert demonstrations.")
@@ -765,6 +768,7 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         "StageParams", __config__=ConfigDict(extra="ignore"),
         seed=(int, Params.model_fields["seed"]), seeds=(SeedList, Params.model_fields["seeds"]),
         device=(str, Params.model_fields["device"]),
+        matmul_precision=(Literal["highest", "medium"], Params.model_fields["matmul_precision"]),
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
         __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
     )
@@ -815,8 +819,51 @@ def params_hash(params: BaseModel, sections: Sequence[str]) -> str:
     return _hash({"seed": params.seed, **views})
 
 
-def resolve_device(spec: str) -> torch.device:
-    """Turn a device spec (cpu, auto, cuda, cuda:N, mps) into a torch.device that exists here."""
+def resolve_device(spec: str, matmul_precision: str | None = None) -> torch.device:
+    """Turn a device spec (cpu, auto, cuda, cuda:N, mps) into a torch.device that exists here; with
+    `matmul_precision`, also set how float32 matmuls compute there (`set_matmul_precision`)."""
+    device = _resolve_device(spec)
+    if matmul_precision is not None:
+        set_matmul_precision(matmul_precision, device)
+    return device
+
+
+MATMUL_ERROR_BOUND = 4.0  # "medium" stays only if its matmul error is at most this many times float32's
+
+
+def matmul_error(device: torch.device) -> float:
+    """Mean relative error, against float64, of a fixed (256, 512) @ (512, 256) float32 matmul on `device`."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.randn(256, 512, generator=gen), torch.randn(512, 256, generator=gen) / 512 ** 0.5
+    ref = a.double() @ b.double()
+    out = (a.to(device) @ b.to(device)).cpu().double()
+    return float((out - ref).abs().mean() / ref.abs().mean())
+
+
+def set_matmul_precision(precision: str, device: torch.device) -> str:
+    """`torch.set_float32_matmul_precision(precision)`, kept only where it costs no float32 accuracy on `device`;
+    return the precision set.
+
+    "medium" allows bfloat16 internally. On this project's AVX512-BF16 CPU, oneDNN then runs float32 matmuls
+    1.6-4x faster than MKL with 1.3-2x float32's rounding error (docs/timings.md). Where it would really
+    round to bfloat16 or TF32 (CUDA, other CPUs), the error is ~1e-3 instead of ~2e-7, so "highest" stays.
+    """
+    import torch
+
+    torch.set_float32_matmul_precision("highest")
+    if precision == "highest":
+        return "highest"
+    exact = matmul_error(device)
+    torch.set_float32_matmul_precision(precision)
+    if matmul_error(device) > MATMUL_ERROR_BOUND * exact:
+        torch.set_float32_matmul_precision("highest")
+        return "highest"
+    return precision
+
+
+def _resolve_device(spec: str) -> torch.device:
     import torch
 
     if not _DEVICE.match(spec):
