@@ -35,6 +35,11 @@ class DagStage:
     dvcfile: str = field(default=DEFAULT_DVCFILE, compare=False)  # the pipeline file defining it, relative to the root
 
     @property
+    def bare_name(self) -> str:
+        """The name without its pipeline file's prefix: the key of its entry in that file's lock."""
+        return self.name.rsplit(":", 1)[-1]
+
+    @property
     def group(self) -> str:
         """The dvc.yaml entry the stage comes from (`collect_demos` for `collect_demos@open_drawer`)."""
         return self.name.split("@", 1)[0]
@@ -42,7 +47,7 @@ class DagStage:
     def matches(self, name: str) -> bool:
         """Whether `name` selects this stage: its address, its foreach group, either without the pipeline
         file's prefix (`evaluate_language`), or its pipeline file (`language/dvc.yaml`: all of that file)."""
-        bare = self.name.rsplit(":", 1)[-1]
+        bare = self.bare_name
         return name in (self.name, self.group, bare, bare.split("@", 1)[0], self.dvcfile)
 
 
@@ -164,11 +169,6 @@ def changed_stages(root: str | Path, names: Iterable[str]) -> set[str] | None:
         repo.close()
 
 
-def lockfile_of(dvcfile: str) -> str:
-    """The lock file DVC keeps beside a pipeline file (`language/dvc.yaml` -> `language/dvc.lock`)."""
-    return str(Path(dvcfile).with_suffix(".lock"))
-
-
 def prune_lockfiles(root: str | Path, dag: Sequence[DagStage]) -> dict[str, list[str]]:
     """Drop the dvc.lock entries of stages the pipeline files no longer define; return lock file -> names dropped.
 
@@ -181,7 +181,8 @@ def prune_lockfiles(root: str | Path, dag: Sequence[DagStage]) -> dict[str, list
 
     defined: dict[str, set[str]] = {}
     for stage in dag:
-        defined.setdefault(lockfile_of(stage.dvcfile), set()).add(stage.name.rsplit(":", 1)[-1])
+        lock = str(Path(stage.dvcfile).with_suffix(".lock"))  # DVC's: dvc.yaml -> dvc.lock beside it
+        defined.setdefault(lock, set()).add(stage.bare_name)
     dropped: dict[str, list[str]] = {}
     with Repo(str(root)) as repo, lock_repo(repo):
         for lock, names in defined.items():

@@ -39,7 +39,7 @@ def metrics_snapshot(root: Path, dag: Sequence[DagStage]) -> dict[str, float]:
     """Every numeric value in the stages' DVC metrics files, keyed `stage:item/metric/sub`."""
     out: dict[str, float] = {}
     for stage in dag:
-        short = stage.name.rsplit(":", 1)[-1] if "dvc.yaml:" in stage.name else stage.name
+        short = stage.bare_name
         for rel in stage.metrics:
             path = root / rel
             if path.suffix != ".json" or not path.exists():

@@ -279,8 +279,8 @@ def test_medium_matmul_precision_is_kept_only_where_it_keeps_float32s_error(exac
     assert config.set_matmul_precision("highest", cpu) == "highest" == torch.get_float32_matmul_precision()
     exact = config.matmul_error(cpu)
     assert exact < 1e-6  # float32's rounding, against float64
-    kept = resolve_device("cpu", "medium") and torch.get_float32_matmul_precision()
-    assert kept in ("medium", "highest")
+    resolve_device("cpu", "medium")
+    assert torch.get_float32_matmul_precision() in ("medium", "highest")
     assert config.matmul_error(cpu) <= config.MATMUL_ERROR_BOUND * exact  # whatever was kept, float32's error
     # where "medium" really rounds to bfloat16 (~1e-3), the check keeps "highest"
     monkeypatch.setattr(config, "matmul_error",

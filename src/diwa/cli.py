@@ -252,7 +252,8 @@ def cmd_instruct(args: argparse.Namespace) -> None:
     if os.environ.get("DIWA_TORCH_THREADS"):  # as in the stages
         torch.set_num_threads(int(os.environ["DIWA_TORCH_THREADS"]))
     params = load_stage_params(args.params, ["env", "evaluate", "language", "tracking"], args.overrides)
-    root, cfg, device = Path(args.params).resolve().parent, params.language, resolve_device(params.device, params.matmul_precision)
+    root, cfg = Path(args.params).resolve().parent, params.language
+    device = resolve_device(params.device, params.matmul_precision)
     planner_path = Path(args.planner) if args.planner else root / paths.PLANNER
     checkpoint = read_checkpoint(planner_path, made_by="train_planner")
     planner, skills = load_planner(checkpoint, device, made_by="train_planner")

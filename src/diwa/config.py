@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 _ENV_NAME = re.compile(r"^(?:[A-Za-z_][\w\-]*|[A-Za-z_][\w]*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*)$")
 _DEVICE = re.compile(r"^(?:cpu|auto|cuda|cuda:\d+|mps)$")
+MatmulPrecision = Literal["highest", "medium"]  # torch.set_float32_matmul_precision's settings diwa allows
 
 
 def _unique(values: list[Any]) -> list[Any]:
@@ -460,7 +461,7 @@ class Params(_Section):
     seeds: SeedList = Field([0], min_length=1, description="Seeds every policy stage (pretrain_policy, finetune, "
                              "evaluate, finetune_online) fans out over, per skill; the report averages over them.")
     device: str = Field("cpu", description="Torch device: cpu, auto, cuda, cuda:N or mps.")
-    matmul_precision: Literal["highest", "medium"] = Field(
+    matmul_precision: MatmulPrecision = Field(
         "medium", description="float32 matmuls: medium lets torch use faster kernels where their error stays "
                               "float32's (checked at start, else highest); highest: torch's default.")
     env: EnvConfig = Field(description="Environment.")
@@ -768,7 +769,7 @@ def load_stage_params(path: str | Path, sections: Sequence[str], overrides: Sequ
         "StageParams", __config__=ConfigDict(extra="ignore"),
         seed=(int, Params.model_fields["seed"]), seeds=(SeedList, Params.model_fields["seeds"]),
         device=(str, Params.model_fields["device"]),
-        matmul_precision=(Literal["highest", "medium"], Params.model_fields["matmul_precision"]),
+        matmul_precision=(MatmulPrecision, Params.model_fields["matmul_precision"]),
         **{s: (SECTIONS[s], Params.model_fields[s]) for s in sections},
         __validators__={"check_device": field_validator("device")(lambda cls, v: Params._check_device(v))},
     )
@@ -819,7 +820,7 @@ def params_hash(params: BaseModel, sections: Sequence[str]) -> str:
     return _hash({"seed": params.seed, **views})
 
 
-def resolve_device(spec: str, matmul_precision: str | None = None) -> torch.device:
+def resolve_device(spec: str, matmul_precision: MatmulPrecision | None = None) -> torch.device:
     """Turn a device spec (cpu, auto, cuda, cuda:N, mps) into a torch.device that exists here; with
     `matmul_precision`, also set how float32 matmuls compute there (`set_matmul_precision`)."""
     device = _resolve_device(spec)
@@ -842,7 +843,7 @@ def matmul_error(device: torch.device) -> float:
     return float((out - ref).abs().mean() / ref.abs().mean())
 
 
-def set_matmul_precision(precision: str, device: torch.device) -> str:
+def set_matmul_precision(precision: MatmulPrecision, device: torch.device) -> MatmulPrecision:
     """`torch.set_float32_matmul_precision(precision)`, kept only where it costs no float32 accuracy on `device`;
     return the precision set.
 
