@@ -36,6 +36,7 @@ from pipelines.dag import (DagStage, changed_stages, critical_path_s, data_finge
                            prune_lockfiles, select_stages)
 from pipelines.lifeline import start_ephemeral_api
 from pipelines.params import apply_params_set
+from pipelines import prefork
 from pipelines.runs import finish_parent_run, last_fingerprint, start_parent_run, tracking_config
 from pipelines.stage import Outcome, run_stage_process
 
@@ -208,9 +209,13 @@ def _has_new_data(root: Path, cfg: TrackingConfig) -> bool:
 
 
 def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selected: Sequence[DagStage],
-                 params_set: Sequence[str], retries: int,
-                 retry_delay_s: float) -> tuple[dict[str, str], dict[str, str]]:
-    """Run the selected stages as children of one MLflow parent run, closed even if the flow crashes."""
+                 params_set: Sequence[str], retries: int, retry_delay_s: float,
+                 preforked: bool) -> tuple[dict[str, str], dict[str, str]]:
+    """Run the selected stages as children of one MLflow parent run, closed even if the flow crashes.
+
+    With `preforked`, stage commands run in forks of one stage server (pipelines/prefork.py), ~5 s of
+    imports fewer each.
+    """
     pipeline_run_id = os.environ.get("DIWA_PIPELINE_RUN_ID") or str(flow_run_ctx.id or uuid.uuid4()).replace("-", "")
     parent = start_parent_run(root, cfg, pipeline_run_id, {"diwa.prefect_flow_run_id": str(flow_run_ctx.id),
                                                            "diwa.params_set": " ".join(params_set)})
@@ -219,7 +224,8 @@ def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selec
     costs: dict[str, dict[str, float]] = {}
     status = "FAILED"
     try:
-        outcomes, errors, costs = run_dag(selected, root, parent.env, retries, retry_delay_s, _slots())
+        with prefork.stage_server(root, parent.env) if preforked else contextlib.nullcontext(parent.env) as env:
+            outcomes, errors, costs = run_dag(selected, root, env, retries, retry_delay_s, _slots())
         status = "FAILED" if errors else "FINISHED"
     except KeyboardInterrupt:  # Ctrl-C
         status = "KILLED"
@@ -231,7 +237,8 @@ def _run_tracked(root: Path, cfg: TrackingConfig, dag: Sequence[DagStage], selec
 
 @flow(name=FLOW_NAME, task_runner=ThreadPoolTaskRunner(max_workers=os.cpu_count() or 2))
 def pipeline(repo: str | None = None, stages: list[str] | None = None, params_set: list[str] | None = None,
-             retries: int = 2, retry_delay_s: float = 5.0, only_if_new_data: bool = False) -> dict[str, str]:
+             retries: int = 2, retry_delay_s: float = 5.0, only_if_new_data: bool = False,
+             stage_server: bool = True) -> dict[str, str]:
     """Run the DVC DAG (or `stages` and their upstream stages); return stage -> ran/skipped/restored/...."""
     logger = get_run_logger()
     root = find_root(repo)
@@ -254,7 +261,8 @@ def pipeline(repo: str | None = None, stages: list[str] | None = None, params_se
                         ", ".join(gone[:3]) + (", ..." if len(gone) > 3 else ""))
         selected = select_stages(dag, stages)
         logger.info("%d stage(s): %s", len(selected), ", ".join(s.name for s in selected))
-        outcomes, errors = _run_tracked(root, cfg, dag, selected, params_set or [], retries, retry_delay_s)
+        outcomes, errors = _run_tracked(root, cfg, dag, selected, params_set or [], retries, retry_delay_s,
+                                        stage_server)
         for name, outcome in outcomes.items():
             logger.info("%-40s %s", name, outcome)
         if errors:
@@ -292,6 +300,9 @@ def add_runner_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retry-delay", type=float, default=5.0,
                         help="seconds before the first retry, doubling after each (default 5)")
     parser.add_argument("--repo", help="the DVC repository (default: the one containing the current directory)")
+    parser.add_argument("--no-stage-server", dest="stage_server", action="store_false",
+                        help="start every stage command as a fresh Python process (default: forks of a stage "
+                             "server with torch and MLflow imported, ~5 s fewer per stage)")
 
 
 def check_runner_arguments(args: argparse.Namespace) -> None:
@@ -348,7 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     start_ephemeral_api()  # now rather than at the first API call, so that it is tied to this process
     state = flow_fn(repo=str(root), stages=args.stages, params_set=args.params_set, retries=args.retries,
-                    retry_delay_s=args.retry_delay, return_state=True)
+                    retry_delay_s=args.retry_delay, stage_server=args.stage_server, return_state=True)
     if not state.is_completed():
         print(f"error: {state.message}", file=sys.stderr)
         return 1

@@ -210,7 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_cron(args.cron, args.timezone)
         root = check_inputs(args.repo, args.stages, None)
         flow = build_flow(args.task_runner, args.max_workers, args.dask_address)
-        parameters = {"stages": args.stages, "retries": args.retries, "retry_delay_s": args.retry_delay}
+        parameters = {"stages": args.stages, "retries": args.retries, "retry_delay_s": args.retry_delay,
+                      "stage_server": args.stage_server}
         serve_pipeline(flow, root, cron=args.cron, poll_interval_s=args.poll_interval, timezone=args.timezone,
                        parameters=parameters, host=args.host, port=args.port, server_timeout_s=args.server_timeout)
     except DiwaError as err:

@@ -1,10 +1,13 @@
 """Run one DVC stage as `dvc repro --single-item`, streaming its output line by line."""
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -12,6 +15,8 @@ from dataclasses import asdict, dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
+
+from pipelines.prefork import USAGE_ENV
 
 # DVC's own words for what it did with a stage (dvc/stage/__init__.py, run.py, cache.py).
 _RAN = re.compile(r"^Running stage '(?P<name>[^']+)'")
@@ -36,7 +41,7 @@ class StageResult:
 
     outcome: Outcome
     wall_s: float        # the whole `dvc repro --single-item` process: DVC's checks, the command, caching
-    cpu_s: float         # user + system CPU time of that process and everything it waited for
+    cpu_s: float         # user + system CPU time of that process, everything it waited for and its stage server fork
     max_rss_mb: float    # the largest resident set among them
 
     def as_dict(self) -> dict[str, Any]:
@@ -74,6 +79,17 @@ def outcome_of(lines: list[str], name: str) -> Outcome:
     return Outcome.RAN
 
 
+def forked_usage(path: Path) -> tuple[float, float]:
+    """CPU seconds and peak MB of the commands a stage server ran for one `dvc repro` (read, then deleted)."""
+    cpu_s, rss_mb = 0.0, 0.0
+    with contextlib.suppress(OSError):
+        for line in path.read_text().splitlines():
+            record = json.loads(line)
+            cpu_s, rss_mb = cpu_s + record["cpu_s"], max(rss_mb, record["max_rss_mb"])
+        path.unlink()
+    return cpu_s, rss_mb
+
+
 def _wait(proc: subprocess.Popen[str]) -> tuple[int, float, float]:
     """Reap `proc`: (exit code, CPU seconds of it and its waited-for descendants, their peak RSS in MB)."""
     if not hasattr(os, "wait4"):  # not POSIX: no resource usage
@@ -88,7 +104,10 @@ def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
                       log: Callable[[str], None]) -> StageResult:
     """Run `dvc repro --single-item name` in `root`, passing each output line to `log`; raise StageFailed."""
     started = time.perf_counter()
-    proc = subprocess.Popen(dvc_command(name), cwd=root, env=stage_env(extra_env), stdout=subprocess.PIPE,
+    usage = tempfile.NamedTemporaryFile(prefix="diwa-usage-", suffix=".jsonl", delete=False)  # a stage server's
+    usage.close()
+    env = stage_env({**extra_env, USAGE_ENV: usage.name})
+    proc = subprocess.Popen(dvc_command(name), cwd=root, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, bufsize=1,
                             errors="replace")
     status_lines: list[str] = []  # DVC's lines about the stage (a stage can print a lot)
@@ -108,6 +127,8 @@ def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
         proc.wait(timeout=30)
         raise
     rc, cpu_s, rss_mb = _wait(proc)
+    forked_cpu_s, forked_rss_mb = forked_usage(Path(usage.name))
+    cpu_s, rss_mb = cpu_s + forked_cpu_s, max(rss_mb, forked_rss_mb)
     if rc != 0:
         said = [line for line in tail if not line.startswith(("Running stage", "> "))]  # drop DVC's echo
         raise StageFailed(f"stage {name!r} failed (dvc exit code {rc}):\n" + "\n".join(said))
