@@ -275,3 +275,19 @@ def test_a_per_dimension_clip_bounds_each_part_of_x0() -> None:
     x, eps = torch.zeros(3, 4, 2), torch.full((3, 4, 2), -100.0)  # x_0 far above both bounds
     x0 = sched.ddim_step(x, 9, -1, eps)  # the last step returns the clipped x_0
     assert torch.allclose(x0, bound.expand(3, 4, 2))
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "unet1d", "transformer"])
+def test_a_chain_computes_the_condition_once_with_the_same_result(backbone: str) -> None:
+    """denoise(x, t, condition(cond)) is forward(x, t, cond); the MLP's split input layer is its concat form."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(backbone=backbone, chunk=4, execute=4, hidden=[64, 64], unet_dims=[16, 32], transformer_dim=32)
+    net = make_backbone(cfg, cond_dim=12, action_dim=3)
+    x, t, cond = torch.randn(5, 4, 3), torch.randint(0, 20, (5,)), torch.randn(5, 12)
+    ctx = net.condition(cond)
+    assert torch.equal(net.denoise(x, t, ctx), net(x, t, cond))
+    if backbone == "mlp":  # the input layer on concat(x, t-embedding, cond), as before the split
+        concat = F.linear(torch.cat([x.flatten(1), net.time(t), cond], -1), net.net.inp.weight, net.net.inp.bias)
+        assert torch.allclose(net.net.after_input(concat).reshape(x.shape), net(x, t, cond), atol=1e-5)

@@ -110,21 +110,51 @@ class ResidualMLP(nn.Module):
         self.out = nn.Sequential(Mish(), nn.Linear(hidden[-1], out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.blocks(self.inp(x)))
+        return self.after_input(self.inp(x))
+
+    def after_input(self, h: torch.Tensor) -> torch.Tensor:
+        """Everything after the input layer: (B, hidden[0]) -> (B, out_dim)."""
+        return self.out(self.blocks(h))
 
 
-class MLPDenoiser(nn.Module):
-    """DPPO-style denoiser: residual MLP on concat(flattened x_t, t-embedding, cond)."""
+class Denoiser(nn.Module):
+    """A backbone's work on the condition (`condition`, once per chain: it is the same at every denoising step)
+    kept apart from each step's (`denoise`); forward(x, t, cond) = denoise(x, t, condition(cond))."""
+
+    def condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """What every denoising step reads of cond (B, To*D); by default cond itself."""
+        return cond
+
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """The predicted noise (B, Ta, A) of chunks x (B, Ta, A) at timesteps t (B,), given ctx = condition(cond)."""
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.denoise(x, t, self.condition(cond))
+
+
+class MLPDenoiser(Denoiser):
+    """DPPO-style denoiser: residual MLP on concat(flattened x_t, t-embedding, cond).
+
+    The input layer is applied in three column blocks, x_t, t and cond, so that the cond block (plus the bias) is
+    computed once per chain (`condition`) instead of at each of the K steps: the same sum, not the same float order.
+    """
 
     def __init__(self, action_dim: int, chunk: int, cond_dim: int, hidden: Sequence[int], time_dim: int = 32) -> None:
         super().__init__()
         self.chunk, self.action_dim = chunk, action_dim
         self.time = TimeEmbedding(time_dim)
         self.net = ResidualMLP(chunk * action_dim + time_dim + cond_dim, hidden, chunk * action_dim)
+        self._x_end, self._t_end = chunk * action_dim, chunk * action_dim + time_dim  # column blocks of net.inp
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        inp = torch.cat([x.flatten(1), self.time(t), cond], dim=-1)  # (B, Ta*A + time + To*D)
-        return self.net(inp).reshape(x.shape)
+    def condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """The input layer's cond block plus its bias: (B, To*D) -> (B, hidden[0])."""
+        return F.linear(cond, self.net.inp.weight[:, self._t_end:], self.net.inp.bias)
+
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        w = self.net.inp.weight
+        h = F.linear(x.flatten(1), w[:, :self._x_end]) + F.linear(self.time(t), w[:, self._x_end:self._t_end]) + ctx
+        return self.net.after_input(h).reshape(x.shape)  # (B, Ta, A)
 
 
 # ---------------------------------------------------------------- 1-D temporal U-Net
@@ -158,7 +188,7 @@ class FiLMResBlock(nn.Module):
         return h + self.skip(x)
 
 
-class UNet1DDenoiser(nn.Module):
+class UNet1DDenoiser(Denoiser):
     """Temporal U-Net over the chunk axis with FiLM conditioning on concat(t-embedding, cond).
 
     One level per entry of `dims`, a stride-2 downsample between levels. Upsampling interpolates to
@@ -192,8 +222,8 @@ class UNet1DDenoiser(nn.Module):
             ch = dims[i]
         self.head = nn.Sequential(ConvBlock(ch, ch, kernel), nn.Conv1d(ch, action_dim, 1))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        c = torch.cat([self.time(t), cond], dim=-1)  # (B, time + To*D)
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        c = torch.cat([self.time(t), ctx], dim=-1)  # (B, time + To*D)
         h = x.transpose(1, 2)  # (B, A, Ta)
         skips = []
         for i, (res_a, res_b) in enumerate(self.down):
@@ -214,7 +244,7 @@ class UNet1DDenoiser(nn.Module):
 # ---------------------------------------------------------------- transformer
 
 
-class TransformerDenoiser(nn.Module):
+class TransformerDenoiser(Denoiser):
     """Action tokens (one per chunk step) attend to each other and, by cross-attention, to a memory of
     condition tokens: one from the t-embedding and one per observation frame (no causal masks)."""
 
@@ -234,10 +264,14 @@ class TransformerDenoiser(nn.Module):
         self.decoder = nn.TransformerDecoder(layer, layers)
         self.head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, action_dim))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """The observation tokens (B, To, d) of cond (B, To*D)."""
+        return self.obs_proj(cond.reshape(cond.shape[0], self.obs_horizon, -1))
+
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         batch, ta = x.shape[:2]
         tokens = self.act_proj(x) + self.act_pos[:, :ta]  # (B, Ta, d)
-        obs = self.obs_proj(cond.reshape(batch, self.obs_horizon, -1))  # (B, To, d)
+        obs = ctx  # (B, To, d)
         memory = torch.cat([self.time(t)[:, None], obs], dim=1) + self.mem_pos  # (B, 1 + To, d)
         return self.head(self.decoder(tokens, memory))  # (B, Ta, A)
 

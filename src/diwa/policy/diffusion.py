@@ -54,15 +54,17 @@ class DiffusionPolicy(ChunkPolicy):
         return F.mse_loss(self.net(self.schedule.q_sample(x0, t, noise), t, cond_n), noise)
 
     def step_distribution(self, x_t: torch.Tensor, t: torch.Tensor | int, cond_n: torch.Tensor,
-                          min_std: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                          min_std: float = 0.0, ctx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std (both (B, Ta, A)) of the Gaussian p(x_{t-1} | x_t) of DDPM step t.
 
         x_t are normalised chunks, cond_n = `encode_cond(cond)`. The network's x_0 is clipped to
         [-1, 1] before the posterior mean. std = sqrt(posterior variance) ("fixed_small") from the
         clipped log variance, so at t = 0 (true variance 0) it is 1e-10, then floored at `min_std`.
+        ctx = `net.condition(cond_n)` when the caller has it (a chain computes it once, not at every step).
         """
         t = self._t(t, x_t.shape[0])
-        mean, std = self.schedule.ddpm_step(x_t, t, self.net(x_t, t, cond_n))
+        ctx = self.net.condition(cond_n) if ctx is None else ctx
+        mean, std = self.schedule.ddpm_step(x_t, t, self.net.denoise(x_t, t, ctx))
         return mean, std.clamp_min(min_std).expand_as(mean)
 
     def step_log_prob(self, x_t: torch.Tensor, x_prev: torch.Tensor, t: torch.Tensor | int, cond_n: torch.Tensor,
@@ -84,17 +86,18 @@ class DiffusionPolicy(ChunkPolicy):
         noise_clip are unused. return_chain: also the normalised chain (B, steps+1, Ta, A) from x_K to x_0.
         """
         cond_n = self.encode_cond(cond)
+        ctx = self.net.condition(cond_n)  # the same at every step
         x = self._noise((cond_n.shape[0], self.chunk, self.action_dim), generator)  # x_K
         chain = [x]
         if ddim_steps is None:
             for t in self.timesteps.tolist():
-                mean, std = self.step_distribution(x, t, cond_n, min_std)
+                mean, std = self.step_distribution(x, t, cond_n, min_std, ctx)
                 x = mean + std * self._noise(tuple(x.shape), generator, noise_clip)
                 chain.append(x)
         else:
             ts = ddim_timesteps(self.steps, ddim_steps)
             for t, t_prev in zip(ts, [*ts[1:], -1], strict=True):
-                eps = self.net(x, self._t(t, x.shape[0]), cond_n)
+                eps = self.net.denoise(x, self._t(t, x.shape[0]), ctx)
                 x = self.schedule.ddim_step(x, t, t_prev, eps)
                 chain.append(x)
         actions = self.to_actions(x)

@@ -86,12 +86,13 @@ class DiffusionPPO:
         cfg, base = self.cfg, self.base
         tuned = self.base if use_base else self.policy
         cond_n = base.encode_cond(cond)
+        ctxs = {id(net): net.net.condition(cond_n) for net in (base, tuned)}  # once per chain, not per step
         x = base._noise((cond_n.shape[0], base.chunk, base.action_dim), generator)
         split = base.steps - self.ft_steps
         chain, log_probs = [], []
         for i, t in enumerate(base.timesteps.tolist()):
             net = base if i < split else tuned
-            mean, std = net.step_distribution(x, t, cond_n, cfg.min_std)
+            mean, std = net.step_distribution(x, t, cond_n, cfg.min_std, ctxs[id(net)])
             if i == split:
                 chain.append(x)
             x_next = mean + std * base._noise(tuple(x.shape), generator, cfg.noise_clip)
@@ -102,19 +103,23 @@ class DiffusionPPO:
         return ChainSample(actions=base.to_actions(x), chain=torch.stack(chain, 1), log_probs=torch.stack(log_probs, 1))
 
     def chain_log_probs(self, cond_n: torch.Tensor, chain: torch.Tensor, policy: DiffusionPolicy | None = None,
-                        steps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                        steps: torch.Tensor | None = None, ctx: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probs (B, K') of the fine-tuned transitions of `chain` (B, K'+1, Ta, A), and their stds (B, K').
 
-        With `steps` (B,) only that one transition per sample is evaluated: returns (B,) each.
+        With `steps` (B,) only that one transition per sample is evaluated: returns (B,) each. ctx: the
+        policy's `net.condition(cond_n)`, if the caller already has it.
         """
         policy = policy or self.policy
+        ctx = policy.net.condition(cond_n) if ctx is None else ctx
         ts = torch.tensor(self.ft_timesteps, device=self.device)
         if steps is not None:
             rows = torch.arange(len(chain), device=chain.device)
             x_t, x_prev = chain[rows, steps], chain[rows, steps + 1]
-            mean, std = policy.step_distribution(x_t, ts[steps], cond_n, self.cfg.min_std)
+            mean, std = policy.step_distribution(x_t, ts[steps], cond_n, self.cfg.min_std, ctx)
             return _gaussian_log_prob(x_prev, mean, std), std.mean((1, 2))
-        outs = [policy.step_distribution(chain[:, i], t, cond_n, self.cfg.min_std) for i, t in enumerate(self.ft_timesteps)]
+        outs = [policy.step_distribution(chain[:, i], t, cond_n, self.cfg.min_std, ctx)
+                for i, t in enumerate(self.ft_timesteps)]
         logp = torch.stack([_gaussian_log_prob(chain[:, i + 1], m, s) for i, (m, s) in enumerate(outs)], 1)
         return logp, torch.stack([s.mean((1, 2)) for _, s in outs], 1)
 
@@ -160,14 +165,15 @@ class DiffusionPPO:
                 if len(adv) > 1:  # normalised per minibatch (DPPO's default)
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 adv = adv * self.denoise_discount[step]
-                new_logp, std = self.chain_log_probs(c, chain[sample], steps=step)
+                ctx = self.policy.net.condition(c)  # shared by the tuned chain and the BC targets
+                new_logp, std = self.chain_log_probs(c, chain[sample], steps=step, ctx=ctx)
                 log_ratio = new_logp - old_log_probs[sample, step]
                 ratio = log_ratio.exp()
                 clip = self.clips[step]
                 policy_loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
                 loss, terms = policy_loss, {"policy": policy_loss}
                 if cfg.bc_alpha > 0:
-                    bc_logp, _ = self.chain_log_probs(c, base_chain[sample], steps=step)
+                    bc_logp, _ = self.chain_log_probs(c, base_chain[sample], steps=step, ctx=ctx)
                     bc_loss = -bc_logp.mean()
                     loss = loss + cfg.bc_alpha * bc_loss
                     stats["bc_loss"].append(bc_loss.item())
