@@ -42,9 +42,9 @@ SERVER_ENV = "DIWA_STAGE_SERVER"  # the server's socket: set for the stage proce
 USAGE_ENV = "DIWA_STAGE_USAGE"  # a file: the client appends its worker's CPU seconds and peak memory
 # What the stages import before their first line of work (the costly parts: torch._dynamo on the first
 # optimizer step, MLflow and its SQL store); the stage modules themselves are run fresh in each fork.
-PRELOAD = ("numpy", "torch", "torch._dynamo", "h5py", "mlflow", "mlflow.store.tracking.sqlalchemy_store",
-           "diwa.config", "diwa.tracking", "diwa.policy", "diwa.rl", "diwa.world_model", "diwa.evaluation",
-           "stages.common")
+PRELOAD = ("numpy", "torch", "torch._dynamo", "h5py", "mujoco", "matplotlib.pyplot", "mlflow",
+           "mlflow.store.tracking.sqlalchemy_store", "diwa.config", "diwa.tracking", "diwa.envs", "diwa.policy",
+           "diwa.rl", "diwa.reward", "diwa.world_model", "diwa.imagination", "diwa.evaluation", "stages.common")
 FORWARDED = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 KILL_GRACE_S = 20.0  # after the client is gone: SIGTERM to the worker's group, then SIGKILL this much later
 START_TIMEOUT_S = 120.0
