@@ -42,7 +42,8 @@ SERVER_ENV = "DIWA_STAGE_SERVER"  # the server's socket: set for the stage proce
 USAGE_ENV = "DIWA_STAGE_USAGE"  # a file: the client appends its worker's CPU seconds and peak memory
 # What the stages import before their first line of work (the costly parts: torch._dynamo on the first
 # optimizer step, MLflow and its SQL store); the stage modules themselves are run fresh in each fork.
-PRELOAD = ("numpy", "torch", "torch._dynamo", "h5py", "mujoco", "matplotlib.pyplot", "mlflow",
+# Not MuJoCo: it loads its OpenGL platform at import, from MUJOCO_GL, which a stage sets first.
+PRELOAD = ("numpy", "torch", "torch._dynamo", "h5py", "matplotlib.pyplot", "mlflow",
            "mlflow.store.tracking.sqlalchemy_store", "diwa.config", "diwa.tracking", "diwa.envs", "diwa.policy",
            "diwa.rl", "diwa.reward", "diwa.world_model", "diwa.imagination", "diwa.evaluation", "stages.common")
 FORWARDED = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
@@ -218,10 +219,12 @@ def stage_server(root: Path, env: Mapping[str, str], preload: Sequence[str] = PR
         return
     folder = tempfile.mkdtemp(prefix="diwa-stages-")  # short: a Unix socket's path has ~100 characters
     address = os.path.join(folder, "server.sock")
+    from pipelines.lifeline import tie_to_this_process
     from pipelines.stage import stage_env  # the environment the stage processes get: imports see the same
 
     proc = subprocess.Popen([sys.executable, "-m", "pipelines.prefork", address, *preload], cwd=root,
                             env=stage_env(env), stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    tie_to_this_process(proc.pid)  # it stops even if the flow is SIGKILLed (stages in flight finish, as before)
     try:
         ready, _, _ = select.select([proc.stdout], [], [], START_TIMEOUT_S)
         line = proc.stdout.readline() if ready else ""  # type: ignore[union-attr]

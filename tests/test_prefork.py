@@ -147,3 +147,11 @@ def test_real_stages_give_the_same_outputs_through_the_server(tmp_path: Path) ->
     (play, plain), (served_play, served) = results
     assert play == served_play
     assert plain and plain.keys() == served.keys() and all(torch.equal(plain[k], served[k]) for k in plain)
+
+
+def test_the_server_does_not_import_mujoco_whose_gl_platform_a_stage_picks_first() -> None:
+    """MuJoCo loads its OpenGL platform at import, from MUJOCO_GL: a fork must import it after the stage sets that."""
+    probe = ("import importlib, sys; from pipelines.prefork import PRELOAD; "
+             "[importlib.import_module(m) for m in PRELOAD]; print('mujoco' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.stdout.strip() == "False", done.stderr
