@@ -27,9 +27,15 @@ fi
 stamp="$VENV/.diwa-installed"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "setup: installing Python packages into $VENV (a few minutes on a fresh machine)"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
-  "$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
-  "$VENV/bin/python" -m pip install -q -e ".[dev,playtable]"  # playtable: the pinned MuJoCo of the default env
+  # --no-compile, then one parallel compileall: pip byte-compiles every file on one core (79 of 136 s here);
+  # compileall -j 0 uses every core and skips the packages' own test folders, which nothing imports
+  "$VENV/bin/python" -m pip install -q --no-compile --upgrade pip
+  "$VENV/bin/python" -m pip install -q --no-compile "$TORCH_SPEC"
+  # playtable: the pinned MuJoCo of the default env
+  "$VENV/bin/python" -m pip install -q --no-compile -e ".[dev,playtable]"
+  site=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+  # a file that does not compile (a package's Python 2 leftovers) is left as source
+  "$VENV/bin/python" -m compileall -q -j 0 -x '/tests?/' "$site" >/dev/null || true
   touch "$stamp"
 fi
 echo "setup: ready ($("$VENV/bin/python" -c 'import torch, mujoco; print(f"torch {torch.__version__}, mujoco {mujoco.__version__}")'))"
