@@ -1,4 +1,4 @@
-# diwa parameters: the default run (a 2-core CPU runs the whole DAG in about 37 minutes).
+# diwa parameters: the default run (a 2-core CPU runs the whole DAG in 28 to 31 minutes).
 # Each section is a pydantic model in src/diwa/config.py with these same defaults; why each value was chosen,
 # and what else was tried, is in docs/experiments.md. Paper-scale values are in docs/pipeline.md.
 seed: 0                # data, world model, classifiers
