@@ -125,6 +125,7 @@ def run_stage_process(name: str, root: Path, extra_env: Mapping[str, str],
     except BaseException:  # cancelled or interrupted: do not leave the stage running
         proc.terminate()
         proc.wait(timeout=30)
+        Path(usage.name).unlink(missing_ok=True)
         raise
     rc, cpu_s, rss_mb = _wait(proc)
     forked_cpu_s, forked_rss_mb = forked_usage(Path(usage.name))
