@@ -88,6 +88,17 @@ def hand_off(address: str, module: str, args: Sequence[str]) -> None:
     sys.exit(result["exit"])
 
 
+def forked_usage(path: Path) -> tuple[float, float]:
+    """CPU seconds and peak MB that `hand_off` appended to the USAGE_ENV file `path` (read, then deleted)."""
+    cpu_s, rss_mb = 0.0, 0.0
+    with contextlib.suppress(OSError):
+        for line in path.read_text().splitlines():
+            record = json.loads(line)
+            cpu_s, rss_mb = cpu_s + record["cpu_s"], max(rss_mb, record["max_rss_mb"])
+        path.unlink()
+    return cpu_s, rss_mb
+
+
 def _exit_code(status: int) -> int:
     """A shell's exit code for a wait status: the code, or 128 + the signal that killed it."""
     return os.waitstatus_to_exitcode(status) if os.WIFEXITED(status) else 128 + os.WTERMSIG(status)

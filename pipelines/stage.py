@@ -1,8 +1,6 @@
 """Run one DVC stage as `dvc repro --single-item`, streaming its output line by line."""
 from __future__ import annotations
 
-import contextlib
-import json
 import os
 import re
 import subprocess
@@ -16,7 +14,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from pipelines.prefork import USAGE_ENV
+from pipelines.prefork import USAGE_ENV, forked_usage
 
 # DVC's own words for what it did with a stage (dvc/stage/__init__.py, run.py, cache.py).
 _RAN = re.compile(r"^Running stage '(?P<name>[^']+)'")
@@ -77,17 +75,6 @@ def outcome_of(lines: list[str], name: str) -> Outcome:
             if m and m.group("name") == name:
                 return outcome
     return Outcome.RAN
-
-
-def forked_usage(path: Path) -> tuple[float, float]:
-    """CPU seconds and peak MB of the commands a stage server ran for one `dvc repro` (read, then deleted)."""
-    cpu_s, rss_mb = 0.0, 0.0
-    with contextlib.suppress(OSError):
-        for line in path.read_text().splitlines():
-            record = json.loads(line)
-            cpu_s, rss_mb = cpu_s + record["cpu_s"], max(rss_mb, record["max_rss_mb"])
-        path.unlink()
-    return cpu_s, rss_mb
 
 
 def _wait(proc: subprocess.Popen[str]) -> tuple[int, float, float]:

@@ -17,8 +17,7 @@ import yaml
 
 from conftest import TINY, subprocess_env
 
-from pipelines.prefork import SERVER_ENV, USAGE_ENV, stage_server
-from pipelines.stage import forked_usage
+from pipelines.prefork import SERVER_ENV, USAGE_ENV, forked_usage, stage_server
 
 ROOT = Path(__file__).resolve().parents[1]
 ECHO = '''
